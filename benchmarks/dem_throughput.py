@@ -33,29 +33,62 @@ ROOT = Path(__file__).resolve().parents[1]
 PEERS = Path(os.environ.get("PEERS_DIR", ROOT.parent / "shared" / "peers"))
 sys.path.insert(0, str(PEERS))
 
-SCENES = {"mono2000": dict(N=2000), "mono10000": dict(N=10000)}
+SCENES = {"mono2000": dict(N=2000), "mono10000": dict(N=10000), "clump2000": dict(N=2000, clump="rod3")}
 
 
-def meltcast_run(N, threads, seed=1):
+def _union_inertia(offs, rads, n=400_000, seed=0):
+    """Volume and principal inertia per unit density (m^3, m^5) of a union of spheres by Monte
+    Carlo, as YADE's grid integration does for clumps; the rod's axes are already principal."""
+    rng = np.random.default_rng(seed)
+    lo = (offs - rads[:, None]).min(0)
+    hi = (offs + rads[:, None]).max(0)
+    pts = lo + (hi - lo) * rng.random((n, 3))
+    inside = np.zeros(n, bool)
+    for o, r in zip(offs, rads):
+        inside |= ((pts - o) ** 2).sum(1) < r * r
+    box = float(np.prod(hi - lo))
+    q = pts[inside]
+    vol = box * inside.mean()
+    w = vol / len(q)
+    inertia = [w * float(np.sum(q[:, (a + 1) % 3] ** 2 + q[:, (a + 2) % 3] ** 2)) for a in range(3)]
+    return vol, tuple(inertia)
+
+
+def meltcast_run(N, threads, seed=1, clump=None):
     import common  # the peers' generator and measurement
 
     import numba
 
-    from meltcast.dem.engine import Container, Material, Simulation
+    from meltcast.dem.engine import BodyShape, Container, Material, Simulation
     from meltcast.dem.pack import measure
 
     numba.set_num_threads(threads)
     P = common.params()
     d, rho = P["d"], 1910.0
-    Vs = N * math.pi / 6 * d**3
-    L = common.auto_L(Vs, d)
-    H = Vs / (P["phi_init"] * L * L) + d
-    pos, rad = common.make_spheres(N, 0, d, 1.0, L, H, seed)
     mat = Material(density=rho, youngs_modulus=P["E"], poisson=P["nu"], restitution=P["e"], friction=P["mu"])
+    if clump is None:
+        Vs = N * math.pi / 6 * d**3
+        L = common.auto_L(Vs, d)
+        H = Vs / (P["phi_init"] * L * L) + d
+        pos, rad = common.make_spheres(N, 0, d, 1.0, L, H, seed)
+
+        def build():
+            return Simulation.from_spheres(pos, rad, mat, cont, dt_fraction=P["dt_frac"], spatial_sort=True)
+    else:
+        offs, rads = common.clump_template(clump, d)
+        vol, inertia = _union_inertia(offs, rads)
+        Vs = N * vol
+        L = common.auto_L(Vs, d)
+        H = Vs / (P["phi_init"] * L * L) + d
+        cen, quat, _, _ = common.make_clumps(N, offs, rads, L, H, seed)
+        shapes = [BodyShape(offs, rads, vol, inertia)] * N
+
+        def build():
+            return Simulation.from_bodies(cen, quat, shapes, mat, cont, dt_fraction=P["dt_frac"], spatial_sort=True)
     cont = Container("periodic", (L, L))
-    sim = Simulation.from_spheres(pos, rad, mat, cont, dt_fraction=P["dt_frac"], spatial_sort=True)
+    sim = build()
     sim.run(10)  # compile / load the cached kernels outside the timing
-    sim = Simulation.from_spheres(pos, rad, mat, cont, dt_fraction=P["dt_frac"], spatial_sort=True)
+    sim = build()
     check = max(1, int(round(P["check_dt"] / sim.dt)))
     potref = float(np.sum(sim.mass * 9.81 * d))
     while True:
@@ -63,15 +96,19 @@ def meltcast_run(N, threads, seed=1):
         ke = 0.5 * float(np.sum(sim.mass * np.sum(sim.vel**2, axis=1)))
         if (sim.time >= P["t_min"] and ke / potref < P["ke_ratio"]) or sim.time >= P["t_max"]:
             break
-    phi_mc = common.core_phi(sim.pos, sim.srad, L, d)[0]
-    phi_exact = measure(sim.pos, sim.srad, cont)[0]
-    return {"peer": "meltcast", "threads": threads, "N": N, "steps": sim.steps, "dt": sim.dt,
-            "wall_s": sim.wall_s, "psteps_per_s": N * sim.steps / sim.wall_s, "phi": phi_mc,
-            "phi_exact": phi_exact, "rebuilds": sim.rebuilds}
+    phi_mc = common.core_phi(sim.spos, sim.srad, L, d)[0]
+    # our exact measure counts spheres, not unions: only for sphere scenes
+    phi_exact = measure(sim.pos, sim.srad, cont)[0] if clump is None else None
+    ns = sim.srad.size
+    return {"peer": "meltcast", "scene": "clump" if clump else "mono", "threads": threads, "N": N,
+            "n_spheres": ns, "steps": sim.steps, "dt": sim.dt, "wall_s": sim.wall_s,
+            "psteps_per_s": N * sim.steps / sim.wall_s, "ssteps_per_s": ns * sim.steps / sim.wall_s,
+            "phi": phi_mc, "phi_exact": phi_exact, "rebuilds": sim.rebuilds}
 
 
-def peer_run(kind, N, extra=None):
-    env = dict(os.environ, SCENE="mono", N=str(N), MU="0.5", PEERS_DIR=str(PEERS), **(extra or {}))
+def peer_run(kind, N, extra=None, clump=None):
+    scene = dict(SCENE="clump", CLUMP=clump) if clump else dict(SCENE="mono")
+    env = dict(os.environ, N=str(N), MU="0.5", PEERS_DIR=str(PEERS), **scene, **(extra or {}))
     if kind == "liggghts":
         cmd = [sys.executable if shutil.which("python3") is None else "python3", str(PEERS / "liggghts_settle.py")]
     else:
@@ -81,44 +118,55 @@ def peer_run(kind, N, extra=None):
     if p.returncode != 0 or not line:
         return {"peer": kind, "N": N, "error": (p.stderr or p.stdout)[-300:]}
     kv = dict(t.split("=", 1) for t in line[-1].split())
-    return {"peer": kind, "threads": 1, "N": N, "steps": int(kv["steps"]), "dt": float(kv["dt"]),
+    return {"peer": kind, "scene": "clump" if clump else "mono", "threads": 1, "N": N,
+            "n_spheres": int(kv["n_spheres"]), "steps": int(kv["steps"]), "dt": float(kv["dt"]),
             "wall_s": float(kv["wall_s"]), "psteps_per_s": float(kv["psteps_per_s"]),
+            "ssteps_per_s": float(kv["ssteps_per_s"]),
             "phi": float(kv["phi"]), **({"max_steps": extra["MAX_STEPS"]} if extra and "MAX_STEPS" in extra else {})}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", default="mono2000,mono10000")
+    ap.add_argument("--scenes", default="mono2000,mono10000,clump2000")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--yade-full", action="store_true")
     a = ap.parse_args()
     import numba
 
+    out = ROOT / "benchmarks" / "results" / "dem_throughput.json"
+    names = a.scenes.split(",")
     rows = []
-    for name in a.scenes.split(","):
-        N = SCENES[name]["N"]
+    for name in names:
+        N, clump = SCENES[name]["N"], SCENES[name].get("clump")
         for th in sorted({1, numba.config.NUMBA_NUM_THREADS}):
-            rows.append(meltcast_run(N, th))
+            rows.append(dict(meltcast_run(N, th, clump=clump), name=name))
             print(rows[-1], flush=True)
         if not a.no_peers:
             if shutil.which("liggghts"):
-                rows.append(peer_run("liggghts", N))
+                rows.append(dict(peer_run("liggghts", N, clump=clump), name=name))
                 print(rows[-1], flush=True)
             if shutil.which("yade") and (N <= 2000 or a.yade_full):
-                rows.append(peer_run("yade", N))
+                rows.append(dict(peer_run("yade", N, clump=clump), name=name))
                 print(rows[-1], flush=True)
-    out = ROOT / "benchmarks" / "results"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "dem_throughput.json").write_text(json.dumps(rows, indent=2))
-    print("\n| code | N | threads | steps | wall [s] | particle-steps/s | phi core (peer MC) | ratio to meltcast 1 thread |")
-    print("|---|---|---|---|---|---|---|---|")
+    # keep the rows of scenes not rerun this time
+    old = json.loads(out.read_text()) if out.exists() else []
+    for r in old:
+        r.setdefault("name", f"mono{r['N']}")
+    rows = [r for r in old if r["name"] not in names] + rows
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=2))
+    print("\n| scene | code | threads | spheres | steps | wall [s] | body-steps/s | sphere-steps/s "
+          "| phi core (peer MC) | ratio to meltcast 1 thread (sphere-steps) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "error" in r:
-            print(f"| {r['peer']} | {r['N']} | - | - | - | failed | - | - |")
+            print(f"| {r['name']} | {r['peer']} | - | - | - | - | failed | - | - | - |")
             continue
-        ref = next(x for x in rows if x["peer"] == "meltcast" and x["N"] == r["N"] and x["threads"] == 1)
-        print(f"| {r['peer']} | {r['N']} | {r['threads']} | {r['steps']} | {r['wall_s']:.1f} | "
-              f"{r['psteps_per_s']:.3g} | {r['phi']:.4f} | {r['psteps_per_s'] / ref['psteps_per_s']:.2f} |")
+        ref = next(x for x in rows if x["peer"] == "meltcast" and x["name"] == r["name"] and x["threads"] == 1)
+        ss = r.get("ssteps_per_s", r["psteps_per_s"])
+        ss_ref = ref.get("ssteps_per_s", ref["psteps_per_s"])
+        print(f"| {r['name']} | {r['peer']} | {r['threads']} | {r.get('n_spheres', r['N'])} | {r['steps']} | "
+              f"{r['wall_s']:.1f} | {r['psteps_per_s']:.3g} | {ss:.3g} | {r['phi']:.4f} | {ss / ss_ref:.2f} |")
 
 
 if __name__ == "__main__":
