@@ -264,11 +264,72 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--method", default="medial", choices=("medial", "greedy"))
     pc.add_argument("--save", default=None, metavar="FILE.json")
     pc.add_argument("--json", action="store_true")
+    pg = sub.add_parser("campaign", help="DEM packing runs over the simplex, appended to a dataset")
+    pg.add_argument("--dataset", default="surrogate/hmx_campaign.csv", help="CSV to append to (created if absent)")
+    pg.add_argument("--fidelity", default="campaign", help="fidelity level (default campaign)")
+    pg.add_argument("--n-space", type=int, default=28, help="space-filling interior blends (default 28)")
+    pg.add_argument("--design-seed", type=int, default=0, help="seed of the Sobol design (default 0)")
+    pg.add_argument("--seeds", type=_seeds, default=[1, 2], help="DEM seeds per blend (default 1,2)")
+    pg.add_argument("--adaptive", type=int, default=0, metavar="K",
+                    help="instead of the design, add K runs where the surrogate is least certain "
+                         "or the optimum most likely")
+    pg.add_argument("--workers", type=int, default=None, help="parallel runs (default: all cores)")
+    pg.add_argument("--scheduler", default=None, help="executor: local (default)")
+    pg.add_argument("--threads", type=int, default=1, help="Numba threads per run (default 1)")
+    pg.add_argument("--json", action="store_true")
+    pg.add_argument("--quiet", action="store_true")
     return p
 
 
+def _seeds(text: str) -> list[int]:
+    try:
+        out = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds {text!r} must be whole numbers separated by commas") from None
+    if not out:
+        raise argparse.ArgumentTypeError("give at least one seed")
+    return out
+
+
+def _run_campaign(a) -> int:
+    from .campaign import FIDELITIES, Dataset, design, run_campaign
+    from .executor import get_executor
+
+    if a.fidelity not in FIDELITIES:
+        raise MeltcastError(f"unknown fidelity {a.fidelity!r}; expected one of {', '.join(FIDELITIES)}")
+    fid = FIDELITIES[a.fidelity]
+    ds = Dataset(a.dataset)
+    ds.rows()  # refuse a foreign or broken file before any run
+    ex = get_executor(a.scheduler, a.workers)
+    quiet = a.quiet or a.json
+    out = {"dataset": str(ds.path), "fidelity": fid.as_dict(), **ex.describe()}
+    if a.adaptive:
+        from .surrogate import adaptive_blends
+
+        X, y = ds.training_data(fid.name)
+        blends = adaptive_blends(X, y, a.adaptive, seed=a.design_seed)
+        seeds = a.seeds[:1]
+    else:
+        if a.n_space < 0:
+            raise MeltcastError(f"--n-space {a.n_space} must be >= 0")
+        blends = design(a.n_space, a.design_seed)
+        seeds = a.seeds
+    out["blends"] = int(len(blends))
+    try:
+        out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads))
+    except KeyboardInterrupt:
+        print(f"meltcast: interrupted; every finished run is saved in {ds.path}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if a.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"campaign {fid.name}: {out['ok']} runs added, {out['failed']} failed, "
+              f"{out['skipped']} already done -> {ds.path}")
+    return 1 if out["failed"] and not out["ok"] else 0
+
+
 _COMMANDS = {"optimize": _run_optimize, "fit": _run_fit, "predict": _run_predict, "pack": _run_pack,
-             "clump": _run_clump}
+             "clump": _run_clump, "campaign": _run_campaign}
 
 
 def _guarded(fn, args) -> int:

@@ -247,16 +247,17 @@ def _random_quaternions(n, rng):
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def _auto_lateral(diam, kind, aspect=1.5, phi=0.62):
-    """Lateral size (m) so that the settled bed is about ``aspect`` times as tall (>= 8 d_max)."""
+def _auto_lateral(diam, kind, aspect=1.5, phi=0.62, min_dmax=8.0):
+    """Lateral size (m) so that the settled bed is about ``aspect`` times as tall (at least
+    ``min_dmax`` largest diameters)."""
     vol = float(np.sum(math.pi / 6 * diam**3))
     d_max = float(diam.max())
     if kind == "cylinder":
         # pi D^2/4 * aspect D * phi = vol
         D = (4 * vol / (math.pi * aspect * phi)) ** (1 / 3)
-        return max(D, 8 * d_max)
+        return max(D, min_dmax * d_max)
     L = (vol / (phi * aspect)) ** (1 / 3)
-    return max(round(L / d_max), 8) * d_max
+    return max(round(L / d_max), min_dmax) * d_max
 
 
 def pack(*, mono_mm: float | None = None, blend: Blend | str | None = None, n_particles: int = 2000,
@@ -271,7 +272,7 @@ def pack(*, mono_mm: float | None = None, blend: Blend | str | None = None, n_pa
          tap_window: int = 3, max_taps: int = 30, jam_overlap: float = 1e-3,
          core_margin: float = 3.0, max_overlap: float = 0.25, shape: str | None = None,
          clump_rho: float = 0.3, clump_theta: float = 160.0, clump_max_spheres: int | None = None,
-         quiet: bool = True) -> PackResult:
+         lateral_min_dmax: float = 8.0, quiet: bool = True) -> PackResult:
     """Run one DEM packing and measure it. See the module docstring for the protocols.
 
     Parameters (all keyword)
@@ -288,7 +289,8 @@ def pack(*, mono_mm: float | None = None, blend: Blend | str | None = None, n_pa
         ``compress`` always uses a fully periodic cube.
     container_diameter_mm, lateral_mm : float
         Cylinder diameter, or the lateral size of a periodic/box container (default: automatic,
-        the settled bed about 1.5 times as tall as wide, at least 8 largest diameters).
+        the settled bed about 1.5 times as tall as wide, at least ``lateral_min_dmax`` (8)
+        largest diameters; fewer make a taller bed of the same particles).
     seed : int
         Seeds the particle draw and the insertion; the same seed gives the same result.
     dt_scale : float
@@ -344,13 +346,14 @@ def pack(*, mono_mm: float | None = None, blend: Blend | str | None = None, n_pa
         gravity = 0.0
     else:
         if container == "cylinder":
-            D = (container_diameter_mm * 1e-3 if container_diameter_mm else _auto_lateral(d_ins, "cylinder"))
+            D = (container_diameter_mm * 1e-3 if container_diameter_mm
+                 else _auto_lateral(d_ins, "cylinder", min_dmax=lateral_min_dmax))
             if not D > 2 * d_ins.max():
                 raise MeltcastError(f"cylinder diameter {D * 1e3:g} mm is not larger than two particle diameters")
             cont = Container("cylinder", (D,))
             spec = {"kind": "cylinder", "size": D}
         else:
-            L = lateral_mm * 1e-3 if lateral_mm else _auto_lateral(d_ins, container)
+            L = lateral_mm * 1e-3 if lateral_mm else _auto_lateral(d_ins, container, min_dmax=lateral_min_dmax)
             cont = Container(container, (L, L))
             spec = {"kind": container, "size": (L, L)}
         # cloud height for phi_init, but at least two largest diameters (few particles in a wide

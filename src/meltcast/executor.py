@@ -1,0 +1,92 @@
+"""One way to run many independent DEM jobs: campaigns, adaptive sampling and ``optimize --verify``
+all submit through :func:`get_executor`.
+
+The driver (the process that owns the dataset and the study) submits picklable tasks
+``fn(*args)`` and consumes results as they finish; workers only compute, the driver writes. An
+executor yields ``(key, result, error)`` for every task: ``error`` is None on success, otherwise a
+one-line reason (the task raised, or its worker died twice: one retry is made for a dead worker,
+never for an exception raised by the task itself, which would only raise again).
+
+- ``LocalExecutor``: ``concurrent.futures.ProcessPoolExecutor`` over local cores (default), or
+  in-process for one worker (no pickling, easiest to debug and profile).
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Callable, Iterable, Iterator
+
+from .errors import MeltcastError
+
+__all__ = ["LocalExecutor", "get_executor"]
+
+Task = tuple[Any, Callable, tuple]
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+class LocalExecutor:
+    """Run tasks on ``workers`` local processes (1: in this process)."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        n = (os.cpu_count() or 1) if workers is None else workers
+        if int(n) != n or n < 1:
+            raise MeltcastError(f"workers {workers!r} must be a whole number >= 1")
+        self.workers = int(n)
+
+    def describe(self) -> dict:
+        return {"executor": self.name, "workers": self.workers}
+
+    def run(self, tasks: Iterable[Task]) -> Iterator[tuple[Any, Any, str | None]]:
+        tasks = list(tasks)
+        if self.workers == 1:
+            for key, fn, args in tasks:
+                try:
+                    yield key, fn(*args), None
+                except Exception as exc:  # recorded, not raised: the campaign goes on
+                    yield key, None, _one_line(exc)
+            return
+        pending = list(tasks)
+        tries = {k: 0 for k, _, _ in tasks}
+        while pending:
+            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(pending)))
+            futs = {pool.submit(fn, *args): (key, fn, args) for key, fn, args in pending}
+            pending = []
+            broken = False
+            try:
+                not_done = set(futs)
+                while not_done:
+                    done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        key, fn, args = futs[f]
+                        try:
+                            res = f.result()
+                        except BrokenProcessPool as exc:
+                            broken = True
+                            tries[key] += 1
+                            if tries[key] <= 1:
+                                pending.append((key, fn, args))
+                            else:
+                                yield key, None, f"worker died twice ({_one_line(exc)})"
+                            continue
+                        except Exception as exc:
+                            yield key, None, _one_line(exc)
+                            continue
+                        yield key, res, None
+            finally:
+                pool.shutdown(wait=not broken, cancel_futures=True)
+
+
+def get_executor(scheduler: str | None = None, workers: int | None = None):
+    """The executor for ``scheduler``: None or ``"local"`` (processes on this machine)."""
+    scheduler = scheduler or os.environ.get("MELTCAST_SCHEDULER") or "local"
+    if scheduler == "local":
+        return LocalExecutor(workers)
+    raise MeltcastError(f"unknown scheduler {scheduler!r}; expected 'local'")

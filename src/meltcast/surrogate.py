@@ -1,0 +1,283 @@
+"""Gaussian-process surrogate of Phi_m over the ternary simplex, trained on DEM campaigns.
+
+Conventions
+-----------
+Inputs are **mass fractions** of the solids in class order (S-3, S-2, S-1), rows on the simplex;
+the output is Phi_m as a solid **volume** fraction, like every model of :mod:`meltcast.packing`.
+
+Model
+-----
+``phi(x) = m(x) + c + f(z(x))`` with
+
+- ``m`` the prior mean: an analytic packing model (de Larrard's CPM by default, see
+  :mod:`meltcast.packing.cpm`) or none. The GP then learns only the DEM's departure from the
+  analytic model, which is smooth and small; far from the data the prediction falls back to the
+  analytic model plus the mean departure ``c`` instead of to a constant.
+- ``z`` an input transform for compositions: ``"barycentric"`` (Cartesian coordinates of the
+  point in the equilateral triangle: distances are then Euclidean distances on the simplex) or
+  ``"ilr"`` (isometric log-ratio of Egozcue et al., Math. Geol. 35 (2003) 279, with zeros
+  replaced by ``eps``; stretches the edges, where one class vanishes). Chosen by grouped
+  cross-validation (:func:`select_surrogate`).
+- ``f ~ GP(0, s^2 Matern_nu(l1, l2) + n^2 I)``: Rasmussen & Williams, *Gaussian Processes for
+  Machine Learning* (2006), ch. 4-5, through scikit-learn's ``GaussianProcessRegressor``; the
+  hyperparameters maximise the log marginal likelihood. The white-noise level ``n^2`` is bounded
+  below by the pooled variance of replicate DEM runs (same blend, different seeds), so the GP
+  cannot interpolate the DEM's seed noise, and above by ten times it.
+
+``predict(X, return_std=True)`` gives the predictive mean and the standard deviation of the
+*latent* Phi_m (the noise of one further DEM run is excluded: it is not part of what the
+surrogate is uncertain about).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import DataError, MeltcastError
+from .materials import HMX_CLASSES
+from .packing import PhiModel, get_model
+
+__all__ = ["GPSurrogate", "composition_features", "pooled_replicate_variance", "cross_validate",
+           "select_surrogate", "TRANSFORMS", "PRIORS"]
+
+TRANSFORMS = ("barycentric", "ilr")
+PRIORS = ("cpm", "none")
+_SQ3 = math.sqrt(3.0)
+
+
+def composition_features(X, transform: str = "barycentric", eps: float = 1e-3) -> np.ndarray:
+    """(n, k-1) features of compositions ``X (n, k)`` for the GP (see the module docstring)."""
+    X = np.asarray(X, dtype=float)
+    if transform == "barycentric":
+        if X.shape[1] != 3:
+            return X[:, 1:].copy()
+        # vertices S-3 = (0, 0), S-2 = (1, 0), S-1 = (1/2, sqrt(3)/2)
+        return np.column_stack([X[:, 1] + 0.5 * X[:, 2], 0.5 * _SQ3 * X[:, 2]])
+    if transform == "ilr":
+        Z = (X + eps) / (1.0 + X.shape[1] * eps)
+        L = np.log(Z)
+        k = X.shape[1]
+        out = np.empty((X.shape[0], k - 1))
+        for j in range(1, k):  # Helmert-type balances
+            out[:, j - 1] = math.sqrt(j / (j + 1.0)) * (L[:, :j].mean(axis=1) - L[:, j])
+        return out
+    raise MeltcastError(f"unknown composition transform {transform!r}; expected one of {', '.join(TRANSFORMS)}")
+
+
+def pooled_replicate_variance(X, y, decimals: int = 6) -> tuple[float, int]:
+    """Pooled within-blend variance of ``y`` over blends run more than once, and its degrees of
+    freedom (0 if no blend has replicates)."""
+    X = np.round(np.asarray(X, float), decimals)
+    y = np.asarray(y, float)
+    _, inv = np.unique(X, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    ss, dof = 0.0, 0
+    for g in np.unique(inv):
+        v = y[inv == g]
+        if v.size > 1:
+            ss += float(np.sum((v - v.mean()) ** 2))
+            dof += v.size - 1
+    return (ss / dof if dof else 0.0), dof
+
+
+class GPSurrogate(PhiModel):
+    """Phi_m from a Gaussian process fitted to DEM runs (scikit-learn estimator conventions:
+    parameters in ``__init__``, ``fit`` returns self, fitted attributes end in ``_``).
+
+    Parameters
+    ----------
+    transform : {"barycentric", "ilr"}
+    prior : {"cpm", "none"}
+        Prior mean: the CPM with the HMX classes' default settings, or a constant.
+    nu : float
+        Smoothness of the Matern kernel (1.5 or 2.5).
+    noise_floor : float or None
+        Lower bound of the white-noise variance; None: the pooled replicate variance of the
+        training data (at least 1e-8).
+    n_restarts : int
+        Optimizer restarts of the marginal likelihood (from random starts drawn with ``seed``).
+    seed : int
+    """
+
+    name = "gp"
+
+    def __init__(self, transform: str = "barycentric", prior: str = "cpm", nu: float = 2.5,
+                 noise_floor: float | None = None, n_restarts: int = 3, seed: int = 0,
+                 classes: Sequence = HMX_CLASSES):
+        if transform not in TRANSFORMS:
+            raise MeltcastError(f"unknown composition transform {transform!r}; expected one of {', '.join(TRANSFORMS)}")
+        if prior not in PRIORS:
+            raise MeltcastError(f"unknown prior mean {prior!r}; expected one of {', '.join(PRIORS)}")
+        self.transform = transform
+        self.prior = prior
+        self.nu = float(nu)
+        self.noise_floor = noise_floor
+        self.n_restarts = int(n_restarts)
+        self.seed = int(seed)
+        self.classes = tuple(classes)
+
+    # -- scikit-learn plumbing ---------------------------------------------------------------
+    def get_params(self, deep: bool = True) -> dict:
+        return {k: getattr(self, k) for k in ("transform", "prior", "nu", "noise_floor", "n_restarts", "seed")}
+
+    def set_params(self, **params) -> "GPSurrogate":
+        for k, v in params.items():
+            setattr(self, k, v)
+        return self
+
+    def _prior(self, X: np.ndarray) -> np.ndarray:
+        if self.prior == "none":
+            return np.zeros(X.shape[0])
+        return self._prior_model.predict(X)
+
+    @property
+    def _prior_model(self) -> PhiModel:
+        m = self.__dict__.get("_cpm")
+        if m is None:
+            m = self.__dict__["_cpm"] = get_model("cpm", classes=self.classes)
+        return m
+
+    def _kernel(self, noise_lo: float, theta: np.ndarray | None = None):
+        from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+        k = (ConstantKernel(1e-4, (1e-8, 1e-1)) * Matern([0.3, 0.3], (0.03, 10.0), nu=self.nu)
+             + WhiteKernel(max(noise_lo, 1e-8), (max(noise_lo, 1e-8), max(10 * noise_lo, 1e-6))))
+        if theta is not None:
+            k = k.clone_with_theta(np.asarray(theta, float))
+        return k
+
+    def fit(self, X, y, *, theta=None) -> "GPSurrogate":
+        """Fit to DEM Phi_m ``y (n,)`` at mass fractions ``X (n, k)``. With ``theta`` (log
+        hyperparameters, as saved) the kernel is fixed instead of optimised."""
+        from sklearn.gaussian_process import GaussianProcessRegressor
+
+        X = self._check_X(X)
+        y = np.asarray(y, dtype=float).ravel()
+        if y.shape[0] != X.shape[0] or X.shape[0] < 3:
+            raise DataError(f"need at least 3 DEM runs with one Phi_m each, got {X.shape[0]} rows and {y.size} values")
+        if not np.all(np.isfinite(y)) or np.any(y <= 0) or np.any(y >= 1):
+            raise DataError("every DEM Phi_m must be a finite number in (0, 1)")
+        var, dof = pooled_replicate_variance(X, y)
+        self.replicate_var_, self.replicate_dof_ = var, dof
+        floor = self.noise_floor if self.noise_floor is not None else var
+        r = y - self._prior(X)
+        self.offset_ = float(r.mean())
+        gp = GaussianProcessRegressor(
+            self._kernel(floor, theta), normalize_y=False, optimizer=None if theta is not None else "fmin_l_bfgs_b",
+            n_restarts_optimizer=0 if theta is not None else self.n_restarts, random_state=self.seed)
+        gp.fit(composition_features(X, self.transform), r - self.offset_)
+        self.gp_ = gp
+        self.X_train_, self.y_train_ = X.copy(), y.copy()
+        k = gp.kernel_
+        self.noise_var_ = float(k.k2.noise_level)
+        return self
+
+    def predict(self, X, return_std: bool = False):
+        if not hasattr(self, "gp_"):
+            raise MeltcastError("GPSurrogate is not fitted")
+        X = self._check_X(X)
+        Z = composition_features(X, self.transform)
+        base = self._prior(X) + self.offset_
+        if not return_std:
+            return base + self.gp_.predict(Z)
+        mu, sd = self.gp_.predict(Z, return_std=True)
+        # sklearn's std includes the white-noise term: report the latent function's
+        sd = np.sqrt(np.maximum(sd**2 - self.noise_var_, 0.0))
+        return base + mu, sd
+
+    def describe(self) -> dict:
+        d = {"name": self.name, "transform": self.transform, "prior": self.prior, "nu": self.nu,
+             "n_train": int(self.X_train_.shape[0]) if hasattr(self, "X_train_") else 0}
+        if hasattr(self, "gp_"):
+            d.update(kernel=str(self.gp_.kernel_), noise_var=self.noise_var_, replicate_var=self.replicate_var_)
+        d.update(getattr(self, "meta_", {}))
+        return d
+
+    # -- persistence -------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {"format": "meltcast-gp-surrogate/1", "params": self.get_params(),
+                "classes": [c.name for c in self.classes], "theta": self.gp_.kernel_.theta.tolist(),
+                "X": self.X_train_.tolist(), "y": self.y_train_.tolist(),
+                "noise_floor_used": float(np.exp(self.gp_.kernel_.k2.bounds[0, 0])),
+                "meta": getattr(self, "meta_", {})}
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.to_dict(), indent=1))
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GPSurrogate":
+        if d.get("format") != "meltcast-gp-surrogate/1":
+            raise DataError(f"not a meltcast GP surrogate (format {d.get('format')!r})")
+        names = [c.name for c in HMX_CLASSES]
+        if d.get("classes") != names:
+            raise DataError(f"surrogate classes {d.get('classes')} do not match {names}")
+        p = dict(d["params"])
+        p["noise_floor"] = d.get("noise_floor_used", p.get("noise_floor"))
+        m = cls(**p)
+        m.fit(np.array(d["X"]), np.array(d["y"]), theta=np.array(d["theta"]))
+        m.meta_ = dict(d.get("meta", {}))
+        return m
+
+    @classmethod
+    def load(cls, path: str | Path) -> "GPSurrogate":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise DataError(f"surrogate file {path} does not exist") from None
+        except (OSError, ValueError) as exc:
+            raise DataError(f"cannot read surrogate {path}: {str(exc).splitlines()[0]}") from None
+        try:
+            return cls.from_dict(d)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataError(f"surrogate {path} is malformed: {exc}") from None
+
+
+def _groups(X: np.ndarray, decimals: int = 6) -> np.ndarray:
+    _, inv = np.unique(np.round(X, decimals), axis=0, return_inverse=True)
+    return inv.ravel()
+
+
+def cross_validate(X, y, *, n_splits: int = 5, seed: int = 0, **params: Any) -> dict:
+    """Grouped K-fold cross-validation (replicates of a blend stay in one fold): RMSE and mean
+    standardised error of the surrogate against held-out DEM runs."""
+    from sklearn.model_selection import GroupKFold
+
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    g = _groups(X)
+    n_splits = min(n_splits, len(np.unique(g)))
+    pred = np.empty_like(y)
+    sd = np.empty_like(y)
+    for tr, te in GroupKFold(n_splits=n_splits).split(X, y, g):
+        m = GPSurrogate(seed=seed, **params).fit(X[tr], y[tr])
+        pred[te], sd[te] = m.predict(X[te], return_std=True)
+        sd[te] = np.sqrt(sd[te] ** 2 + m.noise_var_)  # a held-out run carries its own noise
+    err = pred - y
+    return {"rmse": float(np.sqrt(np.mean(err**2))), "mae": float(np.mean(np.abs(err))),
+            "max_abs": float(np.max(np.abs(err))), "z_rms": float(np.sqrt(np.mean((err / sd) ** 2))),
+            "n": int(y.size), "n_blends": int(len(np.unique(g))), "n_splits": n_splits,
+            "pred": pred.tolist(), "std": sd.tolist()}
+
+
+def select_surrogate(X, y, *, seed: int = 0, n_splits: int = 5) -> tuple[GPSurrogate, list[dict]]:
+    """Cross-validate every transform and prior mean; fit the best (lowest RMSE) on all data."""
+    table = []
+    for transform in TRANSFORMS:
+        for prior in PRIORS:
+            cv = cross_validate(X, y, n_splits=n_splits, seed=seed, transform=transform, prior=prior)
+            table.append({"transform": transform, "prior": prior,
+                          **{k: cv[k] for k in ("rmse", "mae", "max_abs", "z_rms", "n", "n_blends")}})
+    best = min(table, key=lambda r: r["rmse"])
+    model = GPSurrogate(transform=best["transform"], prior=best["prior"], seed=seed).fit(X, y)
+    model.meta_ = {"cv": table, "cv_rmse": best["rmse"]}
+    return model, table

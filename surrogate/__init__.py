@@ -1,0 +1,1 @@
+"""Data shipped with meltcast (installed as ``meltcast.shipped``): see README.md here."""
