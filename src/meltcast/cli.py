@@ -130,22 +130,73 @@ def _nan_to_none(o):
     return None
 
 
+def _phi_model(a):
+    """The Phi_m model the arguments name (``--model``, ``--surrogate``, ``--calibration``)."""
+    from .packing import get_model
+
+    name = a.model.strip().lower()
+    surrogate = getattr(a, "surrogate", None)
+    if surrogate and name != "gp":
+        raise MeltcastError(f"--surrogate applies to --model gp, not {a.model!r}")
+    measured = None
+    if getattr(a, "calibration", None):
+        from .calibration import load_measured_csv
+
+        measured = load_measured_csv(a.calibration)  # a bad file fails before any model loads
+    model = get_model(name, path=surrogate) if name == "gp" else get_model(name)
+    if measured is not None:
+        from .calibration import CalibratedModel
+
+        model = CalibratedModel(model).fit(*measured, source=str(a.calibration))
+    return model
+
+
+def _run_surrogate(a) -> int:
+    from .campaign import Dataset
+    from .surrogate import select_surrogate
+
+    X, y = Dataset(a.dataset).training_data(a.fidelity)
+    model, table = select_surrogate(X, y, seed=a.seed)
+    model.meta_.update(dataset=str(a.dataset), fidelity=a.fidelity, n_runs=int(y.size))
+    from ._version import code_version
+
+    model.meta_["version"] = code_version()
+    if a.output:
+        model.save(a.output)
+    out = {"chosen": {"transform": model.transform, "prior": model.prior}, "cv": table,
+           "kernel": str(model.gp_.kernel_), "replicate_std": model.replicate_var_**0.5,
+           "n_runs": int(y.size), "saved": a.output}
+    if a.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"GP surrogate on {y.size} runs ({table[0]['n_blends']} blends) of {a.dataset}")
+    print(f"  replicate std of DEM Phi_m: {model.replicate_var_**0.5:.4f}")
+    print(f"  {'transform':<12} {'prior':<6} {'CV RMSE':>8} {'MAE':>8} {'max':>8} {'z rms':>6}")
+    for r in table:
+        print(f"  {r['transform']:<12} {r['prior']:<6} {r['rmse']:8.4f} {r['mae']:8.4f} {r['max_abs']:8.4f} {r['z_rms']:6.2f}")
+    print(f"  chosen: {model.transform} + {model.prior} prior; kernel {model.gp_.kernel_}")
+    if a.output:
+        print(f"Saved: {a.output}")
+    return 0
+
+
 def _run_predict(a) -> int:
     from .materials import Blend
-    from .packing import get_model
     from .rheology import relative_viscosity
 
     blend = Blend.parse(a.blend)
-    model = get_model(a.model)
+    model = _phi_model(a)
     phi_m, std = model.predict(blend.mass_fractions[None, :], return_std=True)
     out = {"blend": blend.as_dict(), "phi_m": float(phi_m[0]), "std": float(std[0]), "model": model.name}
+    if a.calibration:
+        out["calibration"] = {k: model.describe()[k] for k in ("form", "coef", "loo_rmse", "source")}
     if a.solids is not None:
         out.update(solids=a.solids, shear=a.shear, convention=a.convention,
                    mu_r=relative_viscosity(a.solids, float(phi_m[0]), a.shear, convention=a.convention))
     if a.json:
         print(json.dumps(out, indent=2))
     else:
-        line = f"{blend}: Phi_m = {out['phi_m']:.4f} ({model.name})"
+        line = f"{blend}: Phi_m = {out['phi_m']:.4f} +- {out['std']:.4f} ({model.name})"
         if "mu_r" in out:
             line += f", mu_r = {out['mu_r']:,.1f} at {a.solids:g} solids, {a.shear:g} 1/s"
         print(line)
@@ -219,7 +270,10 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--json", action="store_true")
     pp = sub.add_parser("predict", help="Phi_m (and mu_r) of one blend")
     pp.add_argument("--blend", required=True, help="S-3:S-2:S-1 as 50:30:20, or G-1..G-9")
-    pp.add_argument("--model", default="cpm")
+    pp.add_argument("--model", default="gp", help="Phi_m model: gp (default: the shipped DEM surrogate), cpm, farr-groot")
+    pp.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
+    pp.add_argument("--calibration", default=None, metavar="CSV",
+                    help="measured Phi_m (header S-3,S-2,S-1,phi_m) to calibrate the model to")
     pp.add_argument("--solids", type=_fraction, default=None, help="also give mu_r at this solids mass fraction")
     pp.add_argument("--shear", type=_fraction, default=10.0)
     pp.add_argument("--convention", default="mass", choices=("mass", "volume"))
@@ -264,6 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--method", default="medial", choices=("medial", "greedy"))
     pc.add_argument("--save", default=None, metavar="FILE.json")
     pc.add_argument("--json", action="store_true")
+    ps = sub.add_parser("surrogate", help="fit the GP surrogate to a campaign dataset (cross-validated)")
+    ps.add_argument("--dataset", default="surrogate/hmx_campaign.csv")
+    ps.add_argument("--fidelity", default="campaign")
+    ps.add_argument("-o", "--output", default=None, metavar="FILE.json", help="save the fitted surrogate")
+    ps.add_argument("--seed", type=int, default=0)
+    ps.add_argument("--json", action="store_true")
     pg = sub.add_parser("campaign", help="DEM packing runs over the simplex, appended to a dataset")
     pg.add_argument("--dataset", default="surrogate/hmx_campaign.csv", help="CSV to append to (created if absent)")
     pg.add_argument("--fidelity", default="campaign", help="fidelity level (default campaign)")
@@ -329,7 +389,7 @@ def _run_campaign(a) -> int:
 
 
 _COMMANDS = {"optimize": _run_optimize, "fit": _run_fit, "predict": _run_predict, "pack": _run_pack,
-             "clump": _run_clump, "campaign": _run_campaign}
+             "clump": _run_clump, "campaign": _run_campaign, "surrogate": _run_surrogate}
 
 
 def _guarded(fn, args) -> int:

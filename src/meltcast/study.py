@@ -11,6 +11,18 @@ Objectives
   or below the solids content cannot flow; their trials record ``mu_r = inf``.
 - ``packing``: maximise Phi_m.
 
+Uncertainty. With a model that reports a predictive standard deviation (the DEM surrogate,
+``gp``, the default), both objectives use the lower confidence bound
+``Phi_m - kappa * std`` (``kappa = 1`` by default; 0 gives the plain mean): a blend is only as
+good as what the surrogate can vouch for, so the optimum is not drawn to where the surrogate
+extrapolates. Trials record the mean ``phi_m``, ``phi_std`` and the bound ``phi_lcb``.
+
+Verification. ``verify=K`` packs the K best distinct blends (at least 0.02 apart in every
+fraction) by direct DEM at the campaign fidelity (:mod:`meltcast.campaign`) through an executor
+(:mod:`meltcast.executor`), appends the runs to the dataset, and records each as a trial
+(``source = "verify"``, ``verifies`` = the trial number, ``dem_phi_m``, ``dem_std``), beside the
+study attribute ``verification``.
+
 After the sampler's trials, the best point is polished by a bounded Nelder-Mead search on the
 same model (in ``u`` space) and recorded as one more trial (user attribute ``source = "polish"``;
 every trial also carries ``blend``, ``phi_m`` and ``mu_r``, null where the blend cannot flow),
@@ -52,10 +64,11 @@ class BlendPrediction:
     blend: Blend
     phi_m: float
     mu_r: float
+    std: float = 0.0
 
     def to_dict(self) -> dict:
         return {"name": self.blend.name, "blend": self.blend.as_dict(), "phi_m": self.phi_m,
-                "mu_r": None if not math.isfinite(self.mu_r) else self.mu_r}
+                "std": self.std, "mu_r": None if not math.isfinite(self.mu_r) else self.mu_r}
 
 
 @dataclass
@@ -78,6 +91,8 @@ class OptimizeResult:
     references: list[BlendPrediction] = field(default_factory=list)
     model_settings: dict = field(default_factory=dict)
     version: str = ""
+    kappa: float = 0.0
+    verification: list = field(default_factory=list)
 
     @property
     def blend(self) -> Blend:
@@ -95,14 +110,15 @@ class OptimizeResult:
         """JSON-ready dict (keys: blend, phi_m, mu_r, solids, shear, objective, model, study,
         storage, n_trials, seed, ... and the reference blends)."""
         return {
-            "blend": self.blend.as_dict(), "phi_m": self.phi_m,
-            "mu_r": None if not math.isfinite(self.mu_r) else self.mu_r,
+            "blend": self.blend.as_dict(), "phi_m": self.phi_m, "std": self.best.std,
+            "kappa": self.kappa, "mu_r": None if not math.isfinite(self.mu_r) else self.mu_r,
             "solids": self.solids, "shear": self.shear, "objective": self.objective,
             "model": self.model, "study": self.study, "storage": self.storage,
             "n_trials": self.n_trials, "seed": self.seed, "convention": self.convention,
             "viscosity_model": self.viscosity_model, "bounds": self.bounds,
             "max_phi_m": self.max_phi_m, "model_settings": self.model_settings,
             "references": [r.to_dict() for r in self.references], "version": self.version,
+            "verification": self.verification,
         }
 
 
@@ -159,7 +175,8 @@ def _open_storage(url: str):
         raise StudyError(f"cannot open storage {url!r}: {msg}") from None
 
 
-_SETTING_KEYS = ("objective", "solids", "shear", "model", "convention", "viscosity_model", "bounds")
+_SETTING_KEYS = ("objective", "solids", "shear", "model", "convention", "viscosity_model", "bounds", "kappa")
+DEFAULT_KAPPA = 1.0
 
 
 def optimize(
@@ -167,7 +184,7 @@ def optimize(
     shear: float = 10.0,
     *,
     objective: str = "viscosity",
-    model: str | PhiModel = "cpm",
+    model: str | PhiModel = "gp",
     trials: int | None = None,
     seed: int = 0,
     study: str | None = None,
@@ -177,6 +194,11 @@ def optimize(
     viscosity_model: str = DEFAULT_MODEL,
     quiet: bool = True,
     polish: bool = True,
+    kappa: float = DEFAULT_KAPPA,
+    calibration: str | Path | None = None,
+    verify: int = 0,
+    dataset: str | Path | None = None,
+    executor=None,
 ) -> OptimizeResult:
     """Find the blend of S-3, S-2 and S-1 with the lowest viscosity (or highest Phi_m).
 
@@ -188,7 +210,8 @@ def optimize(
         Shear rate, 1/s (> 0).
     objective : {"viscosity", "packing"}
     model : str or PhiModel
-        Phi_m model (``"cpm"``, ``"farr-groot"``) or a model object.
+        Phi_m model (``"gp"``, the shipped DEM surrogate, default; ``"cpm"``, ``"farr-groot"``)
+        or a model object.
     trials : int, optional
         Sampler trials to add (default 150: a few seconds).
     seed : int
@@ -207,6 +230,18 @@ def optimize(
         No progress bar (one is drawn on stderr only if it is a terminal).
     polish : bool
         Polish the sampler's best point with Nelder-Mead and record it as a trial.
+    kappa : float
+        Lower-confidence-bound weight (>= 0) on the model's predictive std (module docstring).
+    calibration : path, optional
+        CSV of measured Phi_m (``S-3,S-2,S-1,phi_m``): the model is calibrated to it
+        (:mod:`meltcast.calibration`).
+    verify : int
+        Verify the best ``verify`` distinct blends by direct DEM (module docstring).
+    dataset : path, optional
+        Campaign dataset the verification runs are appended to (default
+        ``surrogate/hmx_campaign.csv`` under the working directory).
+    executor : optional
+        Executor for the verification runs (default: local processes).
 
     Raises
     ------
@@ -236,7 +271,20 @@ def optimize(
     if int(trials) != trials or trials < 0:
         raise MeltcastError(f"trials {trials!r} must be a whole number >= 0")
     trials = int(trials)
+    try:
+        kappa = float(kappa)
+    except (TypeError, ValueError):
+        raise MeltcastError(f"kappa {kappa!r} is not a number") from None
+    if not (math.isfinite(kappa) and kappa >= 0):
+        raise MeltcastError(f"kappa {kappa:g} must be >= 0")
+    if int(verify) != verify or verify < 0:
+        raise MeltcastError(f"verify {verify!r} must be a whole number >= 0")
     phi_model = get_model(model) if isinstance(model, str) else model
+    if calibration is not None:
+        from .calibration import CalibratedModel, load_measured_csv
+
+        Xc, yc = load_measured_csv(calibration)
+        phi_model = CalibratedModel(phi_model).fit(Xc, yc, source=str(calibration))
     names = [c.name for c in phi_model.classes]
     bounds = {k: (float(v[0]), float(v[1])) for k, v in (bounds or {}).items()}
     for k in bounds:
@@ -247,6 +295,11 @@ def optimize(
     smap = SimplexMap(lo, hi, names)
     rho_p = phi_model.classes[0].density
 
+    def phi_of(X):
+        """(mean, std, objective Phi_m) at blends X."""
+        mean, sd = phi_model.predict(X, return_std=True)
+        return mean, sd, mean - kappa * sd
+
     def mu_of(phi_m):
         return relative_viscosity(np.full_like(phi_m, solids), phi_m, np.full_like(phi_m, shear),
                                   model=viscosity_model, convention=convention, rho_p=rho_p,
@@ -254,14 +307,14 @@ def optimize(
 
     # Feasibility scan: the highest Phi_m the bounds allow (also a sanity net for the search).
     grid = smap.grid(61)
-    grid_phi = phi_model.predict(grid)
+    grid_phi = phi_of(grid)[2]
     i_best = int(np.argmax(grid_phi))
     max_phi = float(grid_phi[i_best])
     w_max = float(max_feasible_solids(max_phi, convention, rho_p, DNAN.density))
     if objective == "viscosity" and solids >= w_max:
         raise InfeasibleSolidsError(
             f"solids content {solids:g} is at or beyond the highest Phi_m achievable here "
-            f"({max_phi:.4f}, {phi_model.name} model, {convention} convention): the largest "
+            f"({max_phi:.4f}, {phi_model.name} model{', lower bound' if kappa else ''}, {convention} convention): the largest "
             f"feasible solids content is below {w_max:.4f}",
             solids=solids, phi_m=max_phi, max_solids=w_max,
         )
@@ -274,7 +327,7 @@ def optimize(
     store = _open_storage(storage)
     settings = {"objective": objective, "solids": solids, "shear": shear, "model": model_name,
                 "convention": convention, "viscosity_model": viscosity_model.lower(),
-                "bounds": {n: [a, b] for n, a, b in zip(names, lo, hi)}}
+                "bounds": {n: [a, b] for n, a, b in zip(names, lo, hi)}, "kappa": kappa}
     # Optuna logs a traceback for the trial a Ctrl-C interrupts; meltcast reports that itself.
     optuna.logging.set_verbosity(optuna.logging.ERROR)
     direction = "minimize" if objective == "viscosity" else "maximize"
@@ -310,22 +363,25 @@ def optimize(
 
     def evaluate(u1: float, u2: float):
         x = smap(u1, u2)
-        phi_m = float(phi_model.predict(x[None, :])[0])
-        mu = float(mu_of(np.array([phi_m]))[0])
-        return x, phi_m, mu
+        mean, sd, phi_obj = (float(v[0]) for v in phi_of(x[None, :]))
+        mu = float(mu_of(np.array([phi_obj]))[0])
+        return x, (mean, sd, phi_obj), mu
 
-    def record(trial, x, phi_m, mu):
-        # Three attributes per trial: each set_user_attr is one storage round trip.
+    def record(trial, x, phis, mu):
+        # Few attributes per trial: each set_user_attr is one storage round trip.
         trial.set_user_attr("blend", {n: float(v) for n, v in zip(names, x)})
-        trial.set_user_attr("phi_m", phi_m)
+        trial.set_user_attr("phi_m", phis[0])
+        if phis[1] > 0:
+            trial.set_user_attr("phi_std", phis[1])
+            trial.set_user_attr("phi_lcb", phis[2])
         trial.set_user_attr("mu_r", mu if math.isfinite(mu) else None)
 
     def objective_fn(trial):
         u1 = trial.suggest_float("u1", 0.0, 1.0)
         u2 = trial.suggest_float("u2", 0.0, 1.0)
-        x, phi_m, mu = evaluate(u1, u2)
-        record(trial, x, phi_m, mu)
-        return mu if objective == "viscosity" else phi_m
+        x, phis, mu = evaluate(u1, u2)
+        record(trial, x, phis, mu)
+        return mu if objective == "viscosity" else phis[2]
 
     with progress.bar(trials + (1 if polish else 0), f"optimize {study_name}", quiet=quiet,
                       unit="trials") as pb, _GracefulInterrupt() as stop:
@@ -345,20 +401,85 @@ def optimize(
     best = st.best_trial
     x = np.array([best.user_attrs["blend"][n] for n in names])
     best_pred = BlendPrediction(Blend(x / x.sum(), phi_model.classes), best.user_attrs["phi_m"],
-                                best.user_attrs["mu_r"] if best.user_attrs["mu_r"] is not None else math.inf)
+                                best.user_attrs["mu_r"] if best.user_attrs["mu_r"] is not None else math.inf,
+                                best.user_attrs.get("phi_std", 0.0))
     refs = Blend.references() if phi_model.classes == HMX_CLASSES else []
     ref_preds = []
     if refs:
-        rphi = phi_model.predict(np.array([b.mass_fractions for b in refs]))
-        rmu = mu_of(rphi)
-        ref_preds = [BlendPrediction(b, float(p), float(m)) for b, p, m in zip(refs, rphi, rmu)]
+        rmean, rsd, robj = phi_of(np.array([b.mass_fractions for b in refs]))
+        rmu = mu_of(robj)
+        ref_preds = [BlendPrediction(b, float(p), float(m), float(q)) for b, p, m, q in zip(refs, rmean, rmu, rsd)]
+    verification = []
+    if verify:
+        verification = _verify(st, int(verify), objective, names, phi_model, dataset, executor, quiet, seed)
     return OptimizeResult(
         best=best_pred, solids=solids, shear=shear, objective=objective, model=model_name,
         study=study_name, storage=storage, n_trials=len(st.trials), seed=seed,
         convention=convention, viscosity_model=viscosity_model.lower(),
         bounds=settings["bounds"], max_phi_m=max_phi, references=ref_preds,
-        model_settings=phi_model.describe(), version=code_version(),
+        model_settings=phi_model.describe(), version=code_version(), kappa=kappa,
+        verification=verification,
     )
+
+
+def _distinct_best(st, k: int, objective: str, names, min_sep: float = 0.02) -> list:
+    """The k best completed trials whose blends differ by at least ``min_sep`` in some fraction."""
+    import optuna
+
+    done = [t for t in st.trials if t.state == optuna.trial.TrialState.COMPLETE and t.value is not None
+            and math.isfinite(t.value) and t.user_attrs.get("source") != "verify"]
+    done.sort(key=lambda t: t.value, reverse=objective != "viscosity")
+    out = []
+    for t in done:
+        x = np.array([t.user_attrs["blend"][n] for n in names])
+        if all(np.max(np.abs(x - y)) >= min_sep for _, y in out):
+            out.append((t, x))
+        if len(out) == k:
+            break
+    return out
+
+
+def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed) -> list[dict]:
+    """Direct DEM at the k best distinct blends: predicted against simulated Phi_m."""
+    import optuna
+
+    from .campaign import FIDELITIES, Dataset, run_blend
+    from .executor import get_executor
+
+    fid = FIDELITIES["campaign"]
+    ds = Dataset(dataset if dataset is not None else Path("surrogate") / "hmx_campaign.csv")
+    ds.rows()  # refuse a foreign dataset before running anything
+    ex = executor or get_executor(None, min(k, 2))
+    picks = _distinct_best(st, k, objective, names)
+    dem_seed = 1000 + seed
+    tasks = [(i, run_blend, (x.tolist(), fid, dem_seed, 1)) for i, (_, x) in enumerate(picks)]
+    base = getattr(phi_model, "base", None)  # a calibrated model: the DEM compares with its base
+    out = []
+    with progress.bar(len(tasks), "verify by DEM", quiet=quiet, unit="runs") as pb:
+        for i, row, err in ex.run(tasks):
+            t, x = picks[i]
+            pred_model = base if base is not None else phi_model
+            pm, ps = (float(v[0]) for v in pred_model.predict(x[None, :], return_std=True))
+            rec = {"trial": t.number, "blend": {n: float(v) for n, v in zip(names, x)},
+                   "predicted_phi_m": pm, "predicted_std": ps, "model": pred_model.name}
+            if err is None:
+                ds.append(row)
+                noise = float(getattr(pred_model, "replicate_var_", 0.0)) ** 0.5
+                rec.update(dem_phi_m=float(row["phi_m"]), dem_std=noise, dem_phi_core=float(row["phi_core"]),
+                           dem_wall_s=float(row["wall_s"]), dem_seed=dem_seed, dem_fidelity=fid.name,
+                           z=(float(row["phi_m"]) - pm) / math.hypot(ps, noise) if math.hypot(ps, noise) > 0 else None)
+                if base is not None:
+                    rec["calibrated_predicted_phi_m"] = float(phi_model.predict(x[None, :])[0])
+            else:
+                rec["error"] = err
+            out.append(rec)
+            attrs = {"source": "verify", "verifies": t.number, **{k2: v for k2, v in rec.items() if k2 != "trial"}}
+            st.add_trial(optuna.trial.create_trial(params=t.params, distributions=t.distributions,
+                                                   value=t.value, user_attrs=attrs))
+            pb.advance()
+    out.sort(key=lambda r: r["trial"])
+    st.set_user_attr("verification", out)
+    return out
 
 
 class _GracefulInterrupt:
@@ -401,8 +522,8 @@ def _polish(st, evaluate, objective, objective_fn) -> None:
 
     def f(u):
         u = np.clip(u, 0.0, 1.0)
-        _, phi_m, mu = evaluate(u[0], u[1])
-        v = mu if objective == "viscosity" else phi_m
+        _, phis, mu = evaluate(u[0], u[1])
+        v = mu if objective == "viscosity" else phis[2]
         return sign * v if math.isfinite(v) else 1e300
 
     try:

@@ -170,7 +170,14 @@ class GPSurrogate(PhiModel):
         gp = GaussianProcessRegressor(
             self._kernel(floor, theta), normalize_y=False, optimizer=None if theta is not None else "fmin_l_bfgs_b",
             n_restarts_optimizer=0 if theta is not None else self.n_restarts, random_state=self.seed)
-        gp.fit(composition_features(X, self.transform), r - self.offset_)
+        import warnings
+
+        from sklearn.exceptions import ConvergenceWarning
+
+        with warnings.catch_warnings():
+            # the noise level sitting on its floor (the replicate variance) is by design
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gp.fit(composition_features(X, self.transform), r - self.offset_)
         self.gp_ = gp
         self.X_train_, self.y_train_ = X.copy(), y.copy()
         k = gp.kernel_
@@ -281,3 +288,50 @@ def select_surrogate(X, y, *, seed: int = 0, n_splits: int = 5) -> tuple[GPSurro
     model = GPSurrogate(transform=best["transform"], prior=best["prior"], seed=seed).fit(X, y)
     model.meta_ = {"cv": table, "cv_rmse": best["rmse"]}
     return model, table
+
+
+DEFAULT_SURROGATE = "hmx_gp.json"
+_LOADED: dict = {}
+
+
+def load_surrogate(path: str | Path | None = None) -> GPSurrogate:
+    """The fitted surrogate saved at ``path`` (default: the one shipped with meltcast, fitted to
+    the shipped HMX campaign). Loaded once per process and path."""
+    from .campaign import shipped_path
+
+    p = Path(path) if path is not None else shipped_path(DEFAULT_SURROGATE)
+    key = str(p.resolve())
+    if key not in _LOADED:
+        m = GPSurrogate.load(p)
+        m.meta_.setdefault("path", str(p) if path is not None else f"shipped:{DEFAULT_SURROGATE}")
+        _LOADED[key] = m
+    return _LOADED[key]
+
+
+def adaptive_blends(X, y, k: int, *, seed: int = 0, grid: int = 61, kappa: float = 2.0) -> np.ndarray:
+    """``k`` new blends for a campaign: alternately where the surrogate is least certain (largest
+    predictive std) and where the optimum is most likely (largest upper confidence bound
+    ``mean + kappa std``, Srinivas et al., ICML 2010). The batch is chosen greedily with the
+    "kriging believer" heuristic (Ginsbourger et al. 2010): each chosen blend joins the training
+    set at its predicted mean, with the kernel fixed, so the next choice moves elsewhere."""
+    from .simplex import SimplexMap
+
+    if int(k) != k or k < 1:
+        raise MeltcastError(f"adaptive runs {k!r} must be a whole number >= 1")
+    X = np.asarray(X, float)
+    y = np.asarray(y, float)
+    model = GPSurrogate(seed=seed).fit(X, y)
+    theta = model.gp_.kernel_.theta
+    cand = SimplexMap().grid(grid)
+    chosen = []
+    for i in range(int(k)):
+        mu, sd = model.predict(cand, return_std=True)
+        score = sd if i % 2 == 0 else mu + kappa * sd
+        j = int(np.argmax(score))
+        chosen.append(cand[j])
+        X = np.vstack([X, cand[j]])
+        y = np.append(y, mu[j])
+        model = GPSurrogate(transform=model.transform, prior=model.prior, noise_floor=model.noise_var_,
+                            seed=seed).fit(X, y, theta=theta)
+        cand = np.delete(cand, j, axis=0)
+    return np.array(chosen)

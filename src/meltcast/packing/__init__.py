@@ -3,7 +3,7 @@
 Every Phi_m model is an object with the same small interface, so that ``optimize`` and the
 reports never care which one they hold:
 
-- ``name`` : str, the key users select it by (``"cpm"``, ``"farr-groot"``, later ``"gp"``);
+- ``name`` : str, the key users select it by (``"gp"``, ``"cpm"``, ``"farr-groot"``);
 - ``classes`` : the particle classes whose mass fractions it takes;
 - ``predict(X, return_std=False)`` : ``X`` is ``(n, k) float`` mass fractions of the solids in
   class order (rows on the simplex); returns ``(n,) float`` Phi_m (solid volume fraction), and
@@ -180,12 +180,19 @@ class FarrGrootModel(PhiModel):
         return {"name": self.name, "n_bins": self.n_bins, "span": self.span}
 
 
-_FACTORIES = {"cpm": CPMModel, "farr-groot": FarrGrootModel}
+def _gp(path=None, **settings):
+    from ..surrogate import load_surrogate
+
+    return load_surrogate(path, **settings)
+
+
+_FACTORIES = {"gp": _gp, "cpm": CPMModel, "farr-groot": FarrGrootModel}
 MODEL_NAMES = tuple(_FACTORIES)
 
 
 def get_model(name: str = "cpm", **settings) -> PhiModel:
-    """Build a Phi_m model by name (``"cpm"`` or ``"farr-groot"``)."""
+    """Build a Phi_m model by name: ``"gp"`` (the shipped DEM surrogate, or ``path=`` a saved
+    one), ``"cpm"`` or ``"farr-groot"``."""
     key = name.strip().lower()
     if key not in _FACTORIES:
         raise MeltcastError(f"unknown Phi_m model {name!r}; expected one of {', '.join(_FACTORIES)}")

@@ -1,0 +1,89 @@
+"""Calibration of Phi_m models to measured blends: the CSV, the forms, leave-one-out choice."""
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from meltcast.calibration import CalibratedModel, load_measured_csv
+from meltcast.errors import DataError
+from meltcast.packing import CPMModel
+
+from .conftest import script
+
+MEASURED = "S-3,S-2,S-1,phi_m\n0.4,0.5,0.1,0.7932\n0.5,0.3,0.2,0.8293\n0.6,0.1,0.3,0.7981\n"
+
+
+def _write(tmp_path, text, name="m.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_reads_the_science_md_blends(tmp_path):
+    X, y = load_measured_csv(_write(tmp_path, MEASURED))
+    assert X.shape == (3, 3) and np.allclose(y, [0.7932, 0.8293, 0.7981])
+
+
+@pytest.mark.parametrize("text, match", [
+    ("a,b,c,d\n0.4,0.5,0.1,0.79\n", "header must be"),
+    ("S-3,S-2,S-1,phi_m\n0.4,0.5,0.2,0.79\n", "sum to 1"),
+    ("S-3,S-2,S-1,phi_m\n0.4,0.5,0.1,1.2\n", "must lie in"),
+    ("S-3,S-2,S-1,phi_m\n0.4,x,0.1,0.7\n", "not four numbers"),
+    ("S-3,S-2,S-1,phi_m\n", "no measurements"),
+])
+def test_bad_csv_is_refused(tmp_path, text, match):
+    with pytest.raises(DataError, match=match):
+        load_measured_csv(_write(tmp_path, text))
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(DataError, match="does not exist"):
+        load_measured_csv(tmp_path / "none.csv")
+
+
+def _synthetic(form):
+    X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3], [0.3, 0.3, 0.4], [0.7, 0.2, 0.1]])
+    s = CPMModel().predict(X)
+    y = {"bias": s - 0.02, "affine": 0.1 + 0.85 * s, "fines": s + 0.01 - 0.15 * X[:, 2]}[form]
+    return X, y
+
+
+@pytest.mark.parametrize("form", ["bias", "affine", "fines"])
+def test_leave_one_out_finds_the_true_form(form):
+    X, y = _synthetic(form)
+    m = CalibratedModel(CPMModel()).fit(X, y)
+    assert m.form_ == form
+    assert m.loo_[form] < 1e-9
+    assert np.allclose(m.predict(X), y, atol=1e-9)
+
+
+def test_std_includes_the_calibration_error():
+    X, y = _synthetic("fines")
+    y = y + np.array([0.004, -0.003, 0.002, -0.004, 0.001])
+    m = CalibratedModel(CPMModel(), form="bias").fit(X, y)
+    _, sd = m.predict(X, return_std=True)
+    assert np.allclose(sd, m.loo_["bias"]) and sd[0] > 0.005
+
+
+def test_too_few_measurements_for_a_form():
+    X, y = _synthetic("bias")
+    with pytest.raises(DataError, match="at least 3"):
+        CalibratedModel(CPMModel(), form="affine").fit(X[:2], y[:2])
+    m = CalibratedModel(CPMModel()).fit(X[:2], y[:2])  # auto falls back to bias
+    assert m.form_ == "bias"
+
+
+def test_predict_cli_with_calibration(tmp_path, cli_env):
+    p = _write(tmp_path, MEASURED)
+    out = subprocess.run([script("meltcast"), "predict", "--blend", "40:40:20", "--model", "cpm",
+                          "--calibration", str(p), "--json"], capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert 0.7 < d["phi_m"] < 0.9 and d["std"] > 0
+    assert d["calibration"]["form"] in ("bias", "affine", "fines")
+    bad = _write(tmp_path, "x,y\n1,2\n", "bad.csv")
+    out = subprocess.run([script("meltcast"), "predict", "--blend", "G-5", "--calibration", str(bad)],
+                         capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "header" in out.stderr

@@ -1,0 +1,122 @@
+"""Campaigns: size-reduced classes, the design, the crash-safe dataset, resume, the executor."""
+
+import json
+import os
+import subprocess
+
+import numpy as np
+import pytest
+
+from meltcast.campaign import FIELDS, Dataset, Fidelity, design, reduced_classes, run_blend, run_campaign
+from meltcast.errors import DataError, MeltcastError
+from meltcast.executor import LocalExecutor, get_executor
+from meltcast.materials import HMX_CLASSES, Blend
+
+from .conftest import script
+
+TINY = Fidelity("tiny", size_exponent=0.15, n_particles=300, lateral_dmax=3.0)
+
+
+def test_reduced_classes_scale_every_log_size_difference():
+    same = reduced_classes(HMX_CLASSES, 1.0)
+    assert [c.d50_um for c in same] == pytest.approx([c.d50_um for c in HMX_CLASSES])
+    red = reduced_classes(HMX_CLASSES, 0.25)
+    true_ratio = HMX_CLASSES[0].d50_um / HMX_CLASSES[2].d50_um
+    assert red[0].d50_um / red[2].d50_um == pytest.approx(true_ratio**0.25)
+    assert red[2].sigma == pytest.approx(0.25 * HMX_CLASSES[2].sigma)
+    assert red[0].d50_um == HMX_CLASSES[0].d50_um
+
+
+def test_design_holds_corners_edges_references_and_is_distinct():
+    X = design(28, seed=0)
+    assert np.allclose(X.sum(axis=1), 1) and np.all(X >= 0)
+    assert len(np.unique(X.round(6), axis=0)) == len(X) >= 40
+    for b in [np.eye(3)[i] for i in range(3)] + [r.mass_fractions for r in Blend.references()]:
+        assert np.any(np.all(np.abs(X - b) < 1e-9, axis=1))
+    assert np.array_equal(design(28, seed=0), X)  # reproducible
+
+
+def _row(i, status="ok"):
+    return {"S-3": 0.5, "S-2": 0.3, "S-1": 0.2, "fidelity": "tiny", "seed": i, "status": status,
+            "phi_m": 0.8 + i * 1e-3, "phi_core": 0.6, "phi_bulk": 0.58, "n_particles": 300, "version": "x"}
+
+
+def test_dataset_round_trip_and_torn_last_line(tmp_path):
+    ds = Dataset(tmp_path / "d.csv")
+    ds.append(_row(1))
+    ds.append(_row(2))
+    assert [r["seed"] for r in ds.rows()] == [1, 2]
+    # a crash in the middle of a write leaves a torn line: it is ignored, then cut before appending
+    with open(ds.path, "a") as f:
+        f.write("0.5,0.3,0.2,tiny,3,ok,0.8")
+    assert [r["seed"] for r in ds.rows()] == [1, 2]
+    ds.append(_row(4))
+    assert [r["seed"] for r in ds.rows()] == [1, 2, 4]
+    assert ds.path.read_text().count("\n") == 4
+    X, y = ds.training_data("tiny")
+    assert X.shape == (3, 3) and y[0] == pytest.approx(0.801)
+
+
+def test_foreign_file_is_refused_and_left_alone(tmp_path):
+    p = tmp_path / "other.csv"
+    p.write_text("a,b\n1,2\n")
+    before = p.read_bytes()
+    with pytest.raises(DataError, match="not a meltcast campaign dataset"):
+        Dataset(p).append(_row(1))
+    assert p.read_bytes() == before
+
+
+def _boom(x):
+    raise MeltcastError(f"bad blend {x}")
+
+
+def _die(x):
+    os._exit(3)
+
+
+def _ok(x):
+    return x * 2
+
+
+def test_executor_records_failures_and_retries_dead_workers():
+    res = {k: (r, e) for k, r, e in LocalExecutor(1).run([(0, _ok, (2,)), (1, _boom, (5,))])}
+    assert res[0] == (4, None)
+    assert res[1][0] is None and "bad blend 5" in res[1][1]
+    res = {k: (r, e) for k, r, e in LocalExecutor(2).run([(0, _ok, (3,)), (1, _die, (0,)), (2, _ok, (4,))])}
+    assert res[1][0] is None and "died twice" in res[1][1]
+    # the tasks that shared the broken pool were rerun and their results kept, once
+    assert res[0] == (6, None) and res[2] == (8, None)
+    with pytest.raises(MeltcastError):
+        get_executor("tcp://nowhere:1")
+
+
+def test_campaign_runs_resumes_and_never_duplicates(tmp_path):
+    ds = Dataset(tmp_path / "c.csv")
+    blends = [[0.5, 0.3, 0.2], [0.0, 0.0, 1.0]]
+    out = run_campaign(ds, blends, [1], TINY, LocalExecutor(1))
+    assert out["ok"] == 2 and out["failed"] == 0
+    rows = ds.rows()
+    assert {r["fidelity"] for r in rows} == {"tiny"} and all(r["status"] == "ok" for r in rows)
+    r = rows[0]
+    assert 0.4 < r["phi_core"] < 0.75
+    assert r["phi_m"] == pytest.approx(r["cpm_true"] + r["phi_core"] - r["cpm_reduced"])
+    assert json.loads(r["fidelity_settings"])["size_exponent"] == 0.15
+    again = run_campaign(ds, blends, [1], TINY, LocalExecutor(1))
+    assert again["submitted"] == 0 and again["skipped"] == 2
+    assert len(ds.rows()) == 2
+    # the same seed gives the same DEM result
+    assert run_blend(blends[0], TINY, 1)["phi_core"] == pytest.approx(r["phi_core"], abs=0)
+
+
+def test_campaign_cli_bad_input_and_json(tmp_path, cli_env):
+    out = subprocess.run([script("meltcast"), "campaign", "--fidelity", "nope", "--dataset",
+                          str(tmp_path / "x.csv")], capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 2 and "unknown fidelity" in out.stderr and out.stderr.count("\n") == 1
+    out = subprocess.run([script("meltcast"), "campaign", "--seeds", "a,b"], capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 2 and "seeds" in out.stderr
+    bad = tmp_path / "foreign.csv"
+    bad.write_text("a,b\n")
+    out = subprocess.run([script("meltcast"), "campaign", "--dataset", str(bad)], capture_output=True,
+                         text=True, env=cli_env)
+    assert out.returncode == 2 and "not a meltcast campaign dataset" in out.stderr
+    assert bad.read_text() == "a,b\n"
