@@ -1,6 +1,6 @@
 """Packings of rigid clumps against known results, and how phi converges with the sphere count.
 
-    python benchmarks/clump_validation.py [--quick] [--threads N]
+    python benchmarks/clump_validation.py [--scenes spheres,ellipsoid,cube] [--quick] [--threads N]
 
 Scenes (periodic box, 6 volume-equivalent diameters wide, gravity pour, soft Hertz-Mindlin
 material E = 5 MPa as in the peers' scenes, d_eq = 1 mm, seed 1):
@@ -12,7 +12,7 @@ material E = 5 MPa as in the peers' scenes, d_eq = 1 mm, seed 1):
   Rev. Lett. 94 (2005) 198001: 0.74 simulated for frictionless axis ratios near 1.25:1:0.8,
   0.685-0.71 measured for M&M candies). The clump's bumps add geometric friction, so phi should
   rise toward that value as the sphere count grows.
-- cubes, friction 0.5, clumps of 8 ... 64 spheres (strongly rounded cubes: the medial-axis
+- cubes, friction 0.5, clumps of 8 and 27 spheres (strongly rounded cubes: the medial-axis
   spheres cannot fill the corners), poured and then tapped (the densest state this protocol
   reaches). Random packings of frictional cube-like particles reach about 0.67 at their densest
   (e.g. Baker & Kudrolli, Phys. Rev. E 82 (2010) 061304, ~0.67 for tapped dice).
@@ -41,16 +41,25 @@ SCENES = [
     ("spheres", None, 0.0, (None,), "pour", 0.64, "RCP (Scott & Kilgour 1969)"),
     ("ellipsoid 1.25:1:0.8", "ellipsoid:1.25:1:0.8", 0.0, (4, 8, 16, None), "pour", 0.74,
      "Man et al. 2005 (frictionless)"),
-    ("cube", "cube", 0.5, (8, 27, 64), "tap", 0.67, "tapped cube-like (Baker & Kudrolli 2010)"),
+    ("cube", "cube", 0.5, (8, 27), "tap", 0.67, "tapped cube-like (Baker & Kudrolli 2010)"),
 ]
 
 
-def run(quick: bool = False) -> list[dict]:
+def _merge(row: dict) -> None:
+    rows = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
+    rows = [r for r in rows if (r["scene"], r["spheres_per_particle"]) != (row["scene"], row["spheres_per_particle"])]
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(rows + [row], indent=2))
+
+
+def run(quick: bool = False, scenes: str = "all") -> list[dict]:
     from meltcast.dem.pack import clump_template, pack
 
     n = 250 if quick else 800
     rows = []
     for label, shape, mu, counts, protocol, ref, src in SCENES:
+        if scenes != "all" and label.split()[0] not in scenes.split(","):
+            continue
         for m in counts:
             t0 = time.perf_counter()
             r = pack(mono_mm=1.0, n_particles=n, friction=mu, shape=shape, clump_max_spheres=m,
@@ -67,6 +76,8 @@ def run(quick: bool = False) -> list[dict]:
                          "phi_union": r.phi_core, "phi_true": phi_true, "steps": r.n_steps,
                          "sim_time_s": r.n_steps * r.dt, "wall_s": wall, "reference": ref, "source": src})
             print(rows[-1], flush=True)
+            if not quick:
+                _merge(rows[-1])
     return rows
 
 
@@ -74,14 +85,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="250 particles a scene (smoke run, not the figures)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--scenes", default="all", help="all, or some of spheres,ellipsoid,cube")
     a = ap.parse_args()
     import numba
 
     numba.set_num_threads(a.threads)
-    rows = run(a.quick)
-    if not a.quick:
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS.write_text(json.dumps(rows, indent=2))
+    run(a.quick, a.scenes)
+    rows = json.loads(RESULTS.read_text()) if RESULTS.exists() and not a.quick else []
     print("\n| scene | friction | protocol | spheres/particle | volume ratio | phi (union) | phi (true shape) "
           "| reference | wall [s] |")
     print("|---|---|---|---|---|---|---|---|---|")

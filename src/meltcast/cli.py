@@ -40,7 +40,19 @@ def _add_optimize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shear", type=_fraction, default=10.0, help="shear rate, 1/s (default 10)")
     p.add_argument("--objective", default="viscosity",
                    help="viscosity (minimise mu_r, default) or packing (maximise Phi_m)")
-    p.add_argument("--model", default="cpm", help="Phi_m model: cpm (default) or farr-groot")
+    p.add_argument("--model", default="gp",
+                   help="Phi_m model: gp (default: the DEM surrogate shipped with meltcast), cpm or farr-groot")
+    p.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
+    p.add_argument("--calibration", default=None, metavar="CSV",
+                   help="measured Phi_m (header S-3,S-2,S-1,phi_m) to calibrate the model to")
+    p.add_argument("--kappa", type=_fraction, default=1.0,
+                   help="optimise Phi_m - kappa*std, the lower confidence bound (default 1; 0: the mean)")
+    p.add_argument("--verify", type=int, default=0, metavar="K",
+                   help="verify the K best distinct blends by direct DEM (campaign fidelity)")
+    p.add_argument("--dataset", default="surrogate/hmx_campaign.csv",
+                   help="campaign dataset that --verify runs are appended to")
+    p.add_argument("--workers", type=int, default=None, help="parallel DEM runs for --verify (default: min(K, 2))")
+    p.add_argument("--scheduler", default=None, help="executor for --verify: local (default)")
     p.add_argument("--viscosity-model", default="paper",
                    help="relative viscosity model (default: paper, the study's fitted model)")
     p.add_argument("--convention", default="mass", choices=("mass", "volume"),
@@ -76,11 +88,18 @@ def _fmt_mu(mu) -> str:
 def _run_optimize(a) -> int:
     from .study import optimize
 
+    model = _phi_model(a)
+    executor = None
+    if a.verify:
+        from .executor import get_executor
+
+        executor = get_executor(a.scheduler, a.workers or min(a.verify, 2))
     try:
-        res = optimize(a.solids, a.shear, objective=a.objective, model=a.model, trials=a.trials,
+        res = optimize(a.solids, a.shear, objective=a.objective, model=model, trials=a.trials,
                        seed=a.seed, study=a.study, storage=a.storage, bounds=_bounds_from_args(a),
                        convention=a.convention, viscosity_model=a.viscosity_model,
-                       quiet=a.quiet or a.json, polish=not a.no_polish)
+                       quiet=a.quiet or a.json, polish=not a.no_polish, kappa=a.kappa,
+                       verify=a.verify, dataset=a.dataset, executor=executor)
     except KeyboardInterrupt as exc:
         print(f"meltcast: {exc or 'interrupted'}; every completed trial is saved in the study",
               file=sys.stderr)
@@ -91,13 +110,29 @@ def _run_optimize(a) -> int:
     b = res.blend
     print(f"Best blend ({res.objective}, Phi_m model {res.model}, {res.n_trials} trials in study "
           f"{res.study!r})")
-    print(f"  S-3:S-2:S-1 = {b.label()} wt%   Phi_m = {res.phi_m:.4f}   mu_r = {_fmt_mu(res.mu_r)}"
+    sd = f" +- {res.best.std:.4f}" if res.best.std else ""
+    print(f"  S-3:S-2:S-1 = {b.label()} wt%   Phi_m = {res.phi_m:.4f}{sd}   mu_r = {_fmt_mu(res.mu_r)}"
           f"   at {res.solids:g} solids (mass), {res.shear:g} 1/s")
+    if res.best.std and res.kappa:
+        print(f"  (objective on the lower bound Phi_m - {res.kappa:g} std; mu_r evaluated there)")
     if res.references:
         print("Reference blends (same models):")
-        print(f"  {'blend':<5} {'S-3:S-2:S-1':<12} {'Phi_m':>7} {'mu_r':>14}")
+        print(f"  {'blend':<5} {'S-3:S-2:S-1':<12} {'Phi_m':>7} {'std':>7} {'mu_r':>14}")
         for r in res.references:
-            print(f"  {r.blend.name:<5} {r.blend.label():<12} {r.phi_m:7.4f} {_fmt_mu(r.mu_r):>14}")
+            print(f"  {r.blend.name:<5} {r.blend.label():<12} {r.phi_m:7.4f} {r.std:7.4f} {_fmt_mu(r.mu_r):>14}")
+    if res.verification:
+        print("Verification by direct DEM (campaign fidelity):")
+        print(f"  {'trial':>5} {'S-3:S-2:S-1':<16} {'predicted':>17} {'DEM':>17} {'z':>6}")
+        for v in res.verification:
+            x = v["blend"]
+            lab = ":".join(f"{100 * x[k]:.1f}" for k in ("S-3", "S-2", "S-1"))
+            pred = f"{v['predicted_phi_m']:.4f} +- {v['predicted_std']:.4f}"
+            if "error" in v:
+                print(f"  {v['trial']:>5} {lab:<16} {pred:>17} failed: {v['error']}")
+                continue
+            dem = f"{v['dem_phi_m']:.4f} +- {v['dem_std']:.4f}"
+            z = f"{v['z']:6.2f}" if v.get("z") is not None else "     -"
+            print(f"  {v['trial']:>5} {lab:<16} {pred:>17} {dem:>17} {z}")
     print(f"Saved: {res.storage}")
     return 0
 
@@ -318,6 +353,20 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--method", default="medial", choices=("medial", "greedy"))
     pc.add_argument("--save", default=None, metavar="FILE.json")
     pc.add_argument("--json", action="store_true")
+    pr = sub.add_parser("report", help="HTML page and PNG figures of a saved study")
+    pr.add_argument("study_or_storage", nargs="?", default=None,
+                    help="study file (.db), storage URL, or folder (default studies/, newest file)")
+    pr.add_argument("--study", default=None, help="study name, where the storage holds several")
+    pr.add_argument("-o", "--output", default=None, metavar="report.html")
+    pr.add_argument("--png", default=None, metavar="DIR", help="also write the figures as PNG files here")
+    pr.add_argument("--mu-max", type=_fraction, default=1000.0, help="viscosity limit for castable solids (default 1000)")
+    pr.add_argument("--blend", action="append", help="another blend for the viscosity curves (repeatable)")
+    pd = sub.add_parser("dashboard", help="serve optuna-dashboard over a saved study (loopback)")
+    pd.add_argument("study_or_storage", nargs="?", default=None,
+                    help="study file (.db), storage URL, or folder (default studies/, newest file)")
+    pd.add_argument("--study", default=None)
+    pd.add_argument("--host", default="127.0.0.1")
+    pd.add_argument("--port", type=int, default=8080)
     ps = sub.add_parser("surrogate", help="fit the GP surrogate to a campaign dataset (cross-validated)")
     ps.add_argument("--dataset", default="surrogate/hmx_campaign.csv")
     ps.add_argument("--fidelity", default="campaign")
@@ -388,8 +437,45 @@ def _run_campaign(a) -> int:
     return 1 if out["failed"] and not out["ok"] else 0
 
 
+def _run_report(a) -> int:
+    from .report import StudyView, open_study, write_html, write_pngs
+
+    if not (a.mu_max > 1):
+        raise MeltcastError(f"--mu-max {a.mu_max:g} must be > 1 (relative to the melt)")
+    if a.output is None and a.png is None:
+        raise MeltcastError("nothing to write: give -o report.html and/or --png DIR")
+    study, _, path = open_study(a.study_or_storage, a.study)
+    extra = [b for b in (a.blend or [])]
+    v = StudyView(study, extra)
+    done = []
+    if a.output:
+        done.append(str(write_html(v, a.output, a.mu_max)))
+    if a.png:
+        done += [str(p) for p in write_pngs(v, a.png, a.mu_max)]
+    print("\n".join(done))
+    return 0
+
+
+def _run_dashboard(a) -> int:
+    from .report import artifact_dir, open_study, resolve_storage
+
+    open_study(a.study_or_storage, a.study)  # one-line errors for missing/corrupt/empty, on a copy
+    url, path = resolve_storage(a.study_or_storage)
+    if not (0 <= a.port < 65536):
+        raise MeltcastError(f"--port {a.port} must lie in 0..65535")
+    import optuna_dashboard
+    from optuna.artifacts import FileSystemArtifactStore
+
+    adir = artifact_dir(url)
+    store = FileSystemArtifactStore(str(adir)) if adir is not None and adir.is_dir() else None
+    print(f"meltcast dashboard: {path or url} on http://{a.host}:{a.port}/ (Ctrl-C to stop)", file=sys.stderr)
+    optuna_dashboard.run_server(url, host=a.host, port=a.port, artifact_store=store)
+    return 0
+
+
 _COMMANDS = {"optimize": _run_optimize, "fit": _run_fit, "predict": _run_predict, "pack": _run_pack,
-             "clump": _run_clump, "campaign": _run_campaign, "surrogate": _run_surrogate}
+             "clump": _run_clump, "campaign": _run_campaign, "surrogate": _run_surrogate,
+             "report": _run_report, "dashboard": _run_dashboard}
 
 
 def _guarded(fn, args) -> int:

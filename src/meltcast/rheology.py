@@ -482,3 +482,30 @@ def parse_fixed(text: str | None) -> dict[str, float]:
         if not math.isfinite(out[k]):
             raise MeltcastError(f"--fix: value {v!r} for {k} must be finite")
     return out
+
+
+def max_castable_solids(phi_m, mu_max: float, shear_rate: float = 10.0, *, model: str = DEFAULT_MODEL,
+                        convention: str = "mass", rho_p: float = HMX_DENSITY, rho_m: float = DNAN.density,
+                        tol: float = 1e-7, **params):
+    """Largest solids **mass fraction** whose relative viscosity stays at or below ``mu_max``.
+
+    Every model here increases monotonically with the solids content and diverges at Phi_m, so
+    the answer is the root of ``mu_r(w) = mu_max`` on ``[0, max_feasible_solids)``, found by
+    bisection (vectorised over ``phi_m``). ``mu_max`` must exceed 1 (the matrix alone).
+    """
+    mu_max = float(mu_max)
+    if not (math.isfinite(mu_max) and mu_max > 1.0):
+        raise MeltcastError(f"viscosity limit mu_max {mu_max:g} must be > 1 (relative to the melt)")
+    phi_m = np.atleast_1d(np.asarray(phi_m, dtype=float))
+    lo = np.zeros_like(phi_m)
+    hi = np.asarray(max_feasible_solids(phi_m, convention, rho_p, rho_m), dtype=float) * (1 - 1e-12)
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        mu = relative_viscosity(mid, phi_m, np.full_like(mid, shear_rate), model=model, convention=convention,
+                                rho_p=rho_p, rho_m=rho_m, **params)
+        ok = mu <= mu_max
+        lo = np.where(ok, mid, lo)
+        hi = np.where(ok, hi, mid)
+        if np.all(hi - lo < tol):
+            break
+    return lo

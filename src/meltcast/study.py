@@ -199,6 +199,8 @@ def optimize(
     verify: int = 0,
     dataset: str | Path | None = None,
     executor=None,
+    verify_fidelity="campaign",
+    annotate: bool = True,
 ) -> OptimizeResult:
     """Find the blend of S-3, S-2 and S-1 with the lowest viscosity (or highest Phi_m).
 
@@ -242,6 +244,11 @@ def optimize(
         ``surrogate/hmx_campaign.csv`` under the working directory).
     executor : optional
         Executor for the verification runs (default: local processes).
+    verify_fidelity : str or Fidelity
+        DEM level of the verification runs (default ``campaign``, that of the shipped dataset).
+    annotate : bool
+        Store a markdown note, the ternary and viscosity figures (shown by ``meltcast
+        dashboard``) and the result JSON (an artifact) with the study.
 
     Raises
     ------
@@ -411,8 +418,9 @@ def optimize(
         ref_preds = [BlendPrediction(b, float(p), float(m), float(q)) for b, p, m, q in zip(refs, rmean, rmu, rsd)]
     verification = []
     if verify:
-        verification = _verify(st, int(verify), objective, names, phi_model, dataset, executor, quiet, seed)
-    return OptimizeResult(
+        verification = _verify(st, int(verify), objective, names, phi_model, dataset, executor, quiet, seed,
+                               verify_fidelity)
+    result = OptimizeResult(
         best=best_pred, solids=solids, shear=shear, objective=objective, model=model_name,
         study=study_name, storage=storage, n_trials=len(st.trials), seed=seed,
         convention=convention, viscosity_model=viscosity_model.lower(),
@@ -420,6 +428,11 @@ def optimize(
         model_settings=phi_model.describe(), version=code_version(), kappa=kappa,
         verification=verification,
     )
+    if annotate:
+        from .report import annotate_study
+
+        annotate_study(st, storage, result.to_dict())
+    return result
 
 
 def _distinct_best(st, k: int, objective: str, names, min_sep: float = 0.02) -> list:
@@ -439,14 +452,19 @@ def _distinct_best(st, k: int, objective: str, names, min_sep: float = 0.02) -> 
     return out
 
 
-def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed) -> list[dict]:
+def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed, fidelity) -> list[dict]:
     """Direct DEM at the k best distinct blends: predicted against simulated Phi_m."""
     import optuna
 
-    from .campaign import FIDELITIES, Dataset, run_blend
+    from .campaign import FIDELITIES, Dataset, Fidelity, run_blend
     from .executor import get_executor
 
-    fid = FIDELITIES["campaign"]
+    if isinstance(fidelity, Fidelity):
+        fid = fidelity
+    elif fidelity in FIDELITIES:
+        fid = FIDELITIES[fidelity]
+    else:
+        raise MeltcastError(f"unknown fidelity {fidelity!r}; expected one of {', '.join(FIDELITIES)}")
     ds = Dataset(dataset if dataset is not None else Path("surrogate") / "hmx_campaign.csv")
     ds.rows()  # refuse a foreign dataset before running anything
     ex = executor or get_executor(None, min(k, 2))

@@ -1,0 +1,207 @@
+"""Every Phi_m model on cost and error, the calibration to measurements, and where each fails.
+
+    python benchmarks/phi_models.py
+
+Reads the shipped campaign (``surrogate/hmx_campaign.csv``), the shipped surrogate and the
+fidelity runs (``benchmarks/results/fidelity.json``, from ``benchmarks/fidelity.py``); writes
+
+- ``docs/figures/phi_cost_error.png``: seconds per blend against the error in Phi_m, (a) against
+  the most faithful DEM level run (``fine``) on G-1, G-5 and G-9, (b) against the measured Phi_m
+  of those blends, leave-one-out for every calibrated model;
+- ``docs/figures/phi_stability.png``: (a) surrogate CV error against the number of campaign
+  blends, (b) extrapolation: trained on blends with at most 35 % S-1, error and predicted std on
+  the blends beyond, (c) relative uncertainty of mu_r from the Phi_m std as the solids content
+  approaches Phi_m;
+- ``benchmarks/results/phi_models.json``: the numbers (CV table, calibration LOO, the nine
+  reference blends' calibrated predictions and ranking, timings).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+FIGS = ROOT / "docs" / "figures"
+RES = ROOT / "benchmarks" / "results"
+MEASURED = {"G-1": 0.7932, "G-5": 0.8293, "G-9": 0.7981}  # science.md (tapped)
+
+
+def _per_blend_seconds(model, n=10_000):
+    from meltcast.simplex import SimplexMap
+
+    X = SimplexMap().sample(n, seed=0)
+    model.predict(X[:10], return_std=True)
+    t = time.perf_counter()
+    model.predict(X, return_std=True)
+    return (time.perf_counter() - t) / n
+
+
+def _loo_calibrated(base, X, y, form="auto"):
+    """Leave-one-out predictions of the calibrated model at each measured blend."""
+    from meltcast.calibration import CalibratedModel
+
+    out = []
+    for i in range(len(y)):
+        m = np.arange(len(y)) != i
+        cal = CalibratedModel(base, form=form).fit(X[m], y[m])
+        out.append(float(cal.predict(X[i:i + 1])[0]))
+    return np.array(out)
+
+
+def main() -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meltcast.calibration import CalibratedModel
+    from meltcast.campaign import Dataset, shipped_path
+    from meltcast.materials import Blend
+    from meltcast.packing import get_model
+    from meltcast.rheology import relative_viscosity
+    from meltcast.surrogate import GPSurrogate, cross_validate
+
+    out: dict = {}
+    ds = Dataset(shipped_path("hmx_campaign.csv"))
+    X, y = ds.training_data("campaign")
+    gp = get_model("gp")
+    models = {"CPM": get_model("cpm"), "Farr-Groot": get_model("farr-groot"), "GP surrogate": gp}
+    cost = {k: _per_blend_seconds(m, 2000 if k == "Farr-Groot" else 10_000) for k, m in models.items()}
+    out["seconds_per_blend"] = cost
+    out["gp_blends_per_s"] = 1.0 / cost["GP surrogate"]
+    out["cv"] = gp.meta_.get("cv")
+
+    # (a) against the most faithful DEM level
+    fid = json.loads((RES / "fidelity.json").read_text()) if (RES / "fidelity.json").exists() else []
+    ref = {r["blend"]: r["phi_m"] for r in fid if r["level"] == "fine"}
+    blends3 = [b for b in ("G-1", "G-5", "G-9") if b in ref]
+    pts_a = []
+    if blends3:
+        Xb = np.array([Blend.parse(b).mass_fractions for b in blends3])
+        yref = np.array([ref[b] for b in blends3])
+        for k, m in models.items():
+            pts_a.append((k, cost[k], float(np.mean(np.abs(m.predict(Xb) - yref)))))
+        for lev in sorted({r["level"] for r in fid} - {"fine"}):
+            rows = [r for r in fid if r["level"] == lev and r["blend"] in ref]
+            if rows:
+                pts_a.append((f"DEM {lev}", float(np.mean([r["wall_s"] for r in rows])),
+                              float(np.mean([abs(r["phi_m"] - ref[r["blend"]]) for r in rows]))))
+        frows = [r for r in fid if r["level"] == "fine"]
+        out["fine_wall_s"] = float(np.mean([r["wall_s"] for r in frows]))
+    out["vs_fine_dem"] = pts_a
+
+    # (b) against measurements, leave-one-out where calibrated
+    Xm = np.array([Blend.parse(b).mass_fractions for b in MEASURED])
+    ym = np.array(list(MEASURED.values()))
+    pts_b, calib = [], {}
+    for k, m in models.items():
+        pts_b.append((f"{k}", cost[k], float(np.sqrt(np.mean((m.predict(Xm) - ym) ** 2)))))
+        if k != "Farr-Groot":
+            for form in ("bias", "affine", "fines"):
+                loo = _loo_calibrated(m, Xm, ym, form)
+                calib[f"{k}+{form}"] = {"loo_pred": loo.tolist(), "loo_rmse": float(np.sqrt(np.mean((loo - ym) ** 2)))}
+            cal = CalibratedModel(m).fit(Xm, ym)
+            calib[f"{k}+auto"] = {"form": cal.form_, "coef": cal.coef_.tolist(), "loo": cal.loo_}
+            pts_b.append((f"{k} + calibration ({cal.form_}, LOO)", cost[k],
+                          calib[f"{k}+{cal.form_}"]["loo_rmse"]))
+    out["vs_measured"] = pts_b
+    out["calibration"] = calib
+
+    # nine reference blends: calibrated GP predictions and ranking
+    refs = Blend.references()
+    R = np.array([b.mass_fractions for b in refs])
+    nine = {}
+    for k in ("GP surrogate", "CPM"):
+        cal = CalibratedModel(models[k]).fit(Xm, ym)
+        mean, sd = cal.predict(R, return_std=True)
+        raw = models[k].predict(R)
+        nine[k] = {"form": cal.form_, "rows": [{"blend": b.name, "raw": float(r), "calibrated": float(p), "std": float(s)}
+                                             for b, r, p, s in zip(refs, raw, mean, sd)],
+                   "ranking": [refs[i].name for i in np.argsort(-mean)]}
+    out["nine"] = nine
+
+    # stability (a): learning curve
+    rng = np.random.default_rng(0)
+    keys = np.unique(X.round(6), axis=0)
+    curve = []
+    for nb in (8, 12, 20, 30, len(keys)):
+        errs = []
+        for rep in range(3 if nb < len(keys) else 1):
+            pick = keys[rng.choice(len(keys), size=nb, replace=False)] if nb < len(keys) else keys
+            m = np.any(np.all(np.abs(X[:, None, :] - pick[None]) < 1e-6, axis=2), axis=1)
+            errs.append(cross_validate(X[m], y[m], transform=gp.transform, prior=gp.prior)["rmse"])
+        curve.append({"n_blends": nb, "cv_rmse": float(np.mean(errs))})
+    out["learning_curve"] = curve
+    # stability (b): extrapolation beyond 35 % fines
+    inside = X[:, 2] <= 0.35
+    mx = GPSurrogate(transform=gp.transform, prior=gp.prior).fit(X[inside], y[inside])
+    pe, se = mx.predict(X[~inside], return_std=True)
+    out["extrapolation"] = {"n_train": int(inside.sum()), "n_test": int((~inside).sum()),
+                            "rmse": float(np.sqrt(np.mean((pe - y[~inside]) ** 2))),
+                            "z_rms": float(np.sqrt(np.mean(((pe - y[~inside]) / np.sqrt(se**2 + mx.noise_var_)) ** 2)))}
+    # stability (c): solids near Phi_m (G-5, the study's convention)
+    g5 = Blend.parse("G-5").mass_fractions[None, :]
+    p5, s5 = (float(v[0]) for v in gp.predict(g5, return_std=True))
+    ws = np.linspace(0.5, min(0.95, p5 - 0.005), 60)
+    lo = relative_viscosity(ws, np.full_like(ws, p5 - s5), np.full_like(ws, 10.0))
+    hi = relative_viscosity(ws, np.full_like(ws, p5 + s5), np.full_like(ws, 10.0))
+    mid = relative_viscosity(ws, np.full_like(ws, p5), np.full_like(ws, 10.0))
+
+    RES.mkdir(parents=True, exist_ok=True)
+    (RES / "phi_models.json").write_text(json.dumps(out, indent=2))
+
+    FIGS.mkdir(parents=True, exist_ok=True)
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, pts, title in ((axs[0], pts_a, "error against the most faithful DEM (fine), G-1/G-5/G-9"),
+                           (axs[1], pts_b, "RMS error against measured Phi_m (G-1, G-5, G-9)")):
+        for i, (name, c, e) in enumerate(pts):
+            ax.scatter(c, max(e, 1e-5), color=f"C{i % 10}", s=40, label=name)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("seconds per blend (1 core)")
+        ax.set_ylabel("|error| in Phi_m")
+        ax.set_title(title, fontsize=9)
+        ax.axhline(0.009, color="grey", ls=":", lw=1)
+        ax.legend(fontsize=6.5, loc="best")
+    fig.tight_layout()
+    fig.savefig(FIGS / "phi_cost_error.png", dpi=120)
+
+    fig, axs = plt.subplots(1, 3, figsize=(13, 3.8))
+    axs[0].plot([c["n_blends"] for c in curve], [c["cv_rmse"] for c in curve], "o-")
+    axs[0].axhline(0.005, color="C3", ls="--", lw=1, label="goal 0.005")
+    axs[0].set_xlabel("campaign blends used")
+    axs[0].set_ylabel("grouped 5-fold CV RMSE")
+    axs[0].set_title("too few runs", fontsize=9)
+    axs[0].legend(fontsize=7)
+    xs = X[~inside, 2]
+    axs[1].errorbar(xs, pe - y[~inside], yerr=np.sqrt(se**2 + mx.noise_var_), fmt="o", ms=3, capsize=2)
+    axs[1].axhline(0, color="k", lw=0.6)
+    axs[1].set_xlabel("S-1 mass fraction of held-out blend (trained on <= 0.35)")
+    axs[1].set_ylabel("predicted - DEM Phi_m (+- 1 std)")
+    axs[1].set_title("extrapolation outside the sampled region", fontsize=9)
+    axs[2].plot(ws, hi / mid, label="Phi_m + std")
+    axs[2].plot(ws, lo / mid, label="Phi_m - std")
+    axs[2].set_yscale("log")
+    axs[2].set_xlabel("solids mass fraction (G-5, 10 1/s, paper model)")
+    axs[2].set_ylabel("mu_r / mu_r(mean Phi_m)")
+    axs[2].set_title(f"solids near Phi_m = {p5:.3f} +- {s5:.4f}", fontsize=9)
+    axs[2].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(FIGS / "phi_stability.png", dpi=120)
+    print(json.dumps({k: out[k] for k in ("seconds_per_blend", "gp_blends_per_s", "vs_fine_dem", "vs_measured",
+                                          "learning_curve", "extrapolation")}, indent=1))
+    for k, v in nine.items():
+        print(k, v["form"], "ranking", v["ranking"])
+        for r in v["rows"]:
+            print(f"  {r['blend']}: raw {r['raw']:.4f} calibrated {r['calibrated']:.4f} +- {r['std']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
