@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from meltcast.cli import main, optimize_main
-from meltcast.packing import CPMModel
+from meltcast.packing import CPMModel, get_model
 from meltcast.rheology import relative_viscosity
 
 from .conftest import script
@@ -34,12 +34,13 @@ def test_optimize_console_script_end_to_end(in_tmp, cli_env):
         assert key in res
     assert set(res["blend"]) == {"S-3", "S-2", "S-1"}
     assert sum(res["blend"].values()) == pytest.approx(1.0, abs=1e-9)
-    assert res["model"] == "cpm" and res["objective"] == "viscosity"
-    # mu_r is the default viscosity model at the reported phi_m
-    assert res["mu_r"] == pytest.approx(relative_viscosity(0.7, res["phi_m"], 10.0), rel=1e-12)
-    # ... and phi_m is the model's prediction for the reported blend
+    assert res["model"] == "gp" and res["objective"] == "viscosity" and res["kappa"] == 1.0
+    # phi_m and its std are the shipped surrogate's prediction for the reported blend ...
     x = np.array([[res["blend"][k] for k in ("S-3", "S-2", "S-1")]])
-    assert res["phi_m"] == pytest.approx(CPMModel().predict(x)[0], rel=1e-12)
+    mean, sd = get_model("gp").predict(x, return_std=True)
+    assert res["phi_m"] == pytest.approx(mean[0], rel=1e-9) and res["std"] == pytest.approx(sd[0], rel=1e-6)
+    # ... and mu_r is the default viscosity model at the lower bound phi_m - 1 std
+    assert res["mu_r"] == pytest.approx(relative_viscosity(0.7, mean[0] - sd[0], 10.0), rel=1e-6)
     # the optimum is no worse than any reference blend
     assert all(r["mu_r"] is None or res["mu_r"] <= r["mu_r"] for r in res["references"])
     assert (in_tmp / "studies" / f"{res['study']}.db").is_file()
@@ -78,10 +79,30 @@ def test_resume_with_other_settings_is_refused(in_tmp, capsys):
 
 
 def test_packing_objective_maximises_phi_m(in_tmp, capsys):
-    res = run_json(capsys, ["optimize", "--objective", "packing", "--trials", "40", "--json"])
+    res = run_json(capsys, ["optimize", "--objective", "packing", "--model", "cpm", "--trials", "40", "--json"])
     grid = CPMModel().predict(np.random.default_rng(0).dirichlet([1, 1, 1], 5000))
     assert res["phi_m"] >= grid.max() - 1e-4
     assert res["objective"] == "packing"
+    # with the surrogate the objective is the lower bound: no grid blend has a higher one
+    res = run_json(capsys, ["optimize", "--objective", "packing", "--trials", "40", "--json"])
+    X = np.random.default_rng(0).dirichlet([1, 1, 1], 5000)
+    mean, sd = get_model("gp").predict(X, return_std=True)
+    assert res["phi_m"] - res["std"] >= (mean - sd).max() - 1e-4
+
+
+def test_kappa_zero_optimises_the_mean_and_bad_kappa_is_refused(in_tmp, capsys):
+    res = run_json(capsys, ["optimize", "--objective", "packing", "--kappa", "0", "--trials", "40", "--json"])
+    X = np.random.default_rng(0).dirichlet([1, 1, 1], 5000)
+    assert res["phi_m"] >= get_model("gp").predict(X).max() - 1e-4
+    assert main(["optimize", "--kappa", "-1"]) == 2
+    assert "kappa -1 must be >= 0" in capsys.readouterr().err
+
+
+def test_calibrated_optimize(in_tmp, capsys):
+    (in_tmp / "m.csv").write_text("S-3,S-2,S-1,phi_m\n0.4,0.5,0.1,0.7932\n0.5,0.3,0.2,0.8293\n0.6,0.1,0.3,0.7981\n")
+    res = run_json(capsys, ["optimize", "--calibration", "m.csv", "--trials", "20", "--json"])
+    assert res["model"] == "gp+cal" and res["model_settings"]["form"] in ("bias", "affine", "fines")
+    assert len(res["model_settings"]["measurements"]) == 3
 
 
 def test_bounds_are_respected(in_tmp, capsys):
@@ -125,7 +146,9 @@ def test_bad_input_through_the_real_script(in_tmp, cli_env):
     p = subprocess.run([script("optimize"), "--solids", "0.9"], capture_output=True, text=True,
                        env=cli_env, timeout=60)
     assert p.returncode == 2 and "Traceback" not in p.stderr and p.stderr.count("\n") == 1
-    assert "largest feasible solids content is below 0.8" in p.stderr
+    import re
+
+    assert re.search(r"largest feasible solids content is below 0\.[67]\d{3}$", p.stderr.strip())
 
 
 def test_corrupt_storage_file_is_reported_and_left_alone(in_tmp, capsys):
@@ -191,7 +214,7 @@ def test_fit_cli_json(in_tmp, capsys):
 
 
 def test_predict_cli(in_tmp, capsys):
-    res = run_json(capsys, ["predict", "--blend", "50:30:20", "--solids", "0.7", "--json"])
+    res = run_json(capsys, ["predict", "--blend", "50:30:20", "--model", "cpm", "--solids", "0.7", "--json"])
     assert res["phi_m"] == pytest.approx(CPMModel().predict(np.array([[0.5, 0.3, 0.2]]))[0])
     assert res["std"] == 0.0 and res["mu_r"] > 1
     rc = main(["predict", "--blend", "50:30:30"])

@@ -1,0 +1,44 @@
+"""optimize --verify: direct DEM at the best blends, stored on trials and in the dataset."""
+
+import optuna
+import pytest
+
+from meltcast.campaign import Dataset, Fidelity
+from meltcast.executor import LocalExecutor
+from meltcast.study import optimize
+
+TINY = Fidelity("tiny", size_exponent=0.15, n_particles=300, lateral_dmax=3.0)
+
+
+def test_verify_runs_dem_and_records_it(in_tmp):
+    ds = in_tmp / "d.csv"
+    res = optimize(0.7, 10.0, trials=15, verify=2, verify_fidelity=TINY, dataset=ds, executor=LocalExecutor(1),
+                   storage=f"sqlite:///{in_tmp / 's.db'}", study="v")
+    assert len(res.verification) == 2
+    a, b = res.verification
+    assert max(abs(a["blend"][k] - b["blend"][k]) for k in a["blend"]) >= 0.02  # distinct blends
+    for v in res.verification:
+        assert 0.5 < v["dem_phi_m"] < 0.95 and v["predicted_std"] > 0 and v["dem_fidelity"] == "tiny"
+    rows = Dataset(ds).rows()
+    assert len(rows) == 2 and {r["fidelity"] for r in rows} == {"tiny"}
+    st = optuna.load_study(study_name="v", storage=f"sqlite:///{in_tmp / 's.db'}")
+    ver = [t for t in st.trials if t.user_attrs.get("source") == "verify"]
+    assert len(ver) == 2
+    assert {t.user_attrs["verifies"] for t in ver} == {v["trial"] for v in res.verification}
+    assert ver[0].user_attrs["dem_phi_m"] == pytest.approx(
+        next(v["dem_phi_m"] for v in res.verification if v["trial"] == ver[0].user_attrs["verifies"]))
+    assert st.user_attrs["verification"] == res.verification
+    # verification trials never become the study's best on their own
+    assert st.best_trial.user_attrs.get("source") != "verify" or st.best_trial.value == st.trials[
+        st.best_trial.user_attrs["verifies"]].value
+
+
+def test_verify_refuses_a_foreign_dataset_before_running(in_tmp):
+    bad = in_tmp / "x.csv"
+    bad.write_text("a,b\n")
+    from meltcast.errors import DataError
+
+    with pytest.raises(DataError):
+        optimize(0.7, 10.0, trials=5, verify=1, verify_fidelity=TINY, dataset=bad, executor=LocalExecutor(1),
+                 storage=f"sqlite:///{in_tmp / 's.db'}", study="w")
+    assert bad.read_text() == "a,b\n"
