@@ -87,7 +87,7 @@ def test_executor_records_failures_and_retries_dead_workers():
     # the tasks that shared the broken pool were rerun and their results kept, once
     assert res[0] == (6, None) and res[2] == (8, None)
     with pytest.raises(MeltcastError):
-        get_executor("tcp://nowhere:1")
+        get_executor("ftp://nowhere:1")
 
 
 def test_campaign_runs_resumes_and_never_duplicates(tmp_path):
@@ -120,3 +120,19 @@ def test_campaign_cli_bad_input_and_json(tmp_path, cli_env):
                          text=True, env=cli_env)
     assert out.returncode == 2 and "not a meltcast campaign dataset" in out.stderr
     assert bad.read_text() == "a,b\n"
+
+
+def test_sql_dataset_has_the_same_interface(tmp_path):
+    from meltcast.campaign import SQLDataset, open_dataset
+
+    ds = open_dataset(f"sqlite:///{tmp_path / 'study.db'}#camp")
+    assert isinstance(ds, SQLDataset) and ds.table == "camp"
+    ds.append(_row(1))
+    ds.append(_row(2, status="failed"))
+    rows = ds.rows()
+    assert [r["seed"] for r in rows] == [1, 2] and rows[0]["phi_m"] == pytest.approx(0.801)
+    assert len(ds.done()) == 1
+    X, y = ds.training_data("tiny")
+    assert X.shape == (1, 3)
+    with pytest.raises(MeltcastError):
+        open_dataset(f"sqlite:///{tmp_path / 'study.db'}#bad-name")

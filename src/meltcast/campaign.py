@@ -49,7 +49,7 @@ from ._version import code_version
 from .errors import DataError, MeltcastError
 from .materials import HMX_CLASSES, Blend, ParticleClass
 
-__all__ = ["Fidelity", "FIDELITIES", "reduced_classes", "run_blend", "Dataset", "FIELDS",
+__all__ = ["Fidelity", "FIDELITIES", "reduced_classes", "run_blend", "Dataset", "SQLDataset", "open_dataset", "FIELDS",
            "design", "run_campaign", "shipped_path", "DEFAULT_DATASET"]
 
 DEFAULT_DATASET = "hmx_campaign.csv"
@@ -160,6 +160,7 @@ class Dataset:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self.where = str(self.path)
 
     def rows(self) -> list[dict]:
         """Every complete row (a torn last line is ignored), typed."""
@@ -225,6 +226,96 @@ class Dataset:
             raise DataError(f"{self.path} holds no successful runs at fidelity {fidelity!r}")
         X = np.array([[r["S-3"], r["S-2"], r["S-1"]] for r in rows])
         return X, np.array([r["phi_m"] for r in rows])
+
+
+class SQLDataset(Dataset):
+    """A campaign dataset as a table of a database (any SQLAlchemy URL: SQLite, PostgreSQL),
+    e.g. in the same database as the study. One transaction a row: crash-safe by the database's
+    own atomicity; a half-written row never exists."""
+
+    def __init__(self, url: str, table: str = "meltcast_campaign"):
+        import re as _re
+
+        if not _re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", table):
+            raise MeltcastError(f"dataset table name {table!r} must be a plain SQL identifier")
+        self.url, self.table, self.where = url, table, f"{url}#{table}"
+        self.path = None
+        self._engine = None
+
+    def _meta(self):
+        import sqlalchemy as sa
+
+        if self._engine is None:
+            try:
+                self._engine = sa.create_engine(self.url)
+            except Exception as exc:
+                raise DataError(f"cannot open dataset database {self.url!r}: {str(exc).splitlines()[0]}") from None
+        md = sa.MetaData()
+        cols = [sa.Column("row_id", sa.Integer, primary_key=True, autoincrement=True)]
+        for k in FIELDS:
+            typ = sa.Float if k in _FLOATS else sa.Integer if k in _INTS else sa.Text
+            cols.append(sa.Column(k, typ))
+        tab = sa.Table(self.table, md, *cols)
+        return md, tab
+
+    def _ensure(self):
+        import sqlalchemy as sa
+
+        md, tab = self._meta()
+        try:
+            insp = sa.inspect(self._engine)
+            if insp.has_table(self.table):
+                have = [c["name"] for c in insp.get_columns(self.table)]
+                if have != ["row_id", *FIELDS]:
+                    raise DataError(f"table {self.table!r} in {self.url} is not a meltcast campaign dataset")
+            else:
+                md.create_all(self._engine)
+        except DataError:
+            raise
+        except Exception as exc:
+            raise DataError(f"cannot open dataset database {self.url!r}: {str(exc).splitlines()[0]}") from None
+        return tab
+
+    def rows(self) -> list[dict]:
+        import sqlalchemy as sa
+
+        tab = self._ensure()
+        with self._engine.connect() as c:
+            res = c.execute(sa.select(tab).order_by(tab.c.row_id)).mappings().all()
+        out = []
+        for r in res:
+            d = {k: r[k] for k in FIELDS}
+            for k in _FLOATS:
+                d[k] = math.nan if d[k] is None else float(d[k])
+            for k in FIELDS:
+                if k not in _FLOATS and k not in _INTS and d[k] is None:
+                    d[k] = ""
+            out.append(d)
+        return out
+
+    def append(self, row: dict) -> None:
+        tab = self._ensure()
+        full = {k: row.get(k) for k in FIELDS}
+        full["time_utc"] = full["time_utc"] or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        for k in _FLOATS:
+            v = full[k]
+            full[k] = None if v in (None, "") or not math.isfinite(float(v)) else float(v)
+        for k in _INTS:
+            full[k] = None if full[k] in (None, "") else int(full[k])
+        for k in FIELDS:
+            if k not in _FLOATS and k not in _INTS:
+                full[k] = "" if full[k] is None else str(full[k])
+        with self._engine.begin() as c:  # one transaction: the row is there entirely or not at all
+            c.execute(tab.insert().values(**full))
+
+
+def open_dataset(spec: str | Path) -> Dataset:
+    """A CSV file path, or a database URL with an optional ``#table`` (see :class:`SQLDataset`)."""
+    s = str(spec)
+    if "://" in s:
+        url, _, table = s.partition("#")
+        return SQLDataset(url, table or "meltcast_campaign")
+    return Dataset(s)
 
 
 def design(n_space: int = 28, seed: int = 0, *, references: bool = True) -> np.ndarray:

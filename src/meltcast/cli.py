@@ -52,7 +52,8 @@ def _add_optimize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default="surrogate/hmx_campaign.csv",
                    help="campaign dataset that --verify runs are appended to")
     p.add_argument("--workers", type=int, default=None, help="parallel DEM runs for --verify (default: min(K, 2))")
-    p.add_argument("--scheduler", default=None, help="executor for --verify: local (default)")
+    p.add_argument("--scheduler", default=None,
+                   help="executor for --verify: local (default), local-dask or tcp://HOST:PORT (also $MELTCAST_SCHEDULER)")
     p.add_argument("--viscosity-model", default="paper",
                    help="relative viscosity model (default: paper, the study's fitted model)")
     p.add_argument("--convention", default="mass", choices=("mass", "volume"),
@@ -187,10 +188,10 @@ def _phi_model(a):
 
 
 def _run_surrogate(a) -> int:
-    from .campaign import Dataset
+    from .campaign import open_dataset
     from .surrogate import select_surrogate
 
-    X, y = Dataset(a.dataset).training_data(a.fidelity)
+    X, y = open_dataset(a.dataset).training_data(a.fidelity)
     model, table = select_surrogate(X, y, seed=a.seed)
     model.meta_.update(dataset=str(a.dataset), fidelity=a.fidelity, n_runs=int(y.size))
     from ._version import code_version
@@ -374,7 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--seed", type=int, default=0)
     ps.add_argument("--json", action="store_true")
     pg = sub.add_parser("campaign", help="DEM packing runs over the simplex, appended to a dataset")
-    pg.add_argument("--dataset", default="surrogate/hmx_campaign.csv", help="CSV to append to (created if absent)")
+    pg.add_argument("--dataset", default="surrogate/hmx_campaign.csv",
+                    help="CSV to append to (created if absent), or a database URL with the table after '#' "
+                         "(e.g. postgresql://host/db#campaign; default table meltcast_campaign)")
     pg.add_argument("--fidelity", default="campaign", help="fidelity level (default campaign)")
     pg.add_argument("--n-space", type=int, default=28, help="space-filling interior blends (default 28)")
     pg.add_argument("--design-seed", type=int, default=0, help="seed of the Sobol design (default 0)")
@@ -383,7 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="instead of the design, add K runs where the surrogate is least certain "
                          "or the optimum most likely")
     pg.add_argument("--workers", type=int, default=None, help="parallel runs (default: all cores)")
-    pg.add_argument("--scheduler", default=None, help="executor: local (default)")
+    pg.add_argument("--scheduler", default=None,
+                    help="executor: local processes (default), local-dask (a Dask LocalCluster) or "
+                         "tcp://HOST:PORT (a Dask scheduler); also $MELTCAST_SCHEDULER")
     pg.add_argument("--threads", type=int, default=1, help="Numba threads per run (default 1)")
     pg.add_argument("--json", action="store_true")
     pg.add_argument("--quiet", action="store_true")
@@ -401,17 +406,17 @@ def _seeds(text: str) -> list[int]:
 
 
 def _run_campaign(a) -> int:
-    from .campaign import FIDELITIES, Dataset, design, run_campaign
+    from .campaign import FIDELITIES, design, open_dataset, run_campaign
     from .executor import get_executor
 
     if a.fidelity not in FIDELITIES:
         raise MeltcastError(f"unknown fidelity {a.fidelity!r}; expected one of {', '.join(FIDELITIES)}")
     fid = FIDELITIES[a.fidelity]
-    ds = Dataset(a.dataset)
+    ds = open_dataset(a.dataset)
     ds.rows()  # refuse a foreign or broken file before any run
     ex = get_executor(a.scheduler, a.workers)
     quiet = a.quiet or a.json
-    out = {"dataset": str(ds.path), "fidelity": fid.as_dict(), **ex.describe()}
+    out = {"dataset": ds.where, "fidelity": fid.as_dict(), **ex.describe()}
     if a.adaptive:
         from .surrogate import adaptive_blends
 
@@ -427,13 +432,15 @@ def _run_campaign(a) -> int:
     try:
         out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads))
     except KeyboardInterrupt:
-        print(f"meltcast: interrupted; every finished run is saved in {ds.path}", file=sys.stderr)
+        print(f"meltcast: interrupted; every finished run is saved in {ds.where}", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        ex.close()
     if a.json:
         print(json.dumps(out, indent=2))
     else:
         print(f"campaign {fid.name}: {out['ok']} runs added, {out['failed']} failed, "
-              f"{out['skipped']} already done -> {ds.path}")
+              f"{out['skipped']} already done -> {ds.where}")
     return 1 if out["failed"] and not out["ok"] else 0
 
 

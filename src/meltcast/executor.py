@@ -9,6 +9,12 @@ never for an exception raised by the task itself, which would only raise again).
 
 - ``LocalExecutor``: ``concurrent.futures.ProcessPoolExecutor`` over local cores (default), or
   in-process for one worker (no pickling, easiest to debug and profile).
+- ``DaskExecutor``: a Dask distributed cluster (``tcp://HOST:PORT``, or ``local-dask`` for a
+  ``LocalCluster`` of one single-threaded worker process per core). Workers need meltcast
+  installed. A task whose worker dies is rescheduled by the scheduler; after
+  ``distributed.scheduler.allowed-failures`` deaths (meltcast's ``local-dask`` sets it to 1, i.e.
+  one retry; set the same on a cluster you run) it fails with ``KilledWorker`` and is recorded as
+  failed with that reason. Task exceptions are not retried.
 """
 
 from __future__ import annotations
@@ -43,6 +49,9 @@ class LocalExecutor:
 
     def describe(self) -> dict:
         return {"executor": self.name, "workers": self.workers}
+
+    def close(self) -> None:
+        """Nothing to release: each run() owns its pool."""
 
     def run(self, tasks: Iterable[Task]) -> Iterator[tuple[Any, Any, str | None]]:
         tasks = list(tasks)
@@ -84,9 +93,71 @@ class LocalExecutor:
                 pool.shutdown(wait=not broken, cancel_futures=True)
 
 
+class DaskExecutor:
+    """Run tasks on a Dask distributed cluster (see the module docstring)."""
+
+    name = "dask"
+
+    def __init__(self, address: str = "local-dask", workers: int | None = None, timeout: float = 10.0):
+        import dask
+        from distributed import Client, LocalCluster
+
+        self.address = address
+        self._cluster = None
+        try:
+            if address == "local-dask":
+                n = workers or os.cpu_count() or 1
+                with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+                    self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                 dashboard_address=None, host="127.0.0.1")
+                self.client = Client(self._cluster)
+            else:
+                self.client = Client(address, timeout=timeout)
+        except (OSError, TimeoutError) as exc:
+            raise MeltcastError(f"cannot reach Dask scheduler {address!r}: {_one_line(exc)}") from None
+        self.workers = len(self.client.scheduler_info().get("workers", {}))
+
+    def describe(self) -> dict:
+        return {"executor": self.name, "scheduler": self.address, "workers": self.workers}
+
+    def run(self, tasks: Iterable[Task]) -> Iterator[tuple[Any, Any, str | None]]:
+        import uuid
+
+        from distributed import as_completed
+
+        tag = uuid.uuid4().hex[:8]
+        futs = {}
+        for i, (key, fn, args) in enumerate(tasks):
+            futs[self.client.submit(fn, *args, key=f"meltcast-{tag}-{i}", pure=False)] = key
+        for fut in as_completed(list(futs)):
+            key = futs[fut]
+            try:
+                res = fut.result()
+            except Exception as exc:
+                name = type(exc).__name__
+                msg = f"worker died twice ({_one_line(exc)})" if name == "KilledWorker" else _one_line(exc)
+                yield key, None, msg
+                continue
+            finally:
+                fut.release()
+            yield key, res, None
+
+    def close(self) -> None:
+        self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+
+
 def get_executor(scheduler: str | None = None, workers: int | None = None):
-    """The executor for ``scheduler``: None or ``"local"`` (processes on this machine)."""
+    """The executor for ``scheduler`` (default: ``$MELTCAST_SCHEDULER``, else ``local``):
+    ``local`` (processes on this machine), ``local-dask`` or ``tcp://HOST:PORT`` (Dask)."""
     scheduler = scheduler or os.environ.get("MELTCAST_SCHEDULER") or "local"
     if scheduler == "local":
         return LocalExecutor(workers)
-    raise MeltcastError(f"unknown scheduler {scheduler!r}; expected 'local'")
+    if scheduler == "local-dask" or scheduler.startswith(("tcp://", "tls://", "ucx://")):
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise MeltcastError("the Dask executor needs dask[distributed] (pip install 'dask[distributed]')") from None
+        return DaskExecutor(scheduler, workers)
+    raise MeltcastError(f"unknown scheduler {scheduler!r}; expected local, local-dask or tcp://HOST:PORT")

@@ -164,15 +164,34 @@ def _open_storage(url: str):
                 raise StudyError(f"storage {url!r} is not an SQLite database (file exists, unreadable)")
         elif not path.parent.is_dir():
             raise StudyError(f"cannot open storage {url!r}: folder {str(path.parent)!r} does not exist")
-    try:
-        if url.endswith((".log", ".journal")) and "://" not in url:
-            from optuna.storages.journal import JournalFileBackend, JournalStorage
+    if url.endswith((".log", ".journal")) and "://" not in url:
+        from optuna.storages.journal import JournalFileBackend, JournalStorage
 
+        try:
             return JournalStorage(JournalFileBackend(url))
-        return optuna.storages.RDBStorage(url, heartbeat_interval=None)
-    except Exception as exc:  # optuna/sqlalchemy raise many types; all mean "cannot open"
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise StudyError(f"cannot open storage {url!r}: {msg}") from None
+        except Exception as exc:
+            raise StudyError(f"cannot open storage {url!r}: {str(exc).splitlines()[0]}") from None
+    kw = {"heartbeat_interval": None}
+    if not url.startswith("sqlite"):
+        # shared server storage: trials of a process that dies are failed after the grace period
+        # and re-queued once, so cooperating processes lose no work (Optuna's heartbeat)
+        from optuna.storages import RetryFailedTrialCallback
+
+        kw = {"heartbeat_interval": 60, "grace_period": 180,
+              "failed_trial_callback": RetryFailedTrialCallback(max_retry=1)}
+    last = None
+    for attempt in range(3):  # processes starting together race to create the schema: retry
+        try:
+            return optuna.storages.RDBStorage(url, **kw)
+        except Exception as exc:  # optuna/sqlalchemy raise many types; all mean "cannot open"
+            last = exc
+            if url.startswith("sqlite") or "duplicate key" not in str(exc) and "already exists" not in str(exc):
+                break
+            import time
+
+            time.sleep(0.5 * (attempt + 1))
+    msg = str(last).splitlines()[0] if str(last) else type(last).__name__
+    raise StudyError(f"cannot open storage {url!r}: {msg}") from None
 
 
 _SETTING_KEYS = ("objective", "solids", "shear", "model", "convention", "viscosity_model", "bounds", "kappa")
@@ -456,7 +475,7 @@ def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed, 
     """Direct DEM at the k best distinct blends: predicted against simulated Phi_m."""
     import optuna
 
-    from .campaign import FIDELITIES, Dataset, Fidelity, run_blend
+    from .campaign import FIDELITIES, Fidelity, open_dataset, run_blend
     from .executor import get_executor
 
     if isinstance(fidelity, Fidelity):
@@ -465,8 +484,9 @@ def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed, 
         fid = FIDELITIES[fidelity]
     else:
         raise MeltcastError(f"unknown fidelity {fidelity!r}; expected one of {', '.join(FIDELITIES)}")
-    ds = Dataset(dataset if dataset is not None else Path("surrogate") / "hmx_campaign.csv")
+    ds = open_dataset(dataset if dataset is not None else Path("surrogate") / "hmx_campaign.csv")
     ds.rows()  # refuse a foreign dataset before running anything
+    own = executor is None
     ex = executor or get_executor(None, min(k, 2))
     picks = _distinct_best(st, k, objective, names)
     dem_seed = 1000 + seed
@@ -495,6 +515,8 @@ def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed, 
             st.add_trial(optuna.trial.create_trial(params=t.params, distributions=t.distributions,
                                                    value=t.value, user_attrs=attrs))
             pb.advance()
+    if own:
+        ex.close()
     out.sort(key=lambda r: r["trial"])
     st.set_user_attr("verification", out)
     return out

@@ -1,0 +1,103 @@
+"""Campaigns on a real Dask cluster (scheduler + two workers on loopback), shared studies and
+datasets on a real PostgreSQL server. Both services are started by the tests (tests/services.py)."""
+
+import os
+import subprocess
+import threading
+import time
+
+import optuna
+import pytest
+
+from meltcast.campaign import Dataset, Fidelity, open_dataset, run_campaign
+from meltcast.executor import DaskExecutor, LocalExecutor, get_executor
+
+from .conftest import script
+from .services import DaskCluster, Postgres
+
+TINY = Fidelity("tiny", size_exponent=0.15, n_particles=300, lateral_dmax=3.0)
+BLENDS = [[0.5, 0.3, 0.2], [0.4, 0.5, 0.1], [0.6, 0.1, 0.3], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.2, 0.4, 0.4]]
+
+
+def _die_always(x):
+    os._exit(7)
+
+
+@pytest.fixture(scope="module")
+def pg():
+    server = Postgres()
+    yield server
+    server.stop()
+
+
+def _summary(ds):
+    return sorted((round(r["S-3"], 6), round(r["S-2"], 6), round(r["S-1"], 6), r["seed"], r["status"],
+                   round(r["phi_core"], 12)) for r in ds.rows())
+
+
+def test_dask_campaign_equals_local_and_survives_a_killed_worker(tmp_path):
+    local = Dataset(tmp_path / "local.csv")
+    run_campaign(local, BLENDS, [1], TINY, LocalExecutor(1))
+    cluster = DaskCluster(2)
+    try:
+        ex = get_executor(cluster.address)
+        assert isinstance(ex, DaskExecutor) and ex.workers == 2
+        ds = Dataset(tmp_path / "dask.csv")
+        killed = {}
+
+        def killer():  # kill one worker as soon as the first run is written
+            while not (ds.path.exists() and len(ds.rows()) >= 1):
+                time.sleep(0.05)
+            cluster.kill_worker(0)
+            killed["at_rows"] = len(ds.rows())
+
+        th = threading.Thread(target=killer, daemon=True)
+        th.start()
+        out = run_campaign(ds, BLENDS, [1], TINY, ex)
+        th.join(timeout=30)
+        ex.close()
+        assert killed and killed["at_rows"] < len(BLENDS)
+        assert out["ok"] == len(BLENDS) and out["failed"] == 0
+        # every blend once, and the same numbers as the local executor (up to ordering)
+        assert _summary(ds) == _summary(local)
+    finally:
+        cluster.stop()
+
+
+def test_a_task_that_kills_its_workers_is_retried_once_then_recorded():
+    cluster = DaskCluster(2)
+    try:
+        ex = DaskExecutor(cluster.address)
+        res = list(ex.run([("k", _die_always, (0,))]))
+        ex.close()
+        assert len(res) == 1 and res[0][1] is None and "worker died twice" in res[0][2]
+    finally:
+        cluster.stop()
+
+
+def test_unreachable_scheduler_is_one_line(cli_env, tmp_path):
+    out = subprocess.run([script("meltcast"), "campaign", "--scheduler", "tcp://127.0.0.1:9", "--dataset",
+                          str(tmp_path / "x.csv"), "--n-space", "0"], capture_output=True, text=True, env=cli_env,
+                         timeout=120)
+    assert out.returncode == 2 and "cannot reach Dask scheduler" in out.stderr and out.stderr.count("\n") == 1
+
+
+def test_two_optimize_processes_share_one_postgres_study(pg, cli_env, tmp_path):
+    cmd = [script("optimize"), "--model", "cpm", "--trials", "15", "--no-polish", "--study", "shared",
+           "--storage", pg.url, "--quiet", "--json"]
+    procs = [subprocess.Popen(cmd + ["--seed", str(s)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=cli_env, cwd=tmp_path) for s in (1, 2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    st = optuna.load_study(study_name="shared", storage=pg.url)
+    nums = [t.number for t in st.trials]
+    assert len(nums) == 30 and sorted(nums) == list(range(30))
+    assert all(t.state == optuna.trial.TrialState.COMPLETE for t in st.trials)
+
+
+def test_dataset_table_in_the_postgres_database(pg):
+    ds = open_dataset(f"{pg.url}#campaign")
+    out = run_campaign(ds, BLENDS[:2], [1], TINY, LocalExecutor(1))
+    assert out["ok"] == 2
+    again = run_campaign(open_dataset(f"{pg.url}#campaign"), BLENDS[:2], [1], TINY, LocalExecutor(1))
+    assert again["submitted"] == 0 and len(ds.rows()) == 2
