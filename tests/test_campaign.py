@@ -136,3 +136,19 @@ def test_sql_dataset_has_the_same_interface(tmp_path):
     assert X.shape == (1, 3)
     with pytest.raises(MeltcastError):
         open_dataset(f"sqlite:///{tmp_path / 'study.db'}#bad-name")
+
+
+def test_adaptive_campaign_cli_adds_runs_where_the_surrogate_is_unsure(tmp_path, cli_env):
+    from meltcast.campaign import FIDELITIES
+
+    ds = Dataset(tmp_path / "a.csv")
+    run_campaign(ds, [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0.4, 0.4, 0.2]], [1], FIDELITIES["smoke"], LocalExecutor(1))
+    out = subprocess.run([script("meltcast"), "campaign", "--dataset", str(ds.path), "--fidelity", "smoke",
+                          "--adaptive", "1", "--workers", "1", "--json"], capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["ok"] == 1 and d["blends"] == 1
+    rows = ds.rows()
+    assert len(rows) == 5
+    new = np.array([rows[-1]["S-3"], rows[-1]["S-2"], rows[-1]["S-1"]])
+    assert min(np.abs(new - np.array(x)).max() for x in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [0.4, 0.4, 0.2])) > 0.1

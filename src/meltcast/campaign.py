@@ -99,6 +99,8 @@ FIDELITIES = {
     "campaign": Fidelity("campaign"),
     "fine": Fidelity("fine", size_exponent=0.35, n_particles=6000),
     "campaign-clumps": Fidelity("campaign-clumps", shape="classes"),
+    # a few seconds a run: for smoke tests of the pipeline, not for data
+    "smoke": Fidelity("smoke", size_exponent=0.15, n_particles=300, lateral_dmax=3.0),
 }
 
 
