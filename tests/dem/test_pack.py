@@ -122,3 +122,11 @@ def test_cli_pack_bad_input(in_tmp, capsys, args, words):
     rc = main(["pack", "--n-particles", "50", "--max-steps", "10", *[a for a in args]])
     err = capsys.readouterr().err
     assert rc == 2 and words in err and "Traceback" not in err
+
+
+def test_tapping_works_for_clumps():
+    r = pack(mono_mm=1.0, n_particles=150, shape="ellipsoid:1.25:1:0.8", clump_max_spheres=4, protocol="tap",
+             max_taps=1, lateral_mm=4.0, friction=0.5, seed=1, core_margin=1.0)
+    taps = [h["phi_core"] for h in r.history if "tap" in h]
+    assert r.n_taps == 1 and len(taps) == 1 and 0.4 < taps[0] < 0.9
+    assert 0.4 < r.phi_core < 0.8

@@ -453,7 +453,9 @@ def _tap(sim, pb, cont, *, intensity, frequency, tol, window, max_taps, ke_ratio
     omega = 2 * math.pi * frequency
     amp = intensity * sim.gravity / omega**2
     cycle = max(1, int(round(1.0 / frequency / sim.dt)))
-    phis = [measure(sim.pos, sim.srad, cont, margin=margin)[0]]
+    # one volume-equivalent radius per body (spheres: their radius; clumps: of the true shape)
+    rad = np.cbrt(3.0 * sim.mass / (4.0 * math.pi * sim.material.density))
+    phis = [measure(sim.pos, rad, cont, margin=margin)[0]]
     n = 0
     for n in range(1, max_taps + 1):
         sim.set_vibration(amp, frequency)  # one whole cycle: the walls end at rest position
@@ -461,7 +463,7 @@ def _tap(sim, pb, cont, *, intensity, frequency, tol, window, max_taps, ke_ratio
         sim.set_vibration(0.0, frequency)
         pb.advance(cycle)
         _pour(sim, pb, ke_ratio=ke_ratio, t_min=0.01, t_max=0.5, max_steps=max_steps, history=[])
-        phis.append(measure(sim.pos, sim.srad, cont, margin=margin)[0])
+        phis.append(measure(sim.pos, rad, cont, margin=margin)[0])
         history.append({"tap": n, "phi_core": phis[-1]})
         if len(phis) > window and max(phis[-window - 1:]) - min(phis[-window - 1:]) < tol:
             break
