@@ -52,10 +52,10 @@ def _merge(row: dict) -> None:
     RESULTS.write_text(json.dumps(rows + [row], indent=2))
 
 
-def run(quick: bool = False, scenes: str = "all") -> list[dict]:
+def run(quick: bool = False, scenes: str = "all", n: int | None = None) -> list[dict]:
     from meltcast.dem.pack import clump_template, pack
 
-    n = 250 if quick else 800
+    n = n or (250 if quick else 800)
     rows = []
     for label, shape, mu, counts, protocol, ref, src in SCENES:
         if scenes != "all" and label.split()[0] not in scenes.split(","):
@@ -86,11 +86,12 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="250 particles a scene (smoke run, not the figures)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--scenes", default="all", help="all, or some of spheres,ellipsoid,cube")
+    ap.add_argument("--n", type=int, default=None, help="particles a scene (default 800)")
     a = ap.parse_args()
     import numba
 
     numba.set_num_threads(a.threads)
-    run(a.quick, a.scenes)
+    run(a.quick, a.scenes, a.n)
     rows = json.loads(RESULTS.read_text()) if RESULTS.exists() and not a.quick else []
     print("\n| scene | friction | protocol | spheres/particle | volume ratio | phi (union) | phi (true shape) "
           "| reference | wall [s] |")

@@ -101,3 +101,17 @@ def test_dataset_table_in_the_postgres_database(pg):
     assert out["ok"] == 2
     again = run_campaign(open_dataset(f"{pg.url}#campaign"), BLENDS[:2], [1], TINY, LocalExecutor(1))
     assert again["submitted"] == 0 and len(ds.rows()) == 2
+
+
+def test_two_optimize_processes_share_one_journal_file(cli_env, tmp_path):
+    journal = tmp_path / "shared.log"
+    cmd = [script("optimize"), "--model", "cpm", "--trials", "10", "--no-polish", "--study", "j",
+           "--storage", str(journal), "--quiet", "--json"]
+    procs = [subprocess.Popen(cmd + ["--seed", str(s)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=cli_env, cwd=tmp_path) for s in (1, 2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    from optuna.storages.journal import JournalFileBackend, JournalStorage
+
+    st = optuna.load_study(study_name="j", storage=JournalStorage(JournalFileBackend(str(journal))))
+    assert sorted(t.number for t in st.trials) == list(range(20))

@@ -113,8 +113,10 @@ def reduced_classes(classes: Sequence[ParticleClass], c: float) -> tuple[Particl
                  for k in classes)
 
 
-def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads: int = 1) -> dict:
-    """Pack one blend (mass fractions in HMX class order) at a fidelity level; a dataset row."""
+def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads: int = 1,
+              version: str | None = None) -> dict:
+    """Pack one blend (mass fractions in HMX class order) at a fidelity level; a dataset row.
+    ``version``: the code version to record (the driver's, at launch; default this process's)."""
     from .dem import pack as P
     from .packing import CPMModel
 
@@ -143,7 +145,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
             "seed": int(seed), "phi_core": r.phi_core, "phi_bulk": r.phi_bulk,
             "cpm_reduced": cpm_red, "cpm_true": cpm_true, "phi_m": cpm_true + float(r.phi_core) - cpm_red,
             "n_particles": r.n_particles, "n_steps": r.n_steps, "wall_s": wall,
-            "threads": r.settings.get("threads"), "version": code_version(), "status": "ok", "error": ""}
+            "threads": r.settings.get("threads"), "version": version or code_version(), "status": "ok", "error": ""}
 
 
 FIELDS = ("S-3", "S-2", "S-1", "fidelity", "seed", "status", "phi_m", "phi_core", "phi_bulk",
@@ -357,13 +359,14 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
     from . import progress
 
     done = dataset.done()
+    version = code_version()  # recorded for every run: the code this campaign was launched with
     tasks = []
     for x in blends:
         x = np.asarray(x, float)
         for s in seeds:
             k = _key(x, fidelity.name, s)
             if k not in done:
-                tasks.append((k, run_blend, (x.tolist(), fidelity, int(s), threads_per_run)))
+                tasks.append((k, run_blend, (x.tolist(), fidelity, int(s), threads_per_run, version)))
     n_ok = n_fail = 0
     with progress.bar(len(tasks), f"campaign {fidelity.name}", quiet=quiet, unit="runs") as pb:
         for key, row, err in executor.run(tasks):
@@ -374,7 +377,7 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
                 dataset.append({"S-3": key[0], "S-2": key[1], "S-1": key[2], "fidelity": key[3],
                                 "seed": key[4], "status": "failed", "error": err,
                                 "fidelity_settings": json.dumps(fidelity.as_dict(), sort_keys=True),
-                                "version": code_version()})
+                                "version": version})
                 n_fail += 1
             pb.advance()
     return {"submitted": len(tasks), "ok": n_ok, "failed": n_fail, "skipped": len(done)}
