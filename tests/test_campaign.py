@@ -152,3 +152,18 @@ def test_adaptive_campaign_cli_adds_runs_where_the_surrogate_is_unsure(tmp_path,
     assert len(rows) == 5
     new = np.array([rows[-1]["S-3"], rows[-1]["S-2"], rows[-1]["S-1"]])
     assert min(np.abs(new - np.array(x)).max() for x in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [0.4, 0.4, 0.2])) > 0.1
+
+
+def test_local_pool_works_after_the_driver_ran_the_dem_itself(tmp_path):
+    """A forked worker of a process holding an OpenMP runtime aborts; the pool must not fork."""
+    from meltcast.campaign import FIDELITIES
+
+    import numba
+
+    try:  # two threads start the driver's OpenMP runtime (one thread may not)
+        run_blend([1, 0, 0], FIDELITIES["smoke"], 1, threads=2)
+    finally:
+        numba.set_num_threads(1)
+    ds = Dataset(tmp_path / "p.csv")
+    out = run_campaign(ds, [[0, 1, 0], [0, 0, 1]], [1], FIDELITIES["smoke"], LocalExecutor(2))
+    assert out["ok"] == 2 and out["failed"] == 0, ds.rows()

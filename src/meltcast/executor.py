@@ -36,6 +36,17 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
+def _mp_context():
+    """Worker processes start from a clean server process ("forkserver"; "spawn" where that is
+    missing), never by forking the driver: a driver that has run a DEM kernel holds an OpenMP
+    runtime, and a forked child of it aborts ("fork() called from a process already using GNU
+    OpenMP")."""
+    import multiprocessing as mp
+
+    methods = mp.get_all_start_methods()
+    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+
+
 class LocalExecutor:
     """Run tasks on ``workers`` local processes (1: in this process)."""
 
@@ -65,7 +76,7 @@ class LocalExecutor:
         pending = list(tasks)
         tries = {k: 0 for k, _, _ in tasks}
         while pending:
-            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(pending)))
+            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(pending)), mp_context=_mp_context())
             futs = {pool.submit(fn, *args): (key, fn, args) for key, fn, args in pending}
             pending = []
             broken = False

@@ -175,10 +175,16 @@ def _open_storage(url: str):
     if not url.startswith("sqlite"):
         # shared server storage: trials of a process that dies are failed after the grace period
         # and re-queued once, so cooperating processes lose no work (Optuna's heartbeat)
+        import inspect
+        import warnings
+
         from optuna.storages import RetryFailedTrialCallback
 
-        kw = {"heartbeat_interval": 60, "grace_period": 180,
-              "failed_trial_callback": RetryFailedTrialCallback(max_retry=1)}
+        cb = "heartbeat_stale_trial_callback"  # Optuna >= 4.9; failed_trial_callback before
+        if cb not in inspect.signature(optuna.storages.RDBStorage).parameters:
+            cb = "failed_trial_callback"
+        kw = {"heartbeat_interval": 60, "grace_period": 180, cb: RetryFailedTrialCallback(max_retry=1)}
+        warnings.filterwarnings("ignore", message=".*heartbeat_interval.*", category=optuna.exceptions.ExperimentalWarning)
     last = None
     for attempt in range(3):  # processes starting together race to create the schema: retry
         try:
