@@ -26,7 +26,10 @@ def main() -> int:
     ap.add_argument("--levels", default="coarse,campaign,fine,campaign-clumps")
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args()
+    import dataclasses
+
     from meltcast.campaign import FIDELITIES, run_blend
+    from meltcast.dem.engine import UnstableSimulationError
     from meltcast.materials import Blend
 
     rows = json.loads(OUT.read_text()) if OUT.exists() else []
@@ -36,7 +39,14 @@ def main() -> int:
         for lev in a.levels.split(","):
             if (name, lev, a.seed) in have:
                 continue
-            r = run_blend(b.mass_fractions, FIDELITIES[lev], a.seed, threads=1)
+            fid = FIDELITIES[lev]
+            try:
+                r = run_blend(b.mass_fractions, fid, a.seed, threads=1)
+            except UnstableSimulationError as exc:
+                # the guard stopped the run: repeat once at half the step, and say so
+                print(f"{name} {lev}: {exc}; rerun at dt scale {fid.dt_scale / 2:g}", flush=True)
+                fid = dataclasses.replace(fid, dt_scale=fid.dt_scale / 2)
+                r = run_blend(b.mass_fractions, fid, a.seed, threads=1)
             rows.append({"blend": name, "level": lev, "seed": a.seed, "phi_m": r["phi_m"],
                          "phi_core": r["phi_core"], "cpm_reduced": r["cpm_reduced"], "cpm_true": r["cpm_true"],
                          "n_particles": r["n_particles"], "n_steps": r["n_steps"], "wall_s": r["wall_s"],

@@ -42,16 +42,6 @@ def _per_blend_seconds(model, n=10_000):
     return (time.perf_counter() - t) / n
 
 
-def _loo_calibrated(base, X, y, form="auto"):
-    """Leave-one-out predictions of the calibrated model at each measured blend."""
-    from meltcast.calibration import CalibratedModel
-
-    out = []
-    for i in range(len(y)):
-        m = np.arange(len(y)) != i
-        cal = CalibratedModel(base, form=form).fit(X[m], y[m])
-        out.append(float(cal.predict(X[i:i + 1])[0]))
-    return np.array(out)
 
 
 def main() -> int:
@@ -103,10 +93,9 @@ def main() -> int:
     for k, m in models.items():
         pts_b.append((f"{k}", cost[k], float(np.sqrt(np.mean((m.predict(Xm) - ym) ** 2)))))
         if k != "Farr-Groot":
-            for form in ("bias", "affine", "fines"):
-                loo = _loo_calibrated(m, Xm, ym, form)
-                calib[f"{k}+{form}"] = {"loo_pred": loo.tolist(), "loo_rmse": float(np.sqrt(np.mean((loo - ym) ** 2)))}
             cal = CalibratedModel(m).fit(Xm, ym)
+            for form in cal.loo_:
+                calib[f"{k}+{form}"] = {"loo_pred": cal.loo_pred_[form], "loo_rmse": cal.loo_[form]}
             calib[f"{k}+auto"] = {"form": cal.form_, "coef": cal.coef_.tolist(), "loo": cal.loo_}
             pts_b.append((f"{k} + calibration ({cal.form_}, LOO)", cost[k],
                           calib[f"{k}+{cal.form_}"]["loo_rmse"]))

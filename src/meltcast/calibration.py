@@ -96,16 +96,17 @@ def _apply(form, coef, s, X):
     return off + A @ coef
 
 
-def _loo(form, s, X, y) -> float:
+def _loo(form, s, X, y) -> tuple[float, list]:
+    """Leave-one-out RMSE of a form and its held-out predictions (inf, [] if undetermined)."""
     n = y.size
-    err = []
+    pred = []
     for i in range(n):
         m = np.arange(n) != i
         if m.sum() < _MIN_N[form] - 1 or m.sum() < _design(form, s[m], X[m])[0].shape[1]:
-            return math.inf
+            return math.inf, []
         coef = _fit(form, s[m], X[m], y[m])
-        err.append(float(_apply(form, coef, s[i:i + 1], X[i:i + 1])[0] - y[i]))
-    return float(np.sqrt(np.mean(np.square(err))))
+        pred.append(float(_apply(form, coef, s[i:i + 1], X[i:i + 1])[0]))
+    return float(np.sqrt(np.mean(np.square(np.array(pred) - y)))), pred
 
 
 class CalibratedModel(PhiModel):
@@ -131,7 +132,9 @@ class CalibratedModel(PhiModel):
         X = self._check_X(X)
         y = np.asarray(y, float)
         s = self.base.predict(X)
-        self.loo_ = {f: _loo(f, s, X, y) for f in FORMS if y.size >= _MIN_N[f]}
+        res = {f: _loo(f, s, X, y) for f in FORMS if y.size >= _MIN_N[f]}
+        self.loo_ = {f: r[0] for f, r in res.items()}
+        self.loo_pred_ = {f: r[1] for f, r in res.items()}
         if self.form == "auto":
             # smallest LOO error; among forms within 1e-12 prefer the simpler (dict order)
             self.form_ = min(self.loo_, key=lambda f: (round(self.loo_[f], 12), FORMS.index(f)))

@@ -79,6 +79,7 @@ class Fidelity:
     lateral_dmax: float = 4.0
     ke_ratio: float = 1e-4
     t_max: float = 1.0
+    dt_scale: float = 1.0
 
     def __post_init__(self):
         if not (0.0 < self.size_exponent <= 1.0):
@@ -131,7 +132,8 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
     r = P.pack(blend=blend, n_particles=fidelity.n_particles, friction=fidelity.friction,
                protocol=fidelity.protocol, seed=seed, span=fidelity.span, t_max=fidelity.t_max,
                core_margin=fidelity.core_margin, ke_ratio=fidelity.ke_ratio, shape=fidelity.shape,
-               clump_max_spheres=fidelity.clump_max_spheres, lateral_min_dmax=fidelity.lateral_dmax)
+               clump_max_spheres=fidelity.clump_max_spheres, lateral_min_dmax=fidelity.lateral_dmax,
+               dt_scale=fidelity.dt_scale)
     wall = time.perf_counter() - t0
     if not math.isfinite(r.phi_core):
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "
