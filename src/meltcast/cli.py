@@ -358,7 +358,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("study_or_storage", nargs="?", default=None,
                     help="study file (.db), storage URL, or folder (default studies/, newest file)")
     pr.add_argument("--study", default=None, help="study name, where the storage holds several")
-    pr.add_argument("-o", "--output", default=None, metavar="report.html")
+    pr.add_argument("-o", "--output", default=None, metavar="report.html",
+                    help="HTML page to write (default report.html unless only --png is given)")
     pr.add_argument("--png", default=None, metavar="DIR", help="also write the figures as PNG files here")
     pr.add_argument("--mu-max", type=_fraction, default=1000.0, help="viscosity limit for castable solids (default 1000)")
     pr.add_argument("--blend", action="append", help="another blend for the viscosity curves (repeatable)")
@@ -450,7 +451,7 @@ def _run_report(a) -> int:
     if not (a.mu_max > 1):
         raise MeltcastError(f"--mu-max {a.mu_max:g} must be > 1 (relative to the melt)")
     if a.output is None and a.png is None:
-        raise MeltcastError("nothing to write: give -o report.html and/or --png DIR")
+        a.output = "report.html"
     study, _, path = open_study(a.study_or_storage, a.study)
     extra = [b for b in (a.blend or [])]
     v = StudyView(study, extra)
