@@ -141,13 +141,22 @@ def main() -> int:
     lo = relative_viscosity(ws, np.full_like(ws, p5 - s5), np.full_like(ws, 10.0))
     hi = relative_viscosity(ws, np.full_like(ws, p5 + s5), np.full_like(ws, 10.0))
     mid = relative_viscosity(ws, np.full_like(ws, p5), np.full_like(ws, 10.0))
+    fe = 0.015  # the campaign level's error against the fine level (fidelity.json), rounded
+    ws2 = np.linspace(0.5, p5 - fe - 0.002, 60)
+    lo2 = relative_viscosity(ws2, np.full_like(ws2, p5 - fe), np.full_like(ws2, 10.0))
+    hi2 = relative_viscosity(ws2, np.full_like(ws2, p5 + fe), np.full_like(ws2, 10.0))
+    mid2 = relative_viscosity(ws2, np.full_like(ws2, p5), np.full_like(ws2, 10.0))
 
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "phi_models.json").write_text(json.dumps(out, indent=2))
 
     FIGS.mkdir(parents=True, exist_ok=True)
     fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
-    for ax, pts, title in ((axs[0], pts_a, "error against the most faithful DEM (fine), G-1/G-5/G-9"),
+    from matplotlib.ticker import NullFormatter
+
+    fid_err = float(np.mean([e for n, _, e in pts_a if n == "DEM campaign"])) if pts_a else 0.0
+    out["campaign_fidelity_error"] = fid_err
+    for ax, pts, title in ((axs[0], pts_a, f"error against the most faithful DEM run (fine), {'/'.join(blends3)}"),
                            (axs[1], pts_b, "RMS error against measured Phi_m (G-1, G-5, G-9)")):
         for i, (name, c, e) in enumerate(pts):
             ax.scatter(c, max(e, 1e-5), color=f"C{i % 10}", s=40, label=name)
@@ -157,7 +166,11 @@ def main() -> int:
         ax.set_ylabel("|error| in Phi_m")
         ax.set_title(title, fontsize=9)
         ax.axhline(0.009, color="grey", ls=":", lw=1)
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.legend(fontsize=6.5, loc="best")
+    axs[0].text(0.01, 0.01, "DEM wall times measured while the 2 cores were shared with other runs\n"
+                "(up to ~4x slower than alone); fine level: %.0f s" % out.get("fine_wall_s", float("nan")),
+                transform=axs[0].transAxes, fontsize=6.5, va="bottom")
     fig.tight_layout()
     fig.savefig(FIGS / "phi_cost_error.png", dpi=120)
 
@@ -174,12 +187,14 @@ def main() -> int:
     axs[1].set_xlabel("S-1 mass fraction of held-out blend (trained on <= 0.35)")
     axs[1].set_ylabel("predicted - DEM Phi_m (+- 1 std)")
     axs[1].set_title("extrapolation outside the sampled region", fontsize=9)
-    axs[2].plot(ws, hi / mid, label="Phi_m + std")
-    axs[2].plot(ws, lo / mid, label="Phi_m - std")
+    axs[2].plot(ws, hi / mid, label="Phi_m + surrogate std")
+    axs[2].plot(ws, lo / mid, label="Phi_m - surrogate std")
+    axs[2].plot(ws2, hi2 / mid2, "--", color="C2", label=f"Phi_m + {fe} (fidelity error)")
+    axs[2].plot(ws2, lo2 / mid2, "--", color="C3", label=f"Phi_m - {fe} (fidelity error)")
     axs[2].set_yscale("log")
     axs[2].set_xlabel("solids mass fraction (G-5, 10 1/s, paper model)")
     axs[2].set_ylabel("mu_r / mu_r(mean Phi_m)")
-    axs[2].set_title(f"solids near Phi_m = {p5:.3f} +- {s5:.4f}", fontsize=9)
+    axs[2].set_title(f"solids near Phi_m = {p5:.3f} (std {s5:.4f})", fontsize=9)
     axs[2].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(FIGS / "phi_stability.png", dpi=120)
