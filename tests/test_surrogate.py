@@ -128,3 +128,34 @@ def test_shipped_surrogate_is_the_default_model_and_matches_the_shipped_dataset(
     R = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3]])
     mean, sd = m.predict(R, return_std=True)
     assert np.all((mean > 0.6) & (mean < 0.95)) and np.all(sd > 0)
+
+
+def test_surrogate_cli_fits_cross_validates_and_saves(tmp_path, cli_env):
+    import json
+    import subprocess
+
+    from .conftest import script
+
+    ds = Dataset(tmp_path / "d.csv")
+    X, y = _data(n=12, reps=2)
+    for x, v, s in zip(X, y, [1, 2] * 12):
+        ds.append({"S-3": x[0], "S-2": x[1], "S-1": x[2], "fidelity": "campaign", "seed": s, "status": "ok",
+                   "phi_m": v, "version": "test"})
+    out = subprocess.run([script("meltcast"), "surrogate", "--dataset", str(ds.path), "-o", str(tmp_path / "gp.json"),
+                          "--json"], capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert len(d["cv"]) == 4 and d["n_runs"] == 24
+    best = min(d["cv"], key=lambda r: r["rmse"])
+    assert d["chosen"] == {"transform": best["transform"], "prior": best["prior"]}
+    m = GPSurrogate.load(tmp_path / "gp.json")
+    assert m.meta_["cv_rmse"] == pytest.approx(best["rmse"])
+    out = subprocess.run([script("meltcast"), "predict", "--blend", "G-5", "--surrogate", str(tmp_path / "gp.json"),
+                          "--json"], capture_output=True, text=True, env=cli_env)
+    p = json.loads(out.stdout)
+    assert p["model"] == "gp" and p["std"] > 0
+    assert p["phi_m"] == pytest.approx(float(m.predict(np.array([[0.5, 0.3, 0.2]]))[0]), rel=1e-9)
+    empty = tmp_path / "e.csv"
+    out = subprocess.run([script("meltcast"), "surrogate", "--dataset", str(empty)], capture_output=True, text=True,
+                         env=cli_env)
+    assert out.returncode == 2 and "no successful runs" in out.stderr
