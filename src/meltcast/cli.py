@@ -477,6 +477,10 @@ def _run_dashboard(a) -> int:
     adir = artifact_dir(url)
     store = FileSystemArtifactStore(str(adir)) if adir is not None and adir.is_dir() else None
     print(f"meltcast dashboard: {path or url} on http://{a.host}:{a.port}/ (Ctrl-C to stop)", file=sys.stderr)
+    if path is not None and a.study_or_storage in (None, "studies", "studies/"):
+        others = [p.name for p in sorted(path.parent.glob("*.db")) if p != path]
+        if others:
+            print(f"  (the newest study file; also in {path.parent}/: {', '.join(others)})", file=sys.stderr)
     optuna_dashboard.run_server(url, host=a.host, port=a.port, artifact_store=store)
     return 0
 
