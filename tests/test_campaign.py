@@ -167,3 +167,47 @@ def test_local_pool_works_after_the_driver_ran_the_dem_itself(tmp_path):
     ds = Dataset(tmp_path / "p.csv")
     out = run_campaign(ds, [[0, 1, 0], [0, 0, 1]], [1], FIDELITIES["smoke"], LocalExecutor(2))
     assert out["ok"] == 2 and out["failed"] == 0, ds.rows()
+
+
+def test_killed_campaign_resumes_and_loses_nothing(tmp_path, cli_env):
+    import signal
+    import time
+
+    path = tmp_path / "k.csv"
+    cmd = [script("meltcast"), "campaign", "--dataset", str(path), "--fidelity", "smoke", "--n-space", "0",
+           "--seeds", "1", "--workers", "1", "--quiet"]
+    p = subprocess.Popen(cmd, env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while not (path.exists() and len(Dataset(path).rows()) >= 3):
+        assert p.poll() is None and time.time() - t0 < 120
+        time.sleep(0.1)
+    p.send_signal(signal.SIGKILL)  # no chance to clean up: the worst case
+    p.wait()
+    kept = Dataset(path).rows()
+    assert 3 <= len(kept) < 22
+    out = subprocess.run(cmd + ["--json"], env=cli_env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["skipped"] == len(kept) and d["ok"] == 22 - len(kept)
+    rows = Dataset(path).rows()
+    keys = {(r["S-3"], r["S-2"], r["S-1"]) for r in rows}
+    assert len(rows) == len(keys) == 22
+    assert rows[: len(kept)] == kept  # what was written before the kill is untouched
+
+
+def test_ctrl_c_stops_a_campaign_with_exit_130(tmp_path, cli_env):
+    import signal
+    import time
+
+    path = tmp_path / "c.csv"
+    p = subprocess.Popen([script("meltcast"), "campaign", "--dataset", str(path), "--fidelity", "smoke",
+                          "--n-space", "0", "--seeds", "1", "--workers", "1", "--quiet"],
+                         env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not (path.exists() and len(Dataset(path).rows()) >= 1):
+        assert p.poll() is None and time.time() - t0 < 120
+        time.sleep(0.1)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "saved" in err and "Traceback" not in err
+    assert len(Dataset(path).rows()) >= 1

@@ -430,6 +430,12 @@ def _run_campaign(a) -> int:
         blends = design(a.n_space, a.design_seed)
         seeds = a.seeds
     out["blends"] = int(len(blends))
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C stops the campaign even where the shell started it with SIGINT ignored
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads))
     except KeyboardInterrupt:

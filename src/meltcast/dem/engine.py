@@ -456,11 +456,18 @@ class Simulation:
         t0 = time.perf_counter()
         while done < n_steps:
             k = min(chunk, n_steps - done)
-            start, nbr, hist, status, did, rb = K.run_steps(
-                k, self.pos, self.vel, self.omega, self.quat, self.angmom, self.rigid, self.mass,
-                self.inertia, self.sbody,
-                self.soff, self.srad, self.spos, self.sarm, start, nbr, hist, ref, self.walls, self.whist,
-                self.prm, self.force, self.torque, info)
+            try:
+                start, nbr, hist, status, did, rb = K.run_steps(
+                    k, self.pos, self.vel, self.omega, self.quat, self.angmom, self.rigid, self.mass,
+                    self.inertia, self.sbody,
+                    self.soff, self.srad, self.spos, self.sarm, start, nbr, hist, ref, self.walls, self.whist,
+                    self.prm, self.force, self.torque, info)
+            except SystemError as exc:
+                # Ctrl-C inside compiled code surfaces as "returned a result with an exception
+                # set": give the caller the KeyboardInterrupt it means
+                if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+                    raise KeyboardInterrupt from None
+                raise
             done += did
             self.steps += did
             self.rebuilds += rb
