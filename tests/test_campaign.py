@@ -154,16 +154,16 @@ def test_adaptive_campaign_cli_adds_runs_where_the_surrogate_is_unsure(tmp_path,
     assert min(np.abs(new - np.array(x)).max() for x in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [0.4, 0.4, 0.2])) > 0.1
 
 
-def test_local_pool_works_after_the_driver_ran_the_dem_itself(tmp_path):
-    """A forked worker of a process holding an OpenMP runtime aborts; the pool must not fork."""
+def test_local_pool_never_forks_the_driver(tmp_path):
+    """A forked child of a process holding an OpenMP runtime hangs or aborts (seen in
+    benchmarks/executors.py after an in-process run on two threads): workers must come from a
+    clean process. Reproducing the hang itself costs minutes, so the start method is checked and
+    a pool is run after an in-process DEM run."""
     from meltcast.campaign import FIDELITIES
+    from meltcast.executor import _mp_context
 
-    import numba
-
-    try:  # two threads start the driver's OpenMP runtime (one thread may not)
-        run_blend([1, 0, 0], FIDELITIES["smoke"], 1, threads=2)
-    finally:
-        numba.set_num_threads(1)
+    assert _mp_context().get_start_method() in ("forkserver", "spawn")
+    run_blend([1, 0, 0], FIDELITIES["smoke"], 1)
     ds = Dataset(tmp_path / "p.csv")
     out = run_campaign(ds, [[0, 1, 0], [0, 0, 1]], [1], FIDELITIES["smoke"], LocalExecutor(2))
     assert out["ok"] == 2 and out["failed"] == 0, ds.rows()
@@ -209,5 +209,18 @@ def test_ctrl_c_stops_a_campaign_with_exit_130(tmp_path, cli_env):
         time.sleep(0.1)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
-    assert p.returncode == 130 and "saved" in err and "Traceback" not in err
+    assert p.returncode == 130 and "saved" in err and "Traceback" not in err, err
     assert len(Dataset(path).rows()) >= 1
+
+
+def test_interrupt_detection_through_compiled_code_and_workers():
+    from meltcast.errors import is_interrupt
+
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as k:
+            raise SystemError("CPUDispatcher(...) returned a result with an exception set") from k
+    except SystemError as exc:
+        assert is_interrupt(exc)
+    assert not is_interrupt(ValueError("x"))

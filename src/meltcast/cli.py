@@ -13,7 +13,7 @@ import math
 import sys
 from typing import Sequence
 
-from .errors import MeltcastError
+from .errors import MeltcastError, is_interrupt
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -503,6 +503,11 @@ def _guarded(fn, args) -> int:
         print(f"meltcast: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
+        print("meltcast: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except SystemError as exc:  # Ctrl-C inside a compiled kernel (see errors.is_interrupt)
+        if not is_interrupt(exc):
+            raise
         print("meltcast: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:

@@ -42,3 +42,19 @@ class StudyError(MeltcastError):
 
 class DataError(MeltcastError):
     """An input data file is missing, unreadable, or has the wrong columns or values."""
+
+
+def is_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` is, or was caused by, a Ctrl-C. A KeyboardInterrupt raised while compiled
+    (Numba) code runs reaches Python as ``SystemError: ... returned a result with an exception
+    set``, chained to the KeyboardInterrupt."""
+    seen = 0
+    while exc is not None and seen < 20:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        # from a worker process: the chained cause is the remote traceback, as text
+        if type(exc).__name__ == "_RemoteTraceback" and "KeyboardInterrupt" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False

@@ -24,7 +24,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterable, Iterator
 
-from .errors import MeltcastError
+from .errors import MeltcastError, is_interrupt
 
 __all__ = ["LocalExecutor", "get_executor"]
 
@@ -69,39 +69,57 @@ class LocalExecutor:
         if self.workers == 1:
             for key, fn, args in tasks:
                 try:
-                    yield key, fn(*args), None
+                    res = fn(*args)
                 except Exception as exc:  # recorded, not raised: the campaign goes on
+                    if is_interrupt(exc):
+                        raise KeyboardInterrupt from None
                     yield key, None, _one_line(exc)
+                    continue
+                yield key, res, None
             return
-        pending = list(tasks)
         tries = {k: 0 for k, _, _ in tasks}
+        pending = list(tasks)
         while pending:
-            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(pending)), mp_context=_mp_context())
-            futs = {pool.submit(fn, *args): (key, fn, args) for key, fn, args in pending}
+            # A worker death breaks the whole pool and fails every task in flight, so the dead
+            # worker's task is not known. Tasks caught in a broken pool are retried one at a
+            # time in a pool of their own: an innocent one succeeds, the culprit dies again and
+            # is recorded as failed.
+            fresh = [t for t in pending if tries[t[0]] == 0]
+            suspects = [t for t in pending if tries[t[0]] > 0]
             pending = []
-            broken = False
-            try:
-                not_done = set(futs)
-                while not_done:
-                    done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
-                    for f in done:
-                        key, fn, args = futs[f]
-                        try:
-                            res = f.result()
-                        except BrokenProcessPool as exc:
-                            broken = True
-                            tries[key] += 1
-                            if tries[key] <= 1:
-                                pending.append((key, fn, args))
-                            else:
-                                yield key, None, f"worker died twice ({_one_line(exc)})"
-                            continue
-                        except Exception as exc:
-                            yield key, None, _one_line(exc)
-                            continue
-                        yield key, res, None
-            finally:
-                pool.shutdown(wait=not broken, cancel_futures=True)
+            batches = ([fresh] if fresh else []) + [[t] for t in suspects]
+            for batch in batches:
+                yield from self._run_pool(batch, tries, pending)
+        return
+
+    def _run_pool(self, batch, tries, pending):
+        pool = ProcessPoolExecutor(max_workers=min(self.workers, len(batch)), mp_context=_mp_context())
+        futs = {pool.submit(fn, *args): (key, fn, args) for key, fn, args in batch}
+        broken = False
+        try:
+            not_done = set(futs)
+            while not_done:
+                done, not_done = wait(not_done, return_when=FIRST_COMPLETED)
+                for f in done:
+                    key, fn, args = futs[f]
+                    try:
+                        res = f.result()
+                    except BrokenProcessPool as exc:
+                        broken = True
+                        tries[key] += 1
+                        if len(batch) > 1 or tries[key] <= 1:
+                            pending.append((key, fn, args))  # not yet known to be the culprit
+                        else:
+                            yield key, None, f"worker died twice ({_one_line(exc)})"
+                        continue
+                    except Exception as exc:
+                        if is_interrupt(exc):  # Ctrl-C reached the worker too: stop, record nothing
+                            raise KeyboardInterrupt from None
+                        yield key, None, _one_line(exc)
+                        continue
+                    yield key, res, None
+        finally:
+            pool.shutdown(wait=not broken, cancel_futures=True)
 
 
 class DaskExecutor:

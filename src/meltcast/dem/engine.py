@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..errors import MeltcastError
+from ..errors import MeltcastError, is_interrupt
 from . import kernels as K
 
 __all__ = ["Material", "Container", "BodyShape", "Simulation", "UnstableSimulationError", "rayleigh_time"]
@@ -465,7 +465,7 @@ class Simulation:
             except SystemError as exc:
                 # Ctrl-C inside compiled code surfaces as "returned a result with an exception
                 # set": give the caller the KeyboardInterrupt it means
-                if isinstance(exc.__cause__ or exc.__context__, KeyboardInterrupt):
+                if is_interrupt(exc):
                     raise KeyboardInterrupt from None
                 raise
             done += did
