@@ -19,7 +19,6 @@ fidelity runs (``benchmarks/results/fidelity.json``, from ``benchmarks/fidelity.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path

@@ -7,7 +7,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from meltcast.campaign import FIELDS, Dataset, Fidelity, design, reduced_classes, run_blend, run_campaign
+from meltcast.campaign import Dataset, Fidelity, design, reduced_classes, run_blend, run_campaign
 from meltcast.errors import DataError, MeltcastError
 from meltcast.executor import LocalExecutor, get_executor
 from meltcast.materials import HMX_CLASSES, Blend

@@ -124,7 +124,12 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
     if threads:
         import numba
 
+        before = numba.get_num_threads()
         numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+        try:  # a run in the caller's own process must not change its thread count
+            return run_blend(fractions, fidelity, seed, 0, version)
+        finally:
+            numba.set_num_threads(before)
     x = np.asarray(fractions, dtype=float)
     cls = fidelity.classes()
     blend = Blend(x, classes=cls)
@@ -172,7 +177,10 @@ class Dataset:
         """Every complete row (a torn last line is ignored), typed."""
         if not self.path.exists():
             return []
-        text = self.path.read_bytes().decode("utf-8", errors="replace")
+        return self._parse(self.path.read_bytes())
+
+    def _parse(self, data: bytes) -> list[dict]:
+        text = data.decode("utf-8", errors="replace")
         if not text:
             return []
         if not text.endswith("\n"):
@@ -201,9 +209,9 @@ class Dataset:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists() or self.path.stat().st_size == 0
         if not new:
-            self.rows()  # refuses a foreign file before touching it
             with open(self.path, "rb+") as f:
                 data = f.read()
+                self._parse(data)  # refuses a foreign or broken file before touching it
                 if not data.endswith(b"\n"):
                     f.truncate(data.rfind(b"\n") + 1)
         buf = io.StringIO()
@@ -247,6 +255,7 @@ class SQLDataset(Dataset):
         self.url, self.table, self.where = url, table, f"{url}#{table}"
         self.path = None
         self._engine = None
+        self._table = None
 
     def _meta(self):
         import sqlalchemy as sa
@@ -267,6 +276,8 @@ class SQLDataset(Dataset):
     def _ensure(self):
         import sqlalchemy as sa
 
+        if self._table is not None:  # checked (or created) once per object
+            return self._table
         md, tab = self._meta()
         try:
             insp = sa.inspect(self._engine)
@@ -280,6 +291,7 @@ class SQLDataset(Dataset):
             raise
         except Exception as exc:
             raise DataError(f"cannot open dataset database {self.url!r}: {str(exc).splitlines()[0]}") from None
+        self._table = tab
         return tab
 
     def rows(self) -> list[dict]:

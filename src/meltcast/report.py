@@ -166,11 +166,42 @@ class StudyView:
         return self.model.predict(np.atleast_2d(X), return_std=True)
 
     def grid(self, n: int = 41):
+        """Blends on a simplex grid with the model's mean and std (computed once per ``n``)."""
         from .simplex import SimplexMap
 
-        G = SimplexMap().grid(n)
-        m, s = self.phi(G)
-        return G, m, s
+        cache = self.__dict__.setdefault("_grids", {})
+        if n not in cache:
+            G = SimplexMap().grid(n)
+            cache[n] = (G, *self.phi(G))
+        return cache[n]
+
+    def solids_curves(self) -> list[tuple]:
+        """``(name, phi_m, w_max, w, mu_r)`` per curve blend: mu_r against the solids mass
+        fraction ``w`` at the study's shear rate, up to just below ``w_max`` (where it diverges)."""
+        from .rheology import max_feasible_solids
+
+        out = []
+        for name, x in self.curve_blends():
+            pm = float(self.phi(x)[0][0])
+            wmax = float(max_feasible_solids(pm, self.settings.get("convention") or "mass"))
+            w = np.linspace(0.2, wmax * (1 - 1e-4), 200)
+            out.append((name, pm, wmax, w, self._mu(w, np.full_like(w, pm), np.full_like(w, self.shear))))
+        return out
+
+    def shear_curves(self) -> list[tuple]:
+        """``(name, shear rates, mu_r)`` per curve blend at the study's solids content (NaN where
+        the blend cannot flow)."""
+        g = np.logspace(-1, 2, 60)
+        out = []
+        for name, x in self.curve_blends():
+            pm = float(self.phi(x)[0][0])
+            mu = self._mu(np.full_like(g, self.solids), np.full_like(g, pm), g)
+            out.append((name, g, np.where(np.isfinite(mu), mu, np.nan)))
+        return out
+
+    def objective_values(self) -> np.ndarray:
+        """Objective value of every completed trial (NaN where not finite)."""
+        return np.array([t.value if t.value is not None and math.isfinite(t.value) else np.nan for t in self.trials])
 
     def max_castable(self, mu_max: float):
         from .rheology import max_castable_solids
@@ -226,14 +257,9 @@ def fig_ternary(v: StudyView, what: str = "mean"):
 def fig_viscosity_solids(v: StudyView):
     import plotly.graph_objects as go
 
-    from .rheology import max_feasible_solids
-
     fig = go.Figure()
-    for i, (name, x) in enumerate(v.curve_blends()):
-        pm = float(v.phi(x)[0][0])
-        wmax = float(max_feasible_solids(pm, v.settings.get("convention") or "mass"))
-        w = np.linspace(0.2, wmax * (1 - 1e-4), 200)
-        fig.add_trace(go.Scatter(x=w, y=v._mu(w, np.full_like(w, pm), np.full_like(w, v.shear)), name=f"{name} (Phi_m {pm:.3f})",
+    for i, (name, pm, wmax, w, mu) in enumerate(v.solids_curves()):
+        fig.add_trace(go.Scatter(x=w, y=mu, name=f"{name} (Phi_m {pm:.3f})",
                                  line=dict(color=f"hsl({(i * 97) % 360},70%,45%)")))
         fig.add_vline(x=wmax, line=dict(dash="dot", color=f"hsl({(i * 97) % 360},70%,45%)"))
     fig.add_vline(x=v.solids, line=dict(color="grey"), annotation_text="study solids")
@@ -245,12 +271,9 @@ def fig_viscosity_solids(v: StudyView):
 def fig_viscosity_shear(v: StudyView):
     import plotly.graph_objects as go
 
-    g = np.logspace(-1, 2, 60)
     fig = go.Figure()
-    for name, x in v.curve_blends():
-        pm = float(v.phi(x)[0][0])
-        mu = v._mu(np.full_like(g, v.solids), np.full_like(g, pm), g)
-        fig.add_trace(go.Scatter(x=g, y=np.where(np.isfinite(mu), mu, np.nan), name=name))
+    for name, g, mu in v.shear_curves():
+        fig.add_trace(go.Scatter(x=g, y=mu, name=name))
     fig.update_layout(title=f"Relative viscosity at {v.solids:g} solids (mass)", xaxis_title="shear rate (1/s)",
                       yaxis_title="mu_r", xaxis_type="log", yaxis_type="log", height=450)
     return fig
@@ -259,7 +282,7 @@ def fig_viscosity_shear(v: StudyView):
 def fig_history(v: StudyView):
     import plotly.graph_objects as go
 
-    vals = np.array([t.value if t.value is not None and math.isfinite(t.value) else np.nan for t in v.trials])
+    vals = v.objective_values()
     num = [t.number for t in v.trials]
     minimize = v.settings.get("objective") != "packing"
     best = (np.fmin if minimize else np.fmax).accumulate(np.where(np.isnan(vals), np.inf if minimize else -np.inf, vals))
@@ -394,8 +417,6 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
     import matplotlib.pyplot as plt
     from matplotlib.tri import Triangulation
 
-    from .rheology import max_feasible_solids
-
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = []
@@ -425,16 +446,11 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
     plt.close(fig)
 
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
-    g = np.logspace(-1, 2, 60)
-    for i, (name, x) in enumerate(v.curve_blends()):
-        pm = float(v.phi(x)[0][0])
-        wmax = float(max_feasible_solids(pm, v.settings.get("convention") or "mass"))
-        w = np.linspace(0.2, wmax * (1 - 1e-4), 200)
-        axs[0].semilogy(w, v._mu(w, np.full_like(w, pm), np.full_like(w, v.shear)), color=f"C{i}",
-                        label=f"{name} (Phi_m {pm:.3f})")
+    for i, (name, pm, wmax, w, mu) in enumerate(v.solids_curves()):
+        axs[0].semilogy(w, mu, color=f"C{i}", label=f"{name} (Phi_m {pm:.3f})")
         axs[0].axvline(wmax, color=f"C{i}", ls=":")
-        mu = v._mu(np.full_like(g, v.solids), np.full_like(g, pm), g)
-        axs[1].loglog(g, np.where(np.isfinite(mu), mu, np.nan), color=f"C{i}", label=name)
+    for i, (name, g, mu) in enumerate(v.shear_curves()):
+        axs[1].loglog(g, mu, color=f"C{i}", label=name)
     axs[0].axvline(v.solids, color="grey", lw=0.8)
     axs[0].set_ylim(1, 1e6)
     axs[0].set_xlabel("solids (mass fraction)")
@@ -451,8 +467,7 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
     plt.close(fig)
 
     fig, axs = plt.subplots(1, 2, figsize=(12, 4))
-    vals = np.array([t.value if t.value is not None and math.isfinite(t.value) else np.nan for t in v.trials])
-    axs[0].plot([t.number for t in v.trials], vals, ".", ms=3)
+    axs[0].plot([t.number for t in v.trials], v.objective_values(), ".", ms=3)
     minimize = v.settings.get("objective") != "packing"
     if minimize:
         axs[0].set_yscale("log")

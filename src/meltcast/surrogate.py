@@ -72,10 +72,8 @@ def composition_features(X, transform: str = "barycentric", eps: float = 1e-3) -
 def pooled_replicate_variance(X, y, decimals: int = 6) -> tuple[float, int]:
     """Pooled within-blend variance of ``y`` over blends run more than once, and its degrees of
     freedom (0 if no blend has replicates)."""
-    X = np.round(np.asarray(X, float), decimals)
+    inv = _groups(np.asarray(X, float), decimals)
     y = np.asarray(y, float)
-    _, inv = np.unique(X, axis=0, return_inverse=True)
-    inv = inv.ravel()
     ss, dof = 0.0, 0
     for g in np.unique(inv):
         v = y[inv == g]

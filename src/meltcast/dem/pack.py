@@ -383,8 +383,7 @@ def pack(*, mono_mm: float | None = None, blend: Blend | str | None = None, n_pa
                               tol=tap_tol, window=tap_window, max_taps=max_taps, ke_ratio=ke_ratio,
                               max_steps=max_steps, history=history, margin=core_margin)
     pos_out = sim.pos.copy()
-    # volume-equivalent radius of each body's true shape (= the radius for spheres)
-    rad_out = np.cbrt(3.0 * sim.mass / (4.0 * math.pi * mat.density))
+    rad_out = _body_radii(sim)
     if bshapes is not None:
         # The DEM packs the sphere union, so phi counts the union's volume (the true shape's
         # times the template's volume ratio); phi of the true shapes is recorded beside it.
@@ -432,7 +431,7 @@ def _pour(sim: Simulation, pb, *, ke_ratio, t_min, t_max, max_steps, history):
     check = max(1, int(round(0.01 / sim.dt)))
     scale_ke = sim.energy_scale()
     e0 = sim.kinetic_energy() + sim.potential_energy()
-    r_eq = np.cbrt(3.0 * sim.mass / (4.0 * math.pi * sim.material.density))
+    r_eq = _body_radii(sim)
     releasable = max(e0 - float(np.sum(sim.mass * sim.gravity * r_eq)), 1e-300)
     t_end = sim.time + t_max
     t_begin = sim.time
@@ -449,12 +448,16 @@ def _pour(sim: Simulation, pb, *, ke_ratio, t_min, t_max, max_steps, history):
             break
 
 
+def _body_radii(sim) -> np.ndarray:
+    """Volume-equivalent radius of each body's true shape (the radius, for spheres)."""
+    return np.cbrt(3.0 * sim.mass / (4.0 * math.pi * sim.material.density))
+
+
 def _tap(sim, pb, cont, *, intensity, frequency, tol, window, max_taps, ke_ratio, max_steps, history, margin):
     omega = 2 * math.pi * frequency
     amp = intensity * sim.gravity / omega**2
     cycle = max(1, int(round(1.0 / frequency / sim.dt)))
-    # one volume-equivalent radius per body (spheres: their radius; clumps: of the true shape)
-    rad = np.cbrt(3.0 * sim.mass / (4.0 * math.pi * sim.material.density))
+    rad = _body_radii(sim)
     phis = [measure(sim.pos, rad, cont, margin=margin)[0]]
     n = 0
     for n in range(1, max_taps + 1):
