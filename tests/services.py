@@ -54,7 +54,7 @@ class Postgres:
         self._run([str(self.bin / "pg_ctl"), "-D", str(data), "-w", "-l", str(self.dir / "log"), "-o",
                    f"-h 127.0.0.1 -p {self.port} -k {self.dir}", "start"])
         self._run([str(self.bin / "createdb"), "-h", "127.0.0.1", "-p", str(self.port), "-U", "meltcast", "meltcast"])
-        self.url = f"postgresql+psycopg2://meltcast@127.0.0.1:{self.port}/meltcast"
+        self.url = f"postgresql://meltcast@127.0.0.1:{self.port}/meltcast"  # as the README writes it
 
     def _run(self, cmd):
         p = subprocess.run(self.as_user + cmd, capture_output=True, text=True)

@@ -155,7 +155,12 @@ def test_surrogate_cli_fits_cross_validates_and_saves(tmp_path, cli_env):
     p = json.loads(out.stdout)
     assert p["model"] == "gp" and p["std"] > 0
     assert p["phi_m"] == pytest.approx(float(m.predict(np.array([[0.5, 0.3, 0.2]]))[0]), rel=1e-9)
-    empty = tmp_path / "e.csv"
-    out = subprocess.run([script("meltcast"), "surrogate", "--dataset", str(empty)], capture_output=True, text=True,
-                         env=cli_env)
+    empty = Dataset(tmp_path / "e.csv")
+    empty.append({"S-3": 1.0, "S-2": 0.0, "S-1": 0.0, "fidelity": "campaign", "seed": 1, "status": "failed",
+                  "error": "x", "version": "test"})
+    out = subprocess.run([script("meltcast"), "surrogate", "--dataset", str(empty.path)], capture_output=True,
+                         text=True, env=cli_env)
     assert out.returncode == 2 and "no successful runs" in out.stderr
+    out = subprocess.run([script("meltcast"), "surrogate", "--dataset", str(tmp_path / "none.csv")],
+                         capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 2 and "does not exist" in out.stderr and out.stderr.count("\n") == 1

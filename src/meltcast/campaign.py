@@ -234,6 +234,8 @@ class Dataset:
 
     def training_data(self, fidelity: str = "campaign") -> tuple[np.ndarray, np.ndarray]:
         """``X (n, 3)`` mass fractions and ``y (n,)`` transferred Phi_m of the successful runs."""
+        if self.path is not None and not self.path.exists():
+            raise DataError(f"dataset {self.path} does not exist")
         rows = [r for r in self.rows() if r["status"] == "ok" and r["fidelity"] == fidelity
                 and math.isfinite(r["phi_m"])]
         if not rows:
@@ -263,6 +265,9 @@ class SQLDataset(Dataset):
         if self._engine is None:
             try:
                 self._engine = sa.create_engine(self.url)
+            except ModuleNotFoundError as exc:
+                raise DataError(f"cannot open dataset database {self.url!r}: no driver ({exc.name}); "
+                                f"for PostgreSQL pip install 'meltcast[postgres]'") from None
             except Exception as exc:
                 raise DataError(f"cannot open dataset database {self.url!r}: {str(exc).splitlines()[0]}") from None
         md = sa.MetaData()

@@ -91,7 +91,7 @@ def _run_optimize(a) -> int:
 
     model = _phi_model(a)
     executor = None
-    if a.verify:
+    if a.verify > 0:  # a bad --verify is refused by optimize itself
         from .executor import get_executor
 
         executor = get_executor(a.scheduler, a.workers or min(a.verify, 2))
