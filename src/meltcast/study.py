@@ -152,6 +152,9 @@ def default_storage(study: str, root: Path | str | None = None) -> str:
     return f"sqlite:///{(root / 'studies' / f'{safe}.db').as_posix()}"
 
 
+_SCHEMA_RACE = re.compile(r"duplicate key|already exists|UNIQUE constraint failed|database is locked", re.I)
+
+
 def _open_storage(url: str):
     import optuna
 
@@ -178,24 +181,31 @@ def _open_storage(url: str):
         import inspect
         import warnings
 
-        from optuna.storages import RetryFailedTrialCallback
+        try:  # Optuna >= 4.9 names it RetryHeartbeatStaleTrialCallback (the old name is deprecated)
+            from optuna.storages import RetryHeartbeatStaleTrialCallback as Retry
+        except ImportError:
+            from optuna.storages import RetryFailedTrialCallback as Retry
 
         cb = "heartbeat_stale_trial_callback"  # Optuna >= 4.9; failed_trial_callback before
         if cb not in inspect.signature(optuna.storages.RDBStorage).parameters:
             cb = "failed_trial_callback"
-        kw = {"heartbeat_interval": 60, "grace_period": 180, cb: RetryFailedTrialCallback(max_retry=1)}
-        warnings.filterwarnings("ignore", message=".*heartbeat_interval.*", category=optuna.exceptions.ExperimentalWarning)
+        warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning,
+                                message=".*(heartbeat|RetryHeartbeatStaleTrialCallback).*")
+        kw = {"heartbeat_interval": 60, "grace_period": 180, cb: Retry(max_retry=1)}
     last = None
-    for attempt in range(3):  # processes starting together race to create the schema: retry
+    for attempt in range(5):
+        # Processes (or a reader) opening a new storage together race to create its schema: the
+        # loser sees a duplicate key / UNIQUE constraint / "already exists" / a locked SQLite file.
+        # The winner's schema is complete once committed, so opening again succeeds.
         try:
             return optuna.storages.RDBStorage(url, **kw)
         except Exception as exc:  # optuna/sqlalchemy raise many types; all mean "cannot open"
             last = exc
-            if url.startswith("sqlite") or "duplicate key" not in str(exc) and "already exists" not in str(exc):
+            if not _SCHEMA_RACE.search(str(exc)):
                 break
             import time
 
-            time.sleep(0.5 * (attempt + 1))
+            time.sleep(0.3 * (attempt + 1))
     msg = str(last).splitlines()[0] if str(last) else type(last).__name__
     raise StudyError(f"cannot open storage {url!r}: {msg}") from None
 
