@@ -59,6 +59,42 @@ def test_leave_one_out_finds_the_true_form(form):
     assert np.allclose(m.predict(X), y, atol=1e-9)
 
 
+def _smooth_departure(X):
+    # a departure no parametric form holds: a bump centred on the middle of the simplex
+    return -0.03 + 0.04 * np.exp(-np.sum((X - [0.5, 0.3, 0.2]) ** 2, axis=1) / (2 * 0.15**2))
+
+
+def _simplex_points(n, seed):
+    return np.random.default_rng(seed).dirichlet([2.0, 2.0, 2.0], size=n)
+
+
+def test_gp_form_is_chosen_for_a_smooth_departure_and_predicts_held_out_blends():
+    X = _simplex_points(15, 1)
+    s = CPMModel().predict(X)
+    noise = np.random.default_rng(2).normal(0, 0.002, X.shape[0])
+    m = CalibratedModel(CPMModel(), noise=0.002).fit(X, s + _smooth_departure(X) + noise)
+    assert m.form_ == "gp" and m.loo_["gp"] < min(m.loo_[f] for f in ("bias", "affine", "fines"))
+    T = _simplex_points(200, 3)
+    T = T[np.min(np.linalg.norm(T[:, None] - X[None], axis=2), axis=1) < 0.25]  # inside the data
+    truth = CPMModel().predict(T) + _smooth_departure(T)
+    mean, sd = m.predict(T, return_std=True)
+    bias_only = CalibratedModel(CPMModel(), form="bias").fit(X, s + _smooth_departure(X) + noise)
+    rmse = np.sqrt(np.mean((mean - truth) ** 2))
+    assert rmse < 0.5 * np.sqrt(np.mean((bias_only.predict(T) - truth) ** 2))
+    assert np.sqrt(np.mean(((mean - truth) / sd) ** 2)) < 2.0  # its std is honest where it has data
+
+
+def test_gp_form_std_grows_away_from_the_measurements():
+    X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3]])
+    y = CPMModel().predict(X) + np.array([0.02, 0.03, -0.01])
+    m = CalibratedModel(CPMModel(), form="gp").fit(X, y)
+    _, sd_near = m.predict(X, return_std=True)
+    _, sd_far = m.predict(np.array([[0.05, 0.05, 0.9]]), return_std=True)
+    assert np.all(sd_near < 0.8 * sd_far[0])
+    assert np.allclose(m.predict(X), y, atol=3 * m.noise)  # close to the measurements, not exact
+    assert m.describe()["gp"]["length_scale"] in (0.1, 0.15, 0.2, 0.3, 0.5, 1.0)
+
+
 def test_std_includes_the_calibration_error():
     X, y = _synthetic("fines")
     y = y + np.array([0.004, -0.003, 0.002, -0.004, 0.001])
@@ -82,7 +118,7 @@ def test_predict_cli_with_calibration(tmp_path, cli_env):
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
     assert 0.7 < d["phi_m"] < 0.9 and d["std"] > 0
-    assert d["calibration"]["form"] in ("bias", "affine", "fines")
+    assert d["calibration"]["form"] in ("bias", "affine", "fines", "gp")
     bad = _write(tmp_path, "x,y\n1,2\n", "bad.csv")
     out = subprocess.run([script("meltcast"), "predict", "--blend", "G-5", "--calibration", str(bad)],
                          capture_output=True, text=True, env=cli_env)

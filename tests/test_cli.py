@@ -101,8 +101,11 @@ def test_kappa_zero_optimises_the_mean_and_bad_kappa_is_refused(in_tmp, capsys):
 def test_calibrated_optimize(in_tmp, capsys):
     (in_tmp / "m.csv").write_text("S-3,S-2,S-1,phi_m\n0.4,0.5,0.1,0.7932\n0.5,0.3,0.2,0.8293\n0.6,0.1,0.3,0.7981\n")
     res = run_json(capsys, ["optimize", "--calibration", "m.csv", "--trials", "20", "--json"])
-    assert res["model"] == "gp+cal" and res["model_settings"]["form"] in ("bias", "affine", "fines")
+    assert res["model"] == "gp+cal" and res["model_settings"]["form"] in ("bias", "affine", "fines", "gp")
     assert len(res["model_settings"]["measurements"]) == 3
+    res = run_json(capsys, ["optimize", "--calibration", "m.csv", "--calibration-form", "bias", "--trials", "20",
+                            "--study", "cal-bias", "--json"])
+    assert res["model_settings"]["form"] == "bias"
 
 
 def test_bounds_are_respected(in_tmp, capsys):
@@ -130,6 +133,7 @@ BAD = [
     (["--storage", "sqlite:////no/such/dir/x.db"], "does not exist"),
     (["--storage", "nosuchdb://x"], "cannot open storage"),
     (["--model", "dem"], "unknown Phi_m model"),
+    (["--calibration-form", "gp"], "--calibration-form gp needs --calibration CSV"),
 ]
 
 

@@ -45,6 +45,8 @@ def _add_optimize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
     p.add_argument("--calibration", default=None, metavar="CSV",
                    help="measured Phi_m (header S-3,S-2,S-1,phi_m) to calibrate the model to")
+    p.add_argument("--calibration-form", default="auto", choices=("auto", "bias", "affine", "fines", "gp"),
+                   help="correction to the measurements (default auto: the lowest leave-one-out error)")
     p.add_argument("--kappa", type=_fraction, default=1.0,
                    help="optimise Phi_m - kappa*std, the lower confidence bound (default 1; 0: the mean)")
     p.add_argument("--verify", type=int, default=0, metavar="K",
@@ -175,6 +177,8 @@ def _phi_model(a):
     if surrogate and name != "gp":
         raise MeltcastError(f"--surrogate applies to --model gp, not {a.model!r}")
     measured = None
+    if getattr(a, "calibration_form", "auto") != "auto" and not getattr(a, "calibration", None):
+        raise MeltcastError(f"--calibration-form {a.calibration_form} needs --calibration CSV")
     if getattr(a, "calibration", None):
         from .calibration import load_measured_csv
 
@@ -183,7 +187,8 @@ def _phi_model(a):
     if measured is not None:
         from .calibration import CalibratedModel
 
-        model = CalibratedModel(model).fit(*measured, source=str(a.calibration))
+        form = getattr(a, "calibration_form", "auto")
+        model = CalibratedModel(model, form=form).fit(*measured, source=str(a.calibration))
     return model
 
 
@@ -225,7 +230,8 @@ def _run_predict(a) -> int:
     phi_m, std = model.predict(blend.mass_fractions[None, :], return_std=True)
     out = {"blend": blend.as_dict(), "phi_m": float(phi_m[0]), "std": float(std[0]), "model": model.name}
     if a.calibration:
-        out["calibration"] = {k: model.describe()[k] for k in ("form", "coef", "loo_rmse", "source")}
+        d = model.describe()
+        out["calibration"] = {k: d[k] for k in ("form", "coef", "loo_rmse", "source", "gp") if k in d}
     if a.solids is not None:
         out.update(solids=a.solids, shear=a.shear, convention=a.convention,
                    mu_r=relative_viscosity(a.solids, float(phi_m[0]), a.shear, convention=a.convention))
@@ -310,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
     pp.add_argument("--calibration", default=None, metavar="CSV",
                     help="measured Phi_m (header S-3,S-2,S-1,phi_m) to calibrate the model to")
+    pp.add_argument("--calibration-form", default="auto", choices=("auto", "bias", "affine", "fines", "gp"),
+                    help="correction to the measurements (default auto: the lowest leave-one-out error)")
     pp.add_argument("--solids", type=_fraction, default=None, help="also give mu_r at this solids mass fraction")
     pp.add_argument("--shear", type=_fraction, default=10.0)
     pp.add_argument("--convention", default="mass", choices=("mass", "volume"))

@@ -111,7 +111,8 @@ def _model_from_settings(ms: dict):
         rows = ms.get("measurements", [])
         X = np.array([[r[c.name] for c in HMX_CLASSES] for r in rows])
         y = np.array([r["phi_m"] for r in rows])
-        return CalibratedModel(base, form=ms.get("form", "auto")).fit(X, y, source=ms.get("source", ""))
+        kw = {"noise": ms["gp"]["noise"]} if "gp" in ms else {}
+        return CalibratedModel(base, form=ms.get("form", "auto"), **kw).fit(X, y, source=ms.get("source", ""))
     if name == "gp":
         p = ms.get("path")
         return get_model("gp", path=None if p in (None, "") or str(p).startswith("shipped:") else p)
@@ -343,7 +344,9 @@ def study_note(v: StudyView) -> str:
                      f"{base.get('version', '?')}), CV RMSE {base.get('cv_rmse', float('nan')):.4f}")
     if "form" in ms:
         lines.append(f"- calibrated to {len(ms.get('measurements', []))} measurements ({ms.get('source')}), "
-                     f"form `{ms['form']}`, LOO RMSE {ms.get('loo_rmse', {}).get(ms['form'], float('nan')):.4f}")
+                     f"form `{ms['form']}`, LOO RMSE {ms.get('loo_rmse', {}).get(ms['form'], float('nan')):.4f}"
+                     + (f" (GP on residuals, length scale {ms['gp']['length_scale']:g} in mass fraction)"
+                        if "gp" in ms else ""))
     x = bt["blend"]
     std = f" ± {bt['phi_std']:.4f}" if "phi_std" in bt else ""
     mu = bt.get("mu_r")

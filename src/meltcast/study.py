@@ -231,6 +231,7 @@ def optimize(
     polish: bool = True,
     kappa: float = DEFAULT_KAPPA,
     calibration: str | Path | None = None,
+    calibration_form: str = "auto",
     verify: int = 0,
     dataset: str | Path | None = None,
     executor=None,
@@ -272,6 +273,9 @@ def optimize(
     calibration : path, optional
         CSV of measured Phi_m (``S-3,S-2,S-1,phi_m``): the model is calibrated to it
         (:mod:`meltcast.calibration`).
+    calibration_form : str
+        The correction's form: ``auto`` (lowest leave-one-out error), ``bias``, ``affine``,
+        ``fines`` or ``gp``.
     verify : int
         Verify the best ``verify`` distinct blends by direct DEM (module docstring).
     dataset : path, optional
@@ -326,7 +330,7 @@ def optimize(
         from .calibration import CalibratedModel, load_measured_csv
 
         Xc, yc = load_measured_csv(calibration)
-        phi_model = CalibratedModel(phi_model).fit(Xc, yc, source=str(calibration))
+        phi_model = CalibratedModel(phi_model, form=calibration_form).fit(Xc, yc, source=str(calibration))
     names = [c.name for c in phi_model.classes]
     bounds = {k: (float(v[0]), float(v[1])) for k, v in (bounds or {}).items()}
     for k in bounds:
