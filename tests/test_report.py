@@ -120,9 +120,10 @@ def test_dashboard_command_serves_on_loopback(saved_study, cli_env):
     p = subprocess.Popen([script("meltcast"), "dashboard", str(db), "--port", str(port)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=cli_env)
     try:
-        for _ in range(100):
+        deadline = time.time() + 90  # generous: a loaded CI machine starts Python slowly
+        while time.time() < deadline and p.poll() is None:
             try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=2) as r:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=5) as r:
                     d = json.loads(r.read())
                 break
             except OSError:
