@@ -123,3 +123,14 @@ def test_predict_cli_with_calibration(tmp_path, cli_env):
     out = subprocess.run([script("meltcast"), "predict", "--blend", "G-5", "--calibration", str(bad)],
                          capture_output=True, text=True, env=cli_env)
     assert out.returncode == 2 and out.stderr.count("\n") == 1 and "header" in out.stderr
+
+
+def test_optimize_api_calibrates_from_a_csv(tmp_path):
+    from meltcast.study import optimize
+
+    p = _write(tmp_path, MEASURED)
+    res = optimize(0.7, 10.0, model="cpm", trials=15, calibration=p, calibration_form="fines",
+                   storage=f"sqlite:///{tmp_path / 's.db'}", study="cal", polish=False, annotate=False)
+    cal = CalibratedModel.from_csv(CPMModel(), p, "fines")
+    assert res.model_settings["form"] == "fines" and res.model_settings["source"] == str(p)
+    assert res.phi_m == pytest.approx(float(cal.predict(res.blend.mass_fractions[None, :])[0]))

@@ -192,6 +192,13 @@ class CalibratedModel(PhiModel):
         self.classes = base.classes
         self.name = f"{base.name}+cal"
 
+    @classmethod
+    def from_csv(cls, base: PhiModel, path: str | Path, form: str = "auto", measured=None) -> "CalibratedModel":
+        """Calibrate ``base`` to the measurement CSV at ``path`` (``measured``: its already
+        loaded ``(X, y)``, when the caller read it first to fail early)."""
+        X, y = load_measured_csv(path) if measured is None else measured
+        return cls(base, form=form).fit(X, y, source=str(path))
+
     def fit(self, X, y, source: str = "") -> "CalibratedModel":
         X = self._check_X(X)
         y = np.asarray(y, float)

@@ -187,8 +187,7 @@ def _phi_model(a):
     if measured is not None:
         from .calibration import CalibratedModel
 
-        form = getattr(a, "calibration_form", "auto")
-        model = CalibratedModel(model, form=form).fit(*measured, source=str(a.calibration))
+        model = CalibratedModel.from_csv(model, a.calibration, getattr(a, "calibration_form", "auto"), measured)
     return model
 
 

@@ -327,10 +327,9 @@ def optimize(
         raise MeltcastError(f"verify {verify!r} must be a whole number >= 0")
     phi_model = get_model(model) if isinstance(model, str) else model
     if calibration is not None:
-        from .calibration import CalibratedModel, load_measured_csv
+        from .calibration import CalibratedModel
 
-        Xc, yc = load_measured_csv(calibration)
-        phi_model = CalibratedModel(phi_model, form=calibration_form).fit(Xc, yc, source=str(calibration))
+        phi_model = CalibratedModel.from_csv(phi_model, calibration, calibration_form)
     names = [c.name for c in phi_model.classes]
     bounds = {k: (float(v[0]), float(v[1])) for k, v in (bounds or {}).items()}
     for k in bounds:
