@@ -5,6 +5,8 @@ import subprocess
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from meltcast.calibration import CalibratedModel, load_measured_csv
 from meltcast.errors import DataError
@@ -134,3 +136,17 @@ def test_optimize_api_calibrates_from_a_csv(tmp_path):
     cal = CalibratedModel.from_csv(CPMModel(), p, "fines")
     assert res.model_settings["form"] == "fines" and res.model_settings["source"] == str(p)
     assert res.phi_m == pytest.approx(float(cal.predict(res.blend.mass_fractions[None, :])[0]))
+
+
+@settings(max_examples=15, deadline=None)
+@given(shift=st.floats(-0.05, 0.05), perm=st.permutations(range(5)))
+def test_gp_form_is_shift_equivariant_and_ignores_row_order(shift, perm):
+    X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3], [0.3, 0.3, 0.4], [0.7, 0.2, 0.1]])
+    y = CPMModel().predict(X) + _smooth_departure(X)
+    T = _simplex_points(20, 5)
+    a = CalibratedModel(CPMModel(), form="gp").fit(X, y)
+    b = CalibratedModel(CPMModel(), form="gp").fit(X[list(perm)], y[list(perm)] + shift)
+    ma, sa = a.predict(T, return_std=True)
+    mb, sb = b.predict(T, return_std=True)
+    assert b.gp_length_ == a.gp_length_
+    assert np.allclose(mb, ma + shift, atol=1e-9) and np.allclose(sb, sa, atol=1e-9)
