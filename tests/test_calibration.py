@@ -150,3 +150,17 @@ def test_gp_form_is_shift_equivariant_and_ignores_row_order(shift, perm):
     mb, sb = b.predict(T, return_std=True)
     assert b.gp_length_ == a.gp_length_
     assert np.allclose(mb, ma + shift, atol=1e-9) and np.allclose(sb, sa, atol=1e-9)
+
+
+def test_one_measurement_gives_strict_json_and_at_least_the_measurement_std(tmp_path, cli_env):
+    p = _write(tmp_path, "S-3,S-2,S-1,phi_m\n0.5,0.3,0.2,0.8293\n")
+    out = subprocess.run([script("meltcast"), "predict", "--blend", "G-1", "--model", "cpm", "--calibration", str(p),
+                          "--json"], capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 0, out.stderr
+
+    def refuse(c):
+        raise ValueError(f"not JSON: {c}")
+
+    d = json.loads(out.stdout, parse_constant=refuse)
+    assert d["calibration"]["form"] == "bias" and d["calibration"]["loo_rmse"] == {"bias": None}
+    assert d["std"] >= 0.005  # one measurement cannot make the prediction surer than it is

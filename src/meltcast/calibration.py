@@ -27,7 +27,7 @@ Measured CSV: header ``S-3,S-2,S-1,phi_m``, one blend a row, mass fractions summ
 The calibrated prediction's variance is the base model's plus the calibration's. For the
 parametric forms that is the residual variance left by the chosen form (its LOO mean squared
 error, which counts both the scatter of measurements about the corrected model and the
-uncertainty of the fitted correction); for ``gp`` it is the kriging variance (including the
+uncertainty of the fitted correction), never less than one measurement's variance; for ``gp`` it is the kriging variance (including the
 uncertainty of ``a``) plus the measurement noise, so it is the spread of a new *measurement*.
 """
 
@@ -236,8 +236,9 @@ class CalibratedModel(PhiModel):
             self.state_ = self.coef_ = _fit(self.form_, s, X, y)
             resid = y - _apply(self.form_, self.coef_, s, X)
             loo = self.loo_.get(self.form_, math.inf)
-            # variance of the correction: its LOO error where defined, else the residual scatter
-            self.var_ = loo**2 if math.isfinite(loo) else float(np.mean(resid**2))
+            # variance of the correction: its LOO error where defined, else the residual scatter;
+            # never below one measurement's variance (one or two measurements say little)
+            self.var_ = max(loo**2 if math.isfinite(loo) else float(np.mean(resid**2)), self.noise**2)
         self.X_, self.y_, self.source_ = X, y, source
         return self
 
@@ -261,7 +262,8 @@ class CalibratedModel(PhiModel):
 
     def describe(self) -> dict:
         d = {"name": self.name, "base": self.base.describe(), "form": self.form_,
-             "coef": [float(c) for c in self.coef_], "loo_rmse": self.loo_,
+             "coef": [float(c) for c in self.coef_],
+             "loo_rmse": {f: (v if math.isfinite(v) else None) for f, v in self.loo_.items()},  # None: undefined
              "measurements": [{**{c.name: float(v) for c, v in zip(HMX_CLASSES, x)}, "phi_m": float(p)}
                               for x, p in zip(self.X_, self.y_)], "source": self.source_}
         if self.form_ == "gp":

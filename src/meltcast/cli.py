@@ -237,7 +237,13 @@ def _run_predict(a) -> int:
     if a.json:
         print(json.dumps(out, indent=2))
     else:
-        line = f"{blend}: Phi_m = {out['phi_m']:.4f} +- {out['std']:.4f} ({model.name})"
+        name = model.name
+        if "calibration" in out:
+            c = out["calibration"]
+            loo = c["loo_rmse"][c["form"]]
+            name += f", calibrated: {c['form']}, " + (f"leave-one-out RMSE {loo:.4f}" if loo is not None else
+                                                    "one measurement: no leave-one-out error")
+        line = f"{blend}: Phi_m = {out['phi_m']:.4f} +- {out['std']:.4f} ({name})"
         if "mu_r" in out:
             line += f", mu_r = {out['mu_r']:,.1f} at {a.solids:g} solids, {a.shear:g} 1/s"
         print(line)

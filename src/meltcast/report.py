@@ -36,6 +36,11 @@ __all__ = ["open_study", "StudyView", "write_html", "write_pngs", "study_note"]
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
+def _num(v) -> float:
+    """A stored number, or nan where it was undefined (stored as null)."""
+    return float("nan") if v is None else float(v)
+
+
 def _sqlite_files(folder: Path) -> list[Path]:
     return sorted(folder.glob("*.db"), key=lambda p: p.stat().st_mtime, reverse=True)
 
@@ -344,7 +349,7 @@ def study_note(v: StudyView) -> str:
                      f"{base.get('version', '?')}), CV RMSE {base.get('cv_rmse', float('nan')):.4f}")
     if "form" in ms:
         lines.append(f"- calibrated to {len(ms.get('measurements', []))} measurements ({ms.get('source')}), "
-                     f"form `{ms['form']}`, LOO RMSE {ms.get('loo_rmse', {}).get(ms['form'], float('nan')):.4f}"
+                     f"form `{ms['form']}`, LOO RMSE {_num(ms.get('loo_rmse', {}).get(ms['form'])):.4f}"
                      + (f" (GP on residuals, length scale {ms['gp']['length_scale']:g} in mass fraction)"
                         if "gp" in ms else ""))
     x = bt["blend"]
