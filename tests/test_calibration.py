@@ -164,3 +164,21 @@ def test_one_measurement_gives_strict_json_and_at_least_the_measurement_std(tmp_
     d = json.loads(out.stdout, parse_constant=refuse)
     assert d["calibration"]["form"] == "bias" and d["calibration"]["loo_rmse"] == {"bias": None}
     assert d["std"] >= 0.005  # one measurement cannot make the prediction surer than it is
+
+
+def test_cli_offers_exactly_the_calibration_forms():
+    from meltcast.calibration import FORMS
+    from meltcast.cli import CALIBRATION_FORMS
+
+    assert CALIBRATION_FORMS == ("auto", *FORMS)
+
+
+def test_a_study_rebuilds_its_calibration_with_the_same_noise():
+    from meltcast.report import _model_from_settings
+
+    X, y = _synthetic("bias")
+    m = CalibratedModel(CPMModel(), form="bias", noise=0.02).fit(X, y)  # noise above the LOO error
+    again = _model_from_settings(m.describe())
+    T = _simplex_points(5, 7)
+    assert np.allclose(again.predict(T, return_std=True), m.predict(T, return_std=True))
+    assert m.predict(T, return_std=True)[1].min() >= 0.02

@@ -118,11 +118,11 @@ def _gp_fit(ell: float, noise: float, X, r, sd) -> dict:
     K = amp2 * _matern52(X, X, ell) + np.diag(noise**2 + sd**2)
     L = np.linalg.cholesky(K)
     Ki = lambda v: np.linalg.solve(L.T, np.linalg.solve(L, v))  # noqa: E731
-    one = np.ones(n)
-    Ki1 = Ki(one)
-    a = float(one @ Ki(r) / (one @ Ki1))
+    Ki1 = Ki(np.ones(n))
+    s11 = float(Ki1.sum())
+    a = float(Ki1 @ r) / s11  # GLS constant: 1'K^-1 r / 1'K^-1 1 (K symmetric)
     return {"ell": ell, "amp2": amp2, "noise": noise, "a": a, "X": X, "alpha": Ki(r - a), "L": L,
-            "Ki1": Ki1, "s11": float(one @ Ki1)}
+            "Ki1": Ki1, "s11": s11}
 
 
 def _gp_predict(st: dict, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -144,8 +144,6 @@ def _fit(form, s, X, y, sd=None, ell=None, noise=MEASUREMENT_STD):
 
 
 def _apply(form, coef, s, X):
-    if form == "gp":
-        return s + _gp_predict(coef, X)[0]
     A, off = _design(form, s, X)
     return off + A @ coef
 
@@ -161,9 +159,12 @@ def _loo(form, s, X, y, sd=None, ell=None, noise=MEASUREMENT_STD) -> tuple[float
         if m.sum() < _MIN_N[form] - 1 or (form != "gp" and m.sum() < _design(form, s[m], X[m])[0].shape[1]):
             return math.inf, [], []
         coef = _fit(form, s[m], X[m], y[m], sd[m], ell, noise)
-        pred.append(float(_apply(form, coef, s[i:i + 1], X[i:i + 1])[0]))
-        if form == "gp":  # the held-out blend's predicted std, to judge the std by LOO too
-            stds.append(float(np.sqrt(sd[i] ** 2 + _gp_predict(coef, X[i:i + 1])[1][0])))
+        if form == "gp":  # with the held-out blend's predicted std, to judge the std by LOO too
+            corr, var = _gp_predict(coef, X[i:i + 1])
+            pred.append(float(s[i] + corr[0]))
+            stds.append(float(np.sqrt(sd[i] ** 2 + var[0])))
+        else:
+            pred.append(float(_apply(form, coef, s[i:i + 1], X[i:i + 1])[0]))
     return float(np.sqrt(np.mean(np.square(np.array(pred) - y)))), pred, stds
 
 
@@ -177,8 +178,8 @@ class CalibratedModel(PhiModel):
         ``auto`` (default): the form with the lowest LOO error among those the number of
         measurements allows (ties go to the simpler form).
     noise : float
-        Standard deviation of one measurement (Phi_m units), used by the ``gp`` form
-        (default :data:`MEASUREMENT_STD`).
+        Standard deviation of one measurement (Phi_m units): the ``gp`` form's noise and the
+        floor of every form's added std (default :data:`MEASUREMENT_STD`).
     """
 
     def __init__(self, base: PhiModel, form: str = "auto", noise: float = MEASUREMENT_STD):
@@ -264,11 +265,12 @@ class CalibratedModel(PhiModel):
         d = {"name": self.name, "base": self.base.describe(), "form": self.form_,
              "coef": [float(c) for c in self.coef_],
              "loo_rmse": {f: (v if math.isfinite(v) else None) for f, v in self.loo_.items()},  # None: undefined
+             "noise": self.noise,
              "measurements": [{**{c.name: float(v) for c, v in zip(HMX_CLASSES, x)}, "phi_m": float(p)}
                               for x, p in zip(self.X_, self.y_)], "source": self.source_}
         if self.form_ == "gp":
             d["gp"] = {"length_scale": self.gp_length_, "amplitude": math.sqrt(self.state_["amp2"]),
-                       "noise": self.noise, "loo_z_rms": self.gp_loo_z_,
+                       "loo_z_rms": self.gp_loo_z_,
                        "variance_scale": self.gp_var_scale_, "loo_rmse_by_length_scale": {str(e): r[0] for e, r in self.gp_loo_.items()}}
         else:
             d["std_added"] = math.sqrt(self.var_)

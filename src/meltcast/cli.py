@@ -34,6 +34,17 @@ def _fraction(text: str) -> float:
     return v
 
 
+#: ``auto`` and :data:`meltcast.calibration.FORMS` (spelt out: the parser must not import numpy).
+CALIBRATION_FORMS = ("auto", "bias", "affine", "fines", "gp")
+
+
+def _add_calibration_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--calibration", default=None, metavar="CSV",
+                   help="measured Phi_m (header S-3,S-2,S-1,phi_m) to calibrate the model to")
+    p.add_argument("--calibration-form", default="auto", choices=CALIBRATION_FORMS,
+                   help="correction to the measurements (default auto: the lowest leave-one-out error)")
+
+
 def _add_optimize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solids", type=_fraction, default=0.7,
                    help="solids content, mass fraction of the suspension in (0, 1) (default 0.7)")
@@ -43,10 +54,7 @@ def _add_optimize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="gp",
                    help="Phi_m model: gp (default: the DEM surrogate shipped with meltcast), cpm or farr-groot")
     p.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
-    p.add_argument("--calibration", default=None, metavar="CSV",
-                   help="measured Phi_m (header S-3,S-2,S-1,phi_m) to calibrate the model to")
-    p.add_argument("--calibration-form", default="auto", choices=("auto", "bias", "affine", "fines", "gp"),
-                   help="correction to the measurements (default auto: the lowest leave-one-out error)")
+    _add_calibration_args(p)
     p.add_argument("--kappa", type=_fraction, default=1.0,
                    help="optimise Phi_m - kappa*std, the lower confidence bound (default 1; 0: the mean)")
     p.add_argument("--verify", type=int, default=0, metavar="K",
@@ -177,9 +185,9 @@ def _phi_model(a):
     if surrogate and name != "gp":
         raise MeltcastError(f"--surrogate applies to --model gp, not {a.model!r}")
     measured = None
-    if getattr(a, "calibration_form", "auto") != "auto" and not getattr(a, "calibration", None):
+    if a.calibration_form != "auto" and not a.calibration:
         raise MeltcastError(f"--calibration-form {a.calibration_form} needs --calibration CSV")
-    if getattr(a, "calibration", None):
+    if a.calibration:
         from .calibration import load_measured_csv
 
         measured = load_measured_csv(a.calibration)  # a bad file fails before any model loads
@@ -187,7 +195,7 @@ def _phi_model(a):
     if measured is not None:
         from .calibration import CalibratedModel
 
-        model = CalibratedModel.from_csv(model, a.calibration, getattr(a, "calibration_form", "auto"), measured)
+        model = CalibratedModel.from_csv(model, a.calibration, a.calibration_form, measured)
     return model
 
 
@@ -230,7 +238,7 @@ def _run_predict(a) -> int:
     out = {"blend": blend.as_dict(), "phi_m": float(phi_m[0]), "std": float(std[0]), "model": model.name}
     if a.calibration:
         d = model.describe()
-        out["calibration"] = {k: d[k] for k in ("form", "coef", "loo_rmse", "source", "gp") if k in d}
+        out["calibration"] = {k: d[k] for k in ("form", "coef", "loo_rmse", "noise", "source", "gp") if k in d}
     if a.solids is not None:
         out.update(solids=a.solids, shear=a.shear, convention=a.convention,
                    mu_r=relative_viscosity(a.solids, float(phi_m[0]), a.shear, convention=a.convention))
@@ -319,10 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--blend", required=True, help="S-3:S-2:S-1 as 50:30:20, or G-1..G-9")
     pp.add_argument("--model", default="gp", help="Phi_m model: gp (default: the shipped DEM surrogate), cpm, farr-groot")
     pp.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
-    pp.add_argument("--calibration", default=None, metavar="CSV",
-                    help="measured Phi_m (header S-3,S-2,S-1,phi_m) to calibrate the model to")
-    pp.add_argument("--calibration-form", default="auto", choices=("auto", "bias", "affine", "fines", "gp"),
-                    help="correction to the measurements (default auto: the lowest leave-one-out error)")
+    _add_calibration_args(pp)
     pp.add_argument("--solids", type=_fraction, default=None, help="also give mu_r at this solids mass fraction")
     pp.add_argument("--shear", type=_fraction, default=10.0)
     pp.add_argument("--convention", default="mass", choices=("mass", "volume"))

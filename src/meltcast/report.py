@@ -116,7 +116,7 @@ def _model_from_settings(ms: dict):
         rows = ms.get("measurements", [])
         X = np.array([[r[c.name] for c in HMX_CLASSES] for r in rows])
         y = np.array([r["phi_m"] for r in rows])
-        kw = {"noise": ms["gp"]["noise"]} if "gp" in ms else {}
+        kw = {"noise": ms["noise"]} if "noise" in ms else {}  # studies saved before it was recorded: default
         return CalibratedModel(base, form=ms.get("form", "auto"), **kw).fit(X, y, source=ms.get("source", ""))
     if name == "gp":
         p = ms.get("path")
