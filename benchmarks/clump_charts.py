@@ -26,7 +26,7 @@ def main():
     import matplotlib.pyplot as plt
     import numba
 
-    from meltcast import clumps, shapes
+    from meltcast.geometry import clumps, shapes
     from meltcast.dem.pack import pack
 
     numba.set_num_threads(1)

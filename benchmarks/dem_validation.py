@@ -101,7 +101,7 @@ def cylinder(quick=False):
 def binary(quick=False):
     from meltcast.dem.pack import pack
     from meltcast.materials import ParticleClass
-    from meltcast.packing import CPMModel, FarrGrootModel
+    from meltcast.models import CPMModel, FarrGrootModel
 
     res = {}
     # Beds of few coarse spheres over many fines are costly: ratio 7 at 20 % fines needs ~86

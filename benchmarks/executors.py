@@ -28,7 +28,7 @@ def main() -> int:
     ap.add_argument("--fidelity", default="coarse")
     a = ap.parse_args()
     from meltcast.campaign import FIDELITIES, Dataset, design, run_campaign
-    from meltcast.executor import get_executor
+    from meltcast.campaign.executor import get_executor
 
     blends = design(28, 0)[: a.blends]
     fid = FIDELITIES[a.fidelity]

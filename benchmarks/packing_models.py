@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from meltcast.materials import Blend
-from meltcast.packing import get_model, MODEL_NAMES
+from meltcast.models import get_model, MODEL_NAMES
 
 MEASURED = {"G-1": 0.7932, "G-5": 0.8293, "G-9": 0.7981}
 

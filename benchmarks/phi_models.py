@@ -49,12 +49,13 @@ def main() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from meltcast.calibration import CalibratedModel
-    from meltcast.campaign import Dataset, shipped_path
+    from meltcast.models.calibration import CalibratedModel
+    from meltcast.campaign import Dataset
+    from meltcast.resources import shipped_path
     from meltcast.materials import Blend
-    from meltcast.packing import get_model
+    from meltcast.models import get_model
     from meltcast.rheology import relative_viscosity
-    from meltcast.surrogate import GPSurrogate, cross_validate
+    from meltcast.models.surrogate import GPSurrogate, cross_validate
 
     out: dict = {}
     ds = Dataset(shipped_path("hmx_campaign.csv"))

@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from meltcast.calibration import CalibratedModel, load_measured_csv
+from meltcast.models.calibration import CalibratedModel, load_measured_csv
 from meltcast.errors import DataError
-from meltcast.packing import CPMModel
+from meltcast.models import CPMModel
 
 from .conftest import script
 
@@ -132,7 +132,7 @@ def test_optimize_api_calibrates_from_a_csv(tmp_path):
 
     p = _write(tmp_path, MEASURED)
     res = optimize(0.7, 10.0, model="cpm", trials=15, calibration=p, calibration_form="fines",
-                   storage=f"sqlite:///{tmp_path / 's.db'}", study="cal", polish=False, annotate=False)
+                   storage=f"sqlite:///{tmp_path / 's.db'}", study="cal", polish=False)
     cal = CalibratedModel.from_csv(CPMModel(), p, "fines")
     assert res.model_settings["form"] == "fines" and res.model_settings["source"] == str(p)
     assert res.phi_m == pytest.approx(float(cal.predict(res.blend.mass_fractions[None, :])[0]))
@@ -167,14 +167,14 @@ def test_one_measurement_gives_strict_json_and_at_least_the_measurement_std(tmp_
 
 
 def test_cli_offers_exactly_the_calibration_forms():
-    from meltcast.calibration import FORMS
+    from meltcast.models.calibration import FORMS
     from meltcast.cli import CALIBRATION_FORMS
 
     assert CALIBRATION_FORMS == ("auto", *FORMS)
 
 
 def test_a_study_rebuilds_its_calibration_with_the_same_noise():
-    from meltcast.report import _model_from_settings
+    from meltcast.report.core import _model_from_settings
 
     X, y = _synthetic("bias")
     m = CalibratedModel(CPMModel(), form="bias", noise=0.02).fit(X, y)  # noise above the LOO error

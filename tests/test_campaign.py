@@ -9,7 +9,7 @@ import pytest
 
 from meltcast.campaign import Dataset, Fidelity, design, reduced_classes, run_blend, run_campaign
 from meltcast.errors import DataError, MeltcastError
-from meltcast.executor import LocalExecutor, get_executor
+from meltcast.campaign.executor import LocalExecutor, get_executor
 from meltcast.materials import HMX_CLASSES, Blend
 
 from .conftest import script
@@ -160,7 +160,7 @@ def test_local_pool_never_forks_the_driver(tmp_path):
     clean process. Reproducing the hang itself costs minutes, so the start method is checked and
     a pool is run after an in-process DEM run."""
     from meltcast.campaign import FIDELITIES
-    from meltcast.executor import _mp_context
+    from meltcast.campaign.executor import _mp_context
 
     assert _mp_context().get_start_method() in ("forkserver", "spawn")
     run_blend([1, 0, 0], FIDELITIES["smoke"], 1)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from meltcast.cli import main, optimize_main
-from meltcast.packing import CPMModel, get_model
+from meltcast.models import CPMModel, get_model
 from meltcast.rheology import relative_viscosity
 
 from .conftest import script

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from meltcast.clumps import (
+from meltcast.geometry.clumps import (
     ClumpTemplate,
     clump_metrics,
     greedy_inscribed_clump,

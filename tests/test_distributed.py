@@ -10,7 +10,7 @@ import optuna
 import pytest
 
 from meltcast.campaign import Dataset, Fidelity, open_dataset, run_campaign
-from meltcast.executor import DaskExecutor, LocalExecutor, get_executor
+from meltcast.campaign.executor import DaskExecutor, LocalExecutor, get_executor
 
 from .conftest import script
 from .services import DaskCluster, Postgres

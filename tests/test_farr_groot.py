@@ -1,4 +1,4 @@
-"""Tests of meltcast.packing.farr_groot (Farr & Groot's 1-D random close packing algorithm).
+"""Tests of meltcast.models.farr_groot (Farr & Groot's 1-D random close packing algorithm).
 
 Reference values and where they come from:
 - 0.6435: random close packing of equal spheres given by the method (Farr, Powder Technol. 245
@@ -25,7 +25,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.special import ndtr
 
-from meltcast.packing.farr_groot import FREE_LENGTH, farr_groot_phi
+from meltcast.models.farr_groot import FREE_LENGTH, farr_groot_phi
 
 P_MONO = 0.6435
 

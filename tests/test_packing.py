@@ -6,8 +6,8 @@ from hypothesis import given, settings, strategies as st
 
 from meltcast.errors import MeltcastError
 from meltcast.materials import S1, S2, S3, Blend
-from meltcast.packing import CPMModel, get_model, max_packing_density
-from meltcast.packing.cpm import cpm_interaction_matrix, cpm_packing_density, cpm_virtual_packing
+from meltcast.models import CPMModel, get_model, max_packing_density
+from meltcast.models.cpm import cpm_interaction_matrix, cpm_packing_density, cpm_virtual_packing
 
 
 @pytest.mark.parametrize("beta, K", [(0.71, 4.75), (0.64, 9.0), (0.5, 4.1), (0.74, 100.0)])

@@ -76,7 +76,7 @@ def test_report_renders_in_a_real_browser(saved_study, tmp_path, cli_env):
 
 
 def test_the_browser_check_catches_javascript_errors(tmp_path):
-    from meltcast.report import _ERROR_HOOK
+    from meltcast.report.core import _ERROR_HOOK
 
     p = tmp_path / "bad.html"
     p.write_text(f"<html><head>{_ERROR_HOOK}</head><body data-js-errors=''><script>undefinedThing()</script></body></html>")

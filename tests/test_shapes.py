@@ -1,4 +1,4 @@
-"""Tests of meltcast.shapes: library meshes, mass properties, mesh loading/repair, shape specs."""
+"""Tests of meltcast.geometry.shapes: library meshes, mass properties, mesh loading/repair, shape specs."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from meltcast.errors import MeltcastError
-from meltcast.shapes import (
+from meltcast.geometry.shapes import (
     HMX_HABIT,
     MassProperties,
     ShapeError,

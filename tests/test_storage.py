@@ -7,7 +7,7 @@ import pytest
 
 def _open(url, barrier, q):
     from meltcast.errors import MeltcastError
-    from meltcast.study import _open_storage
+    from meltcast.study.storage import open_storage as _open_storage
 
     barrier.wait()
     try:

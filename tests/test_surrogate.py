@@ -6,11 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from meltcast.campaign import Dataset, shipped_path
+from meltcast.campaign import Dataset
+from meltcast.resources import shipped_path
 from meltcast.errors import DataError
-from meltcast.packing import CPMModel, get_model
+from meltcast.models import CPMModel, get_model
 from meltcast.simplex import SimplexMap
-from meltcast.surrogate import (GPSurrogate, adaptive_blends, composition_features, cross_validate,
+from meltcast.models.surrogate import (GPSurrogate, adaptive_blends, composition_features, cross_validate,
                                 pooled_replicate_variance)
 
 

@@ -4,7 +4,7 @@ import optuna
 import pytest
 
 from meltcast.campaign import Dataset, Fidelity
-from meltcast.executor import LocalExecutor
+from meltcast.campaign.executor import LocalExecutor
 from meltcast.study import optimize
 
 TINY = Fidelity("tiny", size_exponent=0.15, n_particles=300, lateral_dmax=3.0)

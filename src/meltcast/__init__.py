@@ -5,14 +5,14 @@ Public API (heavy modules are imported lazily, so ``import meltcast`` stays fast
     from meltcast import optimize, Blend, relative_viscosity, max_packing_density
 
 - :class:`Blend` -- a blend of the S-3 : S-2 : S-1 HMX classes by mass (:mod:`meltcast.materials`)
-- :func:`max_packing_density` -- Phi_m of a blend (:mod:`meltcast.packing`)
+- :func:`max_packing_density` -- Phi_m of a blend (:mod:`meltcast.models`)
 - :func:`relative_viscosity` -- mu_r of a suspension (:mod:`meltcast.rheology`)
 - :func:`optimize` -- an Optuna study for the best blend (:mod:`meltcast.study`)
 """
 
 from __future__ import annotations
 
-from ._version import __version__
+from meltcast._version import __version__
 
 _LAZY = {
     "Blend": ("materials", "Blend"),

@@ -30,7 +30,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from .errors import CompositionError, MeltcastError
+from meltcast.errors import CompositionError, MeltcastError
 
 __all__ = [
     "ParticleClass",

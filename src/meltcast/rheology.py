@@ -40,8 +40,8 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from .errors import DataError, InfeasibleSolidsError, MeltcastError
-from .materials import DNAN, HMX_DENSITY, mass_to_volume_fraction, volume_to_mass_fraction
+from meltcast.errors import DataError, InfeasibleSolidsError, MeltcastError
+from meltcast.materials import DNAN, HMX_DENSITY, mass_to_volume_fraction, volume_to_mass_fraction
 
 __all__ = [
     "MODELS",

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import MeltcastError
+from meltcast.errors import MeltcastError
 
 __all__ = ["SimplexMap"]
 

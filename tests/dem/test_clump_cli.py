@@ -20,7 +20,7 @@ def test_clump_cli_ellipsoid_acceptance(in_tmp, capsys):
         assert k in res
     assert 0.9 <= res["volume_ratio"] <= 1.05
     assert res["n_spheres"] >= 2 and res["rms_deviation"] < 0.05
-    from meltcast.clumps import ClumpTemplate
+    from meltcast.geometry.clumps import ClumpTemplate
 
     assert ClumpTemplate.load(in_tmp / "t.json").n_spheres == res["n_spheres"]
 

@@ -25,8 +25,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ..errors import MeltcastError, is_interrupt
-from . import kernels as K
+from meltcast.errors import MeltcastError, is_interrupt
+from meltcast.dem import kernels as K
 
 __all__ = ["Material", "Container", "BodyShape", "Simulation", "UnstableSimulationError", "rayleigh_time"]
 

@@ -46,7 +46,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numba import njit
 
-from ..errors import MeltcastError
+from meltcast.errors import MeltcastError
 
 __all__ = ["ParticleDraw", "sample_diameters", "insert_random", "CONTAINER_KINDS"]
 

@@ -75,7 +75,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ..errors import MeltcastError
+from meltcast.errors import MeltcastError
 
 __all__ = [
     "slab_volume",

@@ -39,11 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import progress
-from .._version import code_version
-from ..errors import MeltcastError
-from ..materials import HMX_CLASSES, Blend
-from .engine import G_EARTH, Container, Material, Simulation, UnstableSimulationError
+from meltcast import progress
+from meltcast._version import code_version
+from meltcast.errors import MeltcastError
+from meltcast.materials import HMX_CLASSES, Blend
+from meltcast.dem.engine import G_EARTH, Container, Material, Simulation, UnstableSimulationError
 
 __all__ = ["pack", "PackResult", "PROTOCOLS", "CONTAINERS"]
 
@@ -146,7 +146,7 @@ def _z_surface(pos, rad, container: Container, d_max: float) -> float:
 
 def measure(pos, rad, container: Container, *, margin: float = 3.0, n_bins: int | None = None):
     """(phi_core, phi_bulk, z_surf, profile_z, profile_phi) of a packing (exact volumes)."""
-    from . import measure as M
+    from meltcast.dem import measure as M
 
     d_max = 2.0 * float(rad.max())
     vol = (4.0 / 3.0) * math.pi * rad**3
@@ -187,7 +187,7 @@ def measure(pos, rad, container: Container, *, margin: float = 3.0, n_bins: int 
 
 
 def _draw(mono_mm, blend, n_particles, rng, span, d_min_um):
-    from .insert import sample_diameters
+    from meltcast.dem.insert import sample_diameters
 
     if mono_mm is not None:
         if not (math.isfinite(mono_mm) and mono_mm > 0):
@@ -210,7 +210,7 @@ def clump_template(spec: str, *, rho: float = 0.3, theta: float = 160.0, max_sph
 
 @functools.lru_cache(maxsize=32)
 def _clump_template(spec, rho, theta, max_spheres, method):
-    from .. import clumps, shapes
+    from meltcast.geometry import clumps, shapes
 
     mesh = shapes.shape_from_spec(spec)
     if method == "medial":
@@ -222,7 +222,7 @@ def _clump_template(spec, rho, theta, max_spheres, method):
 
 def _body_shapes(diam, cls_idx, shape, classes, rho, theta, max_spheres):
     """One BodyShape per particle: plain spheres, or clumps scaled to each equivalent diameter."""
-    from .engine import BodyShape
+    from meltcast.dem.engine import BodyShape
 
     specs = ([c.shape for c in classes] if shape == "classes" else None)
     shapes_out, info, union = [], {}, []
@@ -298,7 +298,7 @@ def pack(*, mono_mm: float | None = None, blend: Blend | str | None = None, n_pa
     shape : str, optional
         Particle shape for every particle (``"ellipsoid:1.5:1:1"``, ``"polyhedron"``, ``"cube"``,
         a mesh file), or ``"classes"`` for each class's own shape; non-spheres become rigid
-        clumps (:mod:`meltcast.clumps`, settings ``clump_rho``, ``clump_theta``,
+        clumps (:mod:`meltcast.geometry.clumps`, settings ``clump_rho``, ``clump_theta``,
         ``clump_max_spheres``), sized to each particle's volume-equivalent diameter. Packing
         fractions then count each clump's **sphere-union volume** (what the DEM packs: the true
         shape's volume times the template's volume ratio), placed for the cuts of the
@@ -325,7 +325,7 @@ def pack(*, mono_mm: float | None = None, blend: Blend | str | None = None, n_pa
     mat = Material(density=density, youngs_modulus=youngs_modulus, poisson=poisson,
                    restitution=restitution, friction=friction, rolling_friction=rolling_friction,
                    wall_friction=wall_friction, law=law)
-    from .insert import insert_random
+    from meltcast.dem.insert import insert_random
 
     bshapes = None
     d_ins = diam  # what insertion keeps apart: spheres, or clumps' bounding spheres
@@ -486,7 +486,7 @@ def _compress(sim, pb, *, jam_overlap, max_steps, history):
     result is within ~1e-3 relative of the jamming density). Energy-minimisation route of O'Hern et al.,
     Phys. Rev. E 68 (2003) 011306, carried out with damped dynamics.
     """
-    from . import kernels as K
+    from meltcast.dem import kernels as K
 
     sim.prm[K.P_DAMP] = 1.0 / (50.0 * sim.dt)
     dphi = 0.02  # relative inflation of phi per cycle

@@ -21,11 +21,11 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import MeltcastError
-from ..materials import HMX_CLASSES, Blend, ParticleClass, as_fraction_array
-from .cpm import CompactionIndex, cpm_interaction_matrix, cpm_packing_density
+from meltcast.errors import MeltcastError
+from meltcast.materials import HMX_CLASSES, Blend, ParticleClass, as_fraction_array
+from meltcast.models.cpm import CompactionIndex, cpm_interaction_matrix, cpm_packing_density
 
-__all__ = ["PhiModel", "CPMModel", "FarrGrootModel", "get_model", "max_packing_density", "MODEL_NAMES"]
+__all__ = ["PhiModel", "CPMModel", "FarrGrootModel"]
 
 
 class PhiModel:
@@ -83,7 +83,7 @@ class CPMModel(PhiModel):
     :meth:`ParticleClass.size_bins`); every bin is a monosized fraction whose residual packing
     density is ``beta = phi_mono (1 + K) / K``, so that a monosized assembly of the class's shape
     packs at ``phi_mono`` under the same protocol. Bins of all classes interact through the CPM
-    (:mod:`meltcast.packing.cpm`).
+    (:mod:`meltcast.models.cpm`).
 
     Parameters
     ----------
@@ -154,7 +154,7 @@ class FarrGrootModel(PhiModel):
     An independent check on the CPM: its one constant is set by the monodisperse random close
     packing (0.6435), nothing is fitted to blends, and it knows nothing of particle shape (every
     class is treated as spheres of its PSD), so it is expected to differ from the CPM where shape
-    matters. See :mod:`meltcast.packing.farr_groot` for the method, its sources, and how our
+    matters. See :mod:`meltcast.models.farr_groot` for the method, its sources, and how our
     reconstruction of it was validated.
     """
 
@@ -169,7 +169,7 @@ class FarrGrootModel(PhiModel):
         return d, W
 
     def predict(self, X, return_std: bool = False):
-        from .farr_groot import farr_groot_phi
+        from meltcast.models.farr_groot import farr_groot_phi
 
         X = self._check_X(X)
         d, W = self._grid
@@ -178,38 +178,3 @@ class FarrGrootModel(PhiModel):
 
     def describe(self) -> dict:
         return {"name": self.name, "n_bins": self.n_bins, "span": self.span}
-
-
-def _gp(path=None, **settings):
-    from ..surrogate import load_surrogate
-
-    return load_surrogate(path, **settings)
-
-
-_FACTORIES = {"gp": _gp, "cpm": CPMModel, "farr-groot": FarrGrootModel}
-MODEL_NAMES = tuple(_FACTORIES)
-
-
-def get_model(name: str = "cpm", **settings) -> PhiModel:
-    """Build a Phi_m model by name: ``"gp"`` (the shipped DEM surrogate, or ``path=`` a saved
-    one), ``"cpm"`` or ``"farr-groot"``."""
-    key = name.strip().lower()
-    if key not in _FACTORIES:
-        raise MeltcastError(f"unknown Phi_m model {name!r}; expected one of {', '.join(_FACTORIES)}")
-    return _FACTORIES[key](**settings)
-
-
-def max_packing_density(blend: Blend | str, model: str | PhiModel = "cpm") -> float:
-    """Maximum packing density Phi_m (solid volume fraction) of a blend.
-
-    Parameters
-    ----------
-    blend : Blend or str
-        A :class:`~meltcast.materials.Blend`, or text such as ``"50:30:20"`` or ``"G-5"``.
-    model : str or PhiModel
-        ``"cpm"`` (default) or ``"farr-groot"``, or a model object.
-    """
-    if isinstance(blend, str):
-        blend = Blend.parse(blend)
-    m = get_model(model) if isinstance(model, str) else model
-    return m.phi_m(blend)

@@ -24,7 +24,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Callable, Iterable, Iterator
 
-from .errors import MeltcastError, is_interrupt
+from meltcast.errors import MeltcastError, is_interrupt
 
 __all__ = ["LocalExecutor", "get_executor"]
 

@@ -21,96 +21,29 @@ copy is read (Optuna may create tables or migrate a schema on open).
 from __future__ import annotations
 
 import math
-import shutil
 import tempfile
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from .errors import StudyError
-from .materials import HMX_CLASSES, Blend
+from meltcast.materials import HMX_CLASSES, Blend
+from meltcast.study.storage import artifact_dir
 
-__all__ = ["open_study", "StudyView", "write_html", "write_pngs", "study_note"]
-
-_SQLITE_MAGIC = b"SQLite format 3\x00"
-
+__all__ = ["StudyView", "write_html", "write_pngs", "study_note"]
 
 def _num(v) -> float:
     """A stored number, or nan where it was undefined (stored as null)."""
     return float("nan") if v is None else float(v)
 
 
-def _sqlite_files(folder: Path) -> list[Path]:
-    return sorted(folder.glob("*.db"), key=lambda p: p.stat().st_mtime, reverse=True)
-
-
-def resolve_storage(target: str | Path | None) -> tuple[str, Path | None]:
-    """``(storage URL, file or None)`` for a study file, a folder of them, or a URL; one-line
-    errors for what does not exist or is not a study database."""
-    if target is None:
-        target = Path("studies")
-    t = str(target)
-    if "://" in t and not t.startswith("sqlite:///"):
-        return t, None
-    path = Path(t[len("sqlite:///"):]) if t.startswith("sqlite:///") else Path(t)
-    if path.is_dir():
-        files = _sqlite_files(path)
-        if not files:
-            raise StudyError(f"no study files (*.db) in {path}/: run optimize first")
-        path = files[0]
-    if not path.exists():
-        raise StudyError(f"study file {path} does not exist")
-    with path.open("rb") as fh:
-        head = fh.read(16)
-    if head != _SQLITE_MAGIC:
-        raise StudyError(f"{path} is not an SQLite study database (corrupted or another kind of file)")
-    return f"sqlite:///{path.resolve().as_posix()}", path
-
-
-def open_study(target: str | Path | None = None, study_name: str | None = None, *, copy: bool = True):
-    """Load a saved study (read from a temporary copy of an SQLite file unless ``copy=False``).
-
-    Returns ``(study, url, path)``. Raises :class:`StudyError` (one line) for a missing or
-    corrupted file, a file without studies, several studies and no name, or no completed trial.
-    """
-    import optuna
-
-    url, path = resolve_storage(target)
-    tmp = None
-    if path is not None and copy:
-        tmp = Path(tempfile.mkdtemp(prefix="meltcast-study-"))
-        shutil.copy2(path, tmp / path.name)
-        url = f"sqlite:///{(tmp / path.name).as_posix()}"
-    optuna.logging.set_verbosity(optuna.logging.ERROR)
-    where = path or url
-    try:
-        storage = optuna.storages.RDBStorage(url, skip_compatibility_check=False)
-        summaries = optuna.study.get_all_study_summaries(storage)
-    except Exception as exc:  # sqlalchemy/optuna raise many kinds: all mean unreadable
-        raise StudyError(f"cannot read {where}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-    if not summaries:
-        raise StudyError(f"{where} holds no study")
-    names = [s.study_name for s in summaries]
-    if study_name is None:
-        if len(names) > 1:
-            raise StudyError(f"{where} holds several studies ({', '.join(names)}): name one with --study")
-        study_name = names[0]
-    elif study_name not in names:
-        raise StudyError(f"{where} has no study {study_name!r} (it holds {', '.join(names)})")
-    study = optuna.load_study(study_name=study_name, storage=storage)
-    if not any(t.state == optuna.trial.TrialState.COMPLETE for t in study.trials):
-        raise StudyError(f"study {study_name!r} in {where} has no completed trials")
-    return study, url, path
-
-
 def _model_from_settings(ms: dict):
     """The Phi_m model a study used, rebuilt from its stored description."""
-    from .packing import get_model
+    from meltcast.models import get_model
 
     name = ms.get("name", "cpm")
     if name.endswith("+cal"):
-        from .calibration import CalibratedModel
+        from meltcast.models.calibration import CalibratedModel
 
         base = _model_from_settings(ms["base"])
         rows = ms.get("measurements", [])
@@ -158,7 +91,7 @@ class StudyView:
         return float(self.settings["shear"])
 
     def _mu(self, w, phi_m, g):
-        from .rheology import relative_viscosity
+        from meltcast.rheology import relative_viscosity
 
         return relative_viscosity(w, phi_m, g, model=self.settings.get("viscosity_model") or "paper",
                                   convention=self.settings.get("convention") or "mass")
@@ -173,7 +106,7 @@ class StudyView:
 
     def grid(self, n: int = 41):
         """Blends on a simplex grid with the model's mean and std (computed once per ``n``)."""
-        from .simplex import SimplexMap
+        from meltcast.simplex import SimplexMap
 
         cache = self.__dict__.setdefault("_grids", {})
         if n not in cache:
@@ -184,7 +117,7 @@ class StudyView:
     def solids_curves(self) -> list[tuple]:
         """``(name, phi_m, w_max, w, mu_r)`` per curve blend: mu_r against the solids mass
         fraction ``w`` at the study's shear rate, up to just below ``w_max`` (where it diverges)."""
-        from .rheology import max_feasible_solids
+        from meltcast.rheology import max_feasible_solids
 
         out = []
         for name, x in self.curve_blends():
@@ -210,7 +143,7 @@ class StudyView:
         return np.array([t.value if t.value is not None and math.isfinite(t.value) else np.nan for t in self.trials])
 
     def max_castable(self, mu_max: float):
-        from .rheology import max_castable_solids
+        from meltcast.rheology import max_castable_solids
 
         rows = [("optimum", self.best)] + [(b.name, b.mass_fractions) for b in Blend.references()]
         rows += [(b.name or b.label(), b.mass_fractions) for b in self.extra]
@@ -493,13 +426,6 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
     fig.savefig(out[-1], dpi=120)
     plt.close(fig)
     return out
-
-
-def artifact_dir(storage_url: str) -> Path | None:
-    """Where a SQLite study's artifacts live: ``<folder of the .db>/artifacts``."""
-    if storage_url.startswith("sqlite:///"):
-        return Path(storage_url[len("sqlite:///"):]).parent / "artifacts"
-    return None
 
 
 def annotate_study(study, storage_url: str, result: dict | None = None) -> None:

@@ -3,7 +3,7 @@
 What this module is for
 -----------------------
 meltcast needs the maximum packing density Phi_m of a blend of crystal grades. The CPM
-(:mod:`meltcast.packing.cpm`) is the main model; this module is an independent estimate that
+(:mod:`meltcast.models.cpm`) is the main model; this module is an independent estimate that
 treats every particle as a frictionless hard **sphere** and has a single constant, fixed once by
 the monodisperse value. :func:`farr_groot_phi` takes binned size distributions (diameters and the
 solid-volume fraction in each bin) and returns the predicted random close packing fraction.
@@ -93,7 +93,7 @@ import math
 
 import numpy as np
 
-from ..errors import MeltcastError
+from meltcast.errors import MeltcastError
 
 __all__ = ["farr_groot_phi", "FREE_LENGTH", "PHI_MONO", "LEVEL_RATIO", "GAP_RATIO"]
 

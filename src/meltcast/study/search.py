@@ -19,7 +19,7 @@ extrapolates. Trials record the mean ``phi_m``, ``phi_std`` and the bound ``phi_
 
 Verification. ``verify=K`` packs the K best distinct blends (at least 0.02 apart in every
 fraction) by direct DEM at the campaign fidelity (:mod:`meltcast.campaign`) through an executor
-(:mod:`meltcast.executor`), appends the runs to the dataset, and records each as a trial
+(:mod:`meltcast.campaign.executor`), appends the runs to the dataset, and records each as a trial
 (``source = "verify"``, ``verifies`` = the trial number, ``dem_phi_m``, ``dem_std``), beside the
 study attribute ``verification``.
 
@@ -36,22 +36,22 @@ name resumes it and adds trials, and refuses if the settings differ.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
-from . import progress
-from ._version import code_version
-from .errors import InfeasibleSolidsError, MeltcastError, StudyError
-from .materials import DNAN, HMX_CLASSES, Blend
-from .packing import PhiModel, get_model
-from .rheology import DEFAULT_MODEL, MODELS, _check_convention, max_feasible_solids, relative_viscosity
-from .simplex import SimplexMap
+from meltcast import progress
+from meltcast._version import code_version
+from meltcast.errors import InfeasibleSolidsError, MeltcastError, StudyError
+from meltcast.materials import DNAN, HMX_CLASSES, Blend
+from meltcast.models import PhiModel, get_model
+from meltcast.rheology import DEFAULT_MODEL, MODELS, _check_convention, max_feasible_solids, relative_viscosity
+from meltcast.simplex import SimplexMap
+from meltcast.study.storage import default_storage, open_storage
 
-__all__ = ["optimize", "OptimizeResult", "OBJECTIVES", "default_study_name", "default_storage"]
+__all__ = ["optimize", "OptimizeResult", "OBJECTIVES", "default_study_name"]
 
 OBJECTIVES = ("viscosity", "packing")
 DEFAULT_TRIALS = 150
@@ -93,6 +93,8 @@ class OptimizeResult:
     version: str = ""
     kappa: float = 0.0
     verification: list = field(default_factory=list)
+    #: the Optuna study itself (not serialised)
+    optuna_study: object = field(default=None, repr=False, compare=False)
 
     @property
     def blend(self) -> Blend:
@@ -145,71 +147,6 @@ def default_study_name(objective: str, solids: float, shear: float, model: str, 
     return base
 
 
-def default_storage(study: str, root: Path | str | None = None) -> str:
-    """``sqlite:///studies/<study>.db`` under ``root`` (default: the working directory)."""
-    root = Path.cwd() if root is None else Path(root)
-    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", study)
-    return f"sqlite:///{(root / 'studies' / f'{safe}.db').as_posix()}"
-
-
-_SCHEMA_RACE = re.compile(r"duplicate key|already exists|UNIQUE constraint failed|database is locked", re.I)
-
-
-def _open_storage(url: str):
-    import optuna
-
-    if url.startswith("sqlite:///"):
-        path = Path(url[len("sqlite:///"):])
-        if path.exists() and path.is_file():
-            with path.open("rb") as fh:
-                head = fh.read(16)
-            if head and not head.startswith(b"SQLite format 3"):
-                raise StudyError(f"storage {url!r} is not an SQLite database (file exists, unreadable)")
-        elif not path.parent.is_dir():
-            raise StudyError(f"cannot open storage {url!r}: folder {str(path.parent)!r} does not exist")
-    if url.endswith((".log", ".journal")) and "://" not in url:
-        from optuna.storages.journal import JournalFileBackend, JournalStorage
-
-        try:
-            return JournalStorage(JournalFileBackend(url))
-        except Exception as exc:
-            raise StudyError(f"cannot open storage {url!r}: {str(exc).splitlines()[0]}") from None
-    kw = {"heartbeat_interval": None}
-    if not url.startswith("sqlite"):
-        # shared server storage: trials of a process that dies are failed after the grace period
-        # and re-queued once, so cooperating processes lose no work (Optuna's heartbeat)
-        import inspect
-        import warnings
-
-        try:  # Optuna >= 4.9 names it RetryHeartbeatStaleTrialCallback (the old name is deprecated)
-            from optuna.storages import RetryHeartbeatStaleTrialCallback as Retry
-        except ImportError:
-            from optuna.storages import RetryFailedTrialCallback as Retry
-
-        cb = "heartbeat_stale_trial_callback"  # Optuna >= 4.9; failed_trial_callback before
-        if cb not in inspect.signature(optuna.storages.RDBStorage).parameters:
-            cb = "failed_trial_callback"
-        warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning,
-                                message=".*(heartbeat|RetryHeartbeatStaleTrialCallback).*")
-        kw = {"heartbeat_interval": 60, "grace_period": 180, cb: Retry(max_retry=1)}
-    last = None
-    for attempt in range(5):
-        # Processes (or a reader) opening a new storage together race to create its schema: the
-        # loser sees a duplicate key / UNIQUE constraint / "already exists" / a locked SQLite file.
-        # The winner's schema is complete once committed, so opening again succeeds.
-        try:
-            return optuna.storages.RDBStorage(url, **kw)
-        except Exception as exc:  # optuna/sqlalchemy raise many types; all mean "cannot open"
-            last = exc
-            if not _SCHEMA_RACE.search(str(exc)):
-                break
-            import time
-
-            time.sleep(0.3 * (attempt + 1))
-    msg = str(last).splitlines()[0] if str(last) else type(last).__name__
-    raise StudyError(f"cannot open storage {url!r}: {msg}") from None
-
-
 _SETTING_KEYS = ("objective", "solids", "shear", "model", "convention", "viscosity_model", "bounds", "kappa")
 DEFAULT_KAPPA = 1.0
 
@@ -236,7 +173,6 @@ def optimize(
     dataset: str | Path | None = None,
     executor=None,
     verify_fidelity="campaign",
-    annotate: bool = True,
 ) -> OptimizeResult:
     """Find the blend of S-3, S-2 and S-1 with the lowest viscosity (or highest Phi_m).
 
@@ -272,7 +208,7 @@ def optimize(
         Lower-confidence-bound weight (>= 0) on the model's predictive std (module docstring).
     calibration : path, optional
         CSV of measured Phi_m (``S-3,S-2,S-1,phi_m``): the model is calibrated to it
-        (:mod:`meltcast.calibration`).
+        (:mod:`meltcast.models.calibration`).
     calibration_form : str
         The correction's form: ``auto`` (lowest leave-one-out error), ``bias``, ``affine``,
         ``fines`` or ``gp``.
@@ -285,9 +221,6 @@ def optimize(
         Executor for the verification runs (default: local processes).
     verify_fidelity : str or Fidelity
         DEM level of the verification runs (default ``campaign``, that of the shipped dataset).
-    annotate : bool
-        Store a markdown note, the ternary and viscosity figures (shown by ``meltcast
-        dashboard``) and the result JSON (an artifact) with the study.
 
     Raises
     ------
@@ -327,7 +260,7 @@ def optimize(
         raise MeltcastError(f"verify {verify!r} must be a whole number >= 0")
     phi_model = get_model(model) if isinstance(model, str) else model
     if calibration is not None:
-        from .calibration import CalibratedModel
+        from meltcast.models.calibration import CalibratedModel
 
         phi_model = CalibratedModel.from_csv(phi_model, calibration, calibration_form)
     names = [c.name for c in phi_model.classes]
@@ -369,7 +302,7 @@ def optimize(
     if storage is None:
         storage = default_storage(study_name)
         Path(storage[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
-    store = _open_storage(storage)
+    store = open_storage(storage)
     settings = {"objective": objective, "solids": solids, "shear": shear, "model": model_name,
                 "convention": convention, "viscosity_model": viscosity_model.lower(),
                 "bounds": {n: [a, b] for n, a, b in zip(names, lo, hi)}, "kappa": kappa}
@@ -464,12 +397,8 @@ def optimize(
         convention=convention, viscosity_model=viscosity_model.lower(),
         bounds=settings["bounds"], max_phi_m=max_phi, references=ref_preds,
         model_settings=phi_model.describe(), version=code_version(), kappa=kappa,
-        verification=verification,
+        verification=verification, optuna_study=st,
     )
-    if annotate:
-        from .report import annotate_study
-
-        annotate_study(st, storage, result.to_dict())
     return result
 
 
@@ -494,8 +423,8 @@ def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed, 
     """Direct DEM at the k best distinct blends: predicted against simulated Phi_m."""
     import optuna
 
-    from .campaign import FIDELITIES, Fidelity, open_dataset, run_blend
-    from .executor import get_executor
+    from meltcast.campaign import FIDELITIES, Fidelity, open_dataset, run_blend
+    from meltcast.campaign.executor import get_executor
 
     if isinstance(fidelity, Fidelity):
         fid = fidelity

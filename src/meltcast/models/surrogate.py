@@ -3,14 +3,14 @@
 Conventions
 -----------
 Inputs are **mass fractions** of the solids in class order (S-3, S-2, S-1), rows on the simplex;
-the output is Phi_m as a solid **volume** fraction, like every model of :mod:`meltcast.packing`.
+the output is Phi_m as a solid **volume** fraction, like every model of :mod:`meltcast.models`.
 
 Model
 -----
 ``phi(x) = m(x) + c + f(z(x))`` with
 
 - ``m`` the prior mean: an analytic packing model (de Larrard's CPM by default, see
-  :mod:`meltcast.packing.cpm`) or none. The GP then learns only the DEM's departure from the
+  :mod:`meltcast.models.cpm`) or none. The GP then learns only the DEM's departure from the
   analytic model, which is smooth and small; far from the data the prediction falls back to the
   analytic model plus the mean departure ``c`` instead of to a constant.
 - ``z`` an input transform for compositions: ``"barycentric"`` (Cartesian coordinates of the
@@ -38,9 +38,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .errors import DataError, MeltcastError
-from .materials import HMX_CLASSES
-from .packing import PhiModel, get_model
+from meltcast.errors import DataError, MeltcastError
+from meltcast.materials import HMX_CLASSES
+from meltcast.models.base import CPMModel, PhiModel
 
 __all__ = ["GPSurrogate", "composition_features", "pooled_replicate_variance", "cross_validate",
            "select_surrogate", "TRANSFORMS", "PRIORS"]
@@ -137,7 +137,7 @@ class GPSurrogate(PhiModel):
     def _prior_model(self) -> PhiModel:
         m = self.__dict__.get("_cpm")
         if m is None:
-            m = self.__dict__["_cpm"] = get_model("cpm", classes=self.classes)
+            m = self.__dict__["_cpm"] = CPMModel(classes=self.classes)
         return m
 
     def _kernel(self, noise_lo: float, theta: np.ndarray | None = None):
@@ -295,7 +295,7 @@ _LOADED: dict = {}
 def load_surrogate(path: str | Path | None = None) -> GPSurrogate:
     """The fitted surrogate saved at ``path`` (default: the one shipped with meltcast, fitted to
     the shipped HMX campaign). Loaded once per process and path."""
-    from .campaign import shipped_path
+    from meltcast.resources import shipped_path
 
     p = Path(path) if path is not None else shipped_path(DEFAULT_SURROGATE)
     key = str(p.resolve())
@@ -312,7 +312,7 @@ def adaptive_blends(X, y, k: int, *, seed: int = 0, grid: int = 61, kappa: float
     ``mean + kappa std``, Srinivas et al., ICML 2010). The batch is chosen greedily with the
     "kriging believer" heuristic (Ginsbourger et al. 2010): each chosen blend joins the training
     set at its predicted mean, with the kernel fixed, so the next choice moves elsewhere."""
-    from .simplex import SimplexMap
+    from meltcast.simplex import SimplexMap
 
     if int(k) != k or k < 1:
         raise MeltcastError(f"adaptive runs {k!r} must be a whole number >= 1")

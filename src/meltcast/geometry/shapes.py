@@ -51,7 +51,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components
 from scipy.spatial import HalfspaceIntersection
 
-from .errors import MeltcastError
+from meltcast.errors import MeltcastError
 
 __all__ = [
     "ShapeError",

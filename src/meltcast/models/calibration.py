@@ -39,9 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError, MeltcastError
-from .materials import HMX_CLASSES
-from .packing import PhiModel
+from meltcast.errors import DataError, MeltcastError
+from meltcast.materials import HMX_CLASSES
+from meltcast.models.base import PhiModel
 
 __all__ = ["load_measured_csv", "CalibratedModel", "FORMS", "GP_LENGTH_SCALES", "MEASUREMENT_STD"]
 

@@ -110,7 +110,7 @@ from scipy import ndimage, spatial
 from scipy.spatial.transform import Rotation
 from scipy.stats import qmc
 
-from .errors import DataError, MeltcastError
+from meltcast.errors import DataError, MeltcastError
 
 __all__ = [
     "ClumpTemplate",

@@ -1,0 +1,79 @@
+"""Command-line interface: ``meltcast <command>`` and the ``optimize`` shortcut.
+
+Every user error ends in one line on stderr (``meltcast: error: ...``) and exit code 2, never a
+traceback; Ctrl-C ends with exit code 130 after saying what was kept. ``--json`` output goes to
+stdout alone (progress bars, if any, go to stderr).
+"""
+
+from __future__ import annotations
+
+from __future__ import annotations
+
+import sys
+from typing import Sequence
+
+from meltcast.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, _Parser
+from meltcast.errors import MeltcastError, is_interrupt
+
+#: sub-command modules, in the order ``meltcast --help`` lists them
+_MODULES = ("optimize", "data", "dem", "report")
+
+
+def build_parser():
+    """The ``meltcast`` parser; ``args.run`` is the chosen sub-command's runner."""
+    import importlib
+
+    p = _Parser(prog="meltcast", description="Inverse design of low-viscosity HMX/DNAN melt-cast blends.")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser, required=True)
+    for name in _MODULES:
+        for cmd, run in importlib.import_module(f"meltcast.cli.{name}").register(sub).items():
+            sub.choices[cmd].set_defaults(run=run)
+    return p
+
+
+def _guarded(fn, args) -> int:
+    try:
+        return fn(args)
+    except MeltcastError as exc:
+        print(f"meltcast: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("meltcast: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except SystemError as exc:  # Ctrl-C inside a compiled kernel (see errors.is_interrupt)
+        if not is_interrupt(exc):
+            raise
+        print("meltcast: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # the reader (e.g. `| head`) went away: stop quietly, as Unix tools do
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``meltcast``."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return int(exc.code or 0)
+    return _guarded(args.run, args)
+
+
+def optimize_main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``optimize`` (the same as ``meltcast optimize``)."""
+    p = _Parser(prog="optimize", description="Find the best S-3:S-2:S-1 blend (Optuna study).")
+    from meltcast.cli.optimize import _add_optimize_args, _run_optimize
+
+    _add_optimize_args(p)
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    return _guarded(_run_optimize, args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,144 @@
+"""Commands over data: ``meltcast fit`` (viscosity model), ``surrogate`` (GP on a campaign) and
+``campaign`` (DEM runs over the simplex)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from meltcast.errors import MeltcastError
+
+from meltcast.cli.common import EXIT_INTERRUPTED, _nan_to_none, _seeds
+
+
+def _run_fit(a) -> int:
+    from meltcast.rheology import ModifiedModelFit, compare_models, load_viscosity_csv, parse_fixed
+
+    fixed = parse_fixed(a.fix)
+    phi, phi_m, g, y = load_viscosity_csv(a.data)
+    fit = ModifiedModelFit(fixed=fixed).fit(phi, phi_m, g, y)
+    table = compare_models(phi, phi_m, g, y, fit=fit)
+    out = {"params": fit.params_, "stderr": fit.stderr_, "fixed": sorted(fixed), "r": fit.r_,
+           "r2": fit.r2_, "r2_log": fit.r2_log_, "rmse_log": fit.rmse_log_, "n_obs": fit.n_obs_,
+           "convention": a.convention, "models": table}
+    if a.json:
+        print(json.dumps(out, indent=2, allow_nan=False, default=_nan_to_none))
+        return 0
+    print(f"Modified model fitted to {fit.n_obs_} measurements ({a.convention} convention):")
+    for k in ("mu", "n", "N"):
+        tag = " (fixed)" if k in fixed else f" +- {fit.stderr_[k]:.4g}"
+        print(f"  {k:>2} = {fit.params_[k]:.4g}{tag}")
+    print(f"  R = {fit.r_:.4f}   R^2 = {fit.r2_:.4f}   RMS ln-residual = {fit.rmse_log_:.4f}")
+    print(f"\n  {'model':<18} {'fitted':>6} {'RMS ln':>8} {'R':>8} {'R^2':>8}")
+    for row in table:
+        print(f"  {row['model']:<18} {row['n_fitted']:>6} {row['rmse_log']:8.4f} {row['r']:8.4f} {row['r2']:8.4f}")
+    return 0
+
+
+def _run_surrogate(a) -> int:
+    from meltcast.campaign import open_dataset
+    from meltcast.models.surrogate import select_surrogate
+
+    X, y = open_dataset(a.dataset).training_data(a.fidelity)
+    model, table = select_surrogate(X, y, seed=a.seed)
+    model.meta_.update(dataset=str(a.dataset), fidelity=a.fidelity, n_runs=int(y.size))
+    from meltcast._version import code_version
+
+    model.meta_["version"] = code_version()
+    if a.output:
+        model.save(a.output)
+    out = {"chosen": {"transform": model.transform, "prior": model.prior}, "cv": table,
+           "kernel": str(model.gp_.kernel_), "replicate_std": model.replicate_var_**0.5,
+           "n_runs": int(y.size), "saved": a.output}
+    if a.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"GP surrogate on {y.size} runs ({table[0]['n_blends']} blends) of {a.dataset}")
+    print(f"  replicate std of DEM Phi_m: {model.replicate_var_**0.5:.4f}")
+    print(f"  {'transform':<12} {'prior':<6} {'CV RMSE':>8} {'MAE':>8} {'max':>8} {'z rms':>6}")
+    for r in table:
+        print(f"  {r['transform']:<12} {r['prior']:<6} {r['rmse']:8.4f} {r['mae']:8.4f} {r['max_abs']:8.4f} {r['z_rms']:6.2f}")
+    print(f"  chosen: {model.transform} + {model.prior} prior; kernel {model.gp_.kernel_}")
+    if a.output:
+        print(f"Saved: {a.output}")
+    return 0
+
+
+def _run_campaign(a) -> int:
+    from meltcast.campaign import FIDELITIES, design, open_dataset, run_campaign
+    from meltcast.campaign.executor import get_executor
+
+    if a.fidelity not in FIDELITIES:
+        raise MeltcastError(f"unknown fidelity {a.fidelity!r}; expected one of {', '.join(FIDELITIES)}")
+    fid = FIDELITIES[a.fidelity]
+    ds = open_dataset(a.dataset)
+    ds.rows()  # refuse a foreign or broken file before any run
+    ex = get_executor(a.scheduler, a.workers)
+    quiet = a.quiet or a.json
+    out = {"dataset": ds.where, "fidelity": fid.as_dict(), **ex.describe()}
+    if a.adaptive:
+        from meltcast.models.surrogate import adaptive_blends
+
+        X, y = ds.training_data(fid.name)
+        blends = adaptive_blends(X, y, a.adaptive, seed=a.design_seed)
+        seeds = a.seeds[:1]
+    else:
+        if a.n_space < 0:
+            raise MeltcastError(f"--n-space {a.n_space} must be >= 0")
+        blends = design(a.n_space, a.design_seed)
+        seeds = a.seeds
+    out["blends"] = int(len(blends))
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C stops the campaign even where the shell started it with SIGINT ignored
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads))
+    except KeyboardInterrupt:
+        print(f"meltcast: interrupted; every finished run is saved in {ds.where}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        ex.close()
+    if a.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"campaign {fid.name}: {out['ok']} runs added, {out['failed']} failed, "
+              f"{out['skipped']} already done -> {ds.where}")
+    return 1 if out["failed"] and not out["ok"] else 0
+
+
+def register(sub) -> dict:
+    """``fit``, ``surrogate`` and ``campaign``."""
+    pf = sub.add_parser("fit", help="fit the modified viscosity model to measurements")
+    pf.add_argument("data", help="CSV with header solids,phi_m,shear_rate,mu_r")
+    pf.add_argument("--fix", default=None, help="parameters held fixed, e.g. mu=2.5,N=4")
+    pf.add_argument("--convention", default="mass", choices=("mass", "volume"),
+                    help="units of the solids column (default mass fraction)")
+    pf.add_argument("--json", action="store_true")
+    ps = sub.add_parser("surrogate", help="fit the GP surrogate to a campaign dataset (cross-validated)")
+    ps.add_argument("--dataset", default="surrogate/hmx_campaign.csv")
+    ps.add_argument("--fidelity", default="campaign")
+    ps.add_argument("-o", "--output", default=None, metavar="FILE.json", help="save the fitted surrogate")
+    ps.add_argument("--seed", type=int, default=0)
+    ps.add_argument("--json", action="store_true")
+    pg = sub.add_parser("campaign", help="DEM packing runs over the simplex, appended to a dataset")
+    pg.add_argument("--dataset", default="surrogate/hmx_campaign.csv",
+                    help="CSV to append to (created if absent), or a database URL with the table after '#' "
+                         "(e.g. postgresql://host/db#campaign; default table meltcast_campaign)")
+    pg.add_argument("--fidelity", default="campaign", help="fidelity level (default campaign)")
+    pg.add_argument("--n-space", type=int, default=28, help="space-filling interior blends (default 28)")
+    pg.add_argument("--design-seed", type=int, default=0, help="seed of the Sobol design (default 0)")
+    pg.add_argument("--seeds", type=_seeds, default=[1, 2], help="DEM seeds per blend (default 1,2)")
+    pg.add_argument("--adaptive", type=int, default=0, metavar="K",
+                    help="instead of the design, add K runs where the surrogate is least certain "
+                         "or the optimum most likely")
+    pg.add_argument("--workers", type=int, default=None, help="parallel runs (default: all cores)")
+    pg.add_argument("--scheduler", default=None,
+                    help="executor: local processes (default), local-dask (a Dask LocalCluster) or "
+                         "tcp://HOST:PORT (a Dask scheduler); also $MELTCAST_SCHEDULER")
+    pg.add_argument("--threads", type=int, default=1, help="Numba threads per run (default 1)")
+    pg.add_argument("--json", action="store_true")
+    pg.add_argument("--quiet", action="store_true")
+    return {"fit": _run_fit, "surrogate": _run_surrogate, "campaign": _run_campaign}

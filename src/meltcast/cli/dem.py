@@ -1,0 +1,108 @@
+"""``meltcast pack`` (one DEM packing run) and ``meltcast clump`` (a clump template for a shape)."""
+
+from __future__ import annotations
+
+import json
+
+from meltcast.errors import MeltcastError
+
+from meltcast.cli.common import _fraction
+
+
+def _run_pack(a) -> int:
+    from meltcast.dem.pack import check_save_path, pack
+
+    if a.save:
+        check_save_path(a.save)  # refuse before a possibly long run, not after it
+
+    if a.threads is not None:
+        import numba
+
+        if not 1 <= a.threads <= numba.config.NUMBA_NUM_THREADS:
+            raise MeltcastError(f"--threads {a.threads} must lie in 1..{numba.config.NUMBA_NUM_THREADS}")
+        numba.set_num_threads(a.threads)
+    res = pack(mono_mm=a.mono, blend=a.blend, n_particles=a.n_particles, friction=a.friction,
+               restitution=a.restitution, rolling_friction=a.rolling_friction,
+               youngs_modulus=a.youngs_modulus, law=a.law, protocol=a.protocol,
+               container=a.container, container_diameter_mm=a.container_diameter,
+               lateral_mm=a.lateral, seed=a.seed, dt_scale=a.dt_scale, max_steps=a.max_steps,
+               span=a.span, d_min_um=a.d_min, shape=a.shape, clump_rho=a.rho, clump_theta=a.theta,
+               clump_max_spheres=a.max_spheres, quiet=a.quiet or a.json)
+    if a.save:
+        res.save(a.save)
+    if a.json:
+        print(json.dumps(res.to_dict(), indent=2, default=float))
+        return 0
+    print(f"{res.protocol}: {res.n_particles} particles, {res.n_steps} steps of {res.dt:.3g} s "
+          f"in {res.wall_s:.1f} s ({res.psteps_per_s:,.0f} particle-steps/s)")
+    print(f"  phi_core = {res.phi_core:.4f}   phi_bulk = {res.phi_bulk:.4f}")
+    if a.save:
+        print(f"  saved {a.save}")
+    return 0
+
+
+def _run_clump(a) -> int:
+    from meltcast.dem.pack import clump_template
+
+    t = clump_template(a.shape, rho=a.rho, theta=a.theta, max_spheres=a.max_spheres, method=a.method)
+    if a.save:
+        t.save(a.save)
+    out = {"shape": a.shape, "method": a.method, "rho": a.rho, "theta": a.theta,
+           "max_spheres": a.max_spheres, "n_spheres": t.n_spheres, **t.metrics,
+           "centres": t.centres.tolist(), "radii": t.radii.tolist(), "d_eq": t.d_eq}
+    out["n_spheres"] = t.n_spheres
+    if a.json:
+        print(json.dumps(out, indent=2, default=float))
+        return 0
+    m = t.metrics
+    print(f"{a.shape}: {t.n_spheres} spheres (rho {a.rho:g}, theta {a.theta:g} deg, {a.method})")
+    print(f"  volume ratio {m.get('volume_ratio', float('nan')):.4f}   RMS deviation "
+          f"{m.get('rms_deviation', float('nan')):.4f} d_eq   Hausdorff {m.get('hausdorff', float('nan')):.4f} d_eq")
+    if a.save:
+        print(f"  saved {a.save}")
+    return 0
+
+
+def register(sub) -> dict:
+    """``pack`` and ``clump``."""
+    pk = sub.add_parser("pack", help="one DEM packing run (spheres)")
+    src = pk.add_mutually_exclusive_group(required=True)
+    src.add_argument("--mono", type=_fraction, metavar="D_MM", help="monodisperse spheres of this diameter, mm")
+    src.add_argument("--blend", help="S-3:S-2:S-1 blend drawn from the HMX size distributions")
+    pk.add_argument("--n-particles", type=int, default=2000)
+    pk.add_argument("--friction", type=_fraction, default=0.5)
+    pk.add_argument("--restitution", type=_fraction, default=0.5)
+    pk.add_argument("--rolling-friction", type=_fraction, default=0.0)
+    pk.add_argument("--youngs-modulus", type=_fraction, default=5e6, help="Pa (default 5e6, softened)")
+    pk.add_argument("--law", default="hertz", choices=("hertz", "linear"))
+    pk.add_argument("--protocol", default="pour", choices=("pour", "tap", "compress"))
+    pk.add_argument("--container", default="periodic", choices=("periodic", "box", "cylinder"))
+    pk.add_argument("--container-diameter", type=_fraction, default=None, metavar="D_MM")
+    pk.add_argument("--lateral", type=_fraction, default=None, metavar="L_MM",
+                    help="lateral size of a periodic or box container, mm (default automatic)")
+    pk.add_argument("--shape", default=None,
+                    help="particle shape: sphere (default), ellipsoid:A:B:C, polyhedron, cube, a mesh "
+                         "file, or 'classes' for each HMX class's own shape; non-spheres are clumps")
+    pk.add_argument("--rho", type=_fraction, default=0.3, help="clumps: smallest/largest sphere radius")
+    pk.add_argument("--theta", type=_fraction, default=160.0, help="clumps: largest intersection angle, deg")
+    pk.add_argument("--max-spheres", type=int, default=None, help="clumps: cap on spheres per clump")
+    pk.add_argument("--span", type=_fraction, default=2.5,
+                    help="truncate each class's PSD at +-SPAN sigma (recorded; default 2.5)")
+    pk.add_argument("--d-min", type=_fraction, default=None, metavar="UM",
+                    help="also drop particles finer than this diameter, um (recorded)")
+    pk.add_argument("--seed", type=int, default=0)
+    pk.add_argument("--dt-scale", type=_fraction, default=1.0)
+    pk.add_argument("--max-steps", type=int, default=5_000_000)
+    pk.add_argument("--threads", type=int, default=None, help="Numba threads (default: all cores)")
+    pk.add_argument("--save", default=None, metavar="FILE", help="write particles (.npz, .vtk or .xyz)")
+    pk.add_argument("--json", action="store_true")
+    pk.add_argument("--quiet", action="store_true")
+    pc = sub.add_parser("clump", help="build a clump template of overlapping spheres for a shape")
+    pc.add_argument("--shape", required=True, help="ellipsoid:A:B:C, polyhedron, cube, sphere, or a mesh file")
+    pc.add_argument("--rho", type=_fraction, default=0.3)
+    pc.add_argument("--theta", type=_fraction, default=160.0)
+    pc.add_argument("--max-spheres", type=int, default=None)
+    pc.add_argument("--method", default="medial", choices=("medial", "greedy"))
+    pc.add_argument("--save", default=None, metavar="FILE.json")
+    pc.add_argument("--json", action="store_true")
+    return {"pack": _run_pack, "clump": _run_clump}

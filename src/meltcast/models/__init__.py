@@ -1,0 +1,59 @@
+"""Maximum packing density Phi_m of particle blends: every model, and the registry on top.
+
+Every Phi_m model is an object with one small interface (:class:`~meltcast.models.base.PhiModel`),
+so that ``optimize`` and the reports never care which one they hold:
+
+- ``name`` : str, the key users select it by (``"gp"``, ``"cpm"``, ``"farr-groot"``);
+- ``classes`` : the particle classes whose mass fractions it takes;
+- ``predict(X, return_std=False)`` : ``X`` is ``(n, k) float`` mass fractions of the solids in
+  class order (rows on the simplex); returns ``(n,) float`` Phi_m (solid volume fraction), and
+  with ``return_std=True`` also a ``(n,) float`` standard deviation (0 for analytic models).
+
+Layout (lower never imports higher): :mod:`.cpm` and :mod:`.farr_groot` are the numerical
+kernels; :mod:`.base` wraps them as models; :mod:`.surrogate` (the DEM-trained GP) and
+:mod:`.calibration` (corrections to measurements) build on :mod:`.base`; this module, the
+registry, sits above them all and imports the heavy ones only when asked for.
+"""
+
+from __future__ import annotations
+
+from meltcast.errors import MeltcastError
+from meltcast.materials import Blend
+from meltcast.models.base import CPMModel, FarrGrootModel, PhiModel
+
+__all__ = ["PhiModel", "CPMModel", "FarrGrootModel", "get_model", "max_packing_density", "MODEL_NAMES"]
+
+
+def _gp(path=None, **settings):
+    from meltcast.models.surrogate import load_surrogate
+
+    return load_surrogate(path, **settings)
+
+
+_FACTORIES = {"gp": _gp, "cpm": CPMModel, "farr-groot": FarrGrootModel}
+MODEL_NAMES = tuple(_FACTORIES)
+
+
+def get_model(name: str = "cpm", **settings) -> PhiModel:
+    """Build a Phi_m model by name: ``"gp"`` (the shipped DEM surrogate, or ``path=`` a saved
+    one), ``"cpm"`` or ``"farr-groot"``."""
+    key = name.strip().lower()
+    if key not in _FACTORIES:
+        raise MeltcastError(f"unknown Phi_m model {name!r}; expected one of {', '.join(_FACTORIES)}")
+    return _FACTORIES[key](**settings)
+
+
+def max_packing_density(blend: Blend | str, model: str | PhiModel = "cpm") -> float:
+    """Maximum packing density Phi_m (solid volume fraction) of a blend.
+
+    Parameters
+    ----------
+    blend : Blend or str
+        A :class:`~meltcast.materials.Blend`, or text such as ``"50:30:20"`` or ``"G-5"``.
+    model : str or PhiModel
+        ``"cpm"`` (default) or ``"farr-groot"``, or a model object.
+    """
+    if isinstance(blend, str):
+        blend = Blend.parse(blend)
+    m = get_model(model) if isinstance(model, str) else model
+    return m.phi_m(blend)
