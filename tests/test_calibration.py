@@ -168,7 +168,7 @@ def test_one_measurement_gives_strict_json_and_at_least_the_measurement_std(tmp_
 
 def test_cli_offers_exactly_the_calibration_forms():
     from meltcast.models.calibration import FORMS
-    from meltcast.cli import CALIBRATION_FORMS
+    from meltcast.cli.common import CALIBRATION_FORMS
 
     assert CALIBRATION_FORMS == ("auto", *FORMS)
 
