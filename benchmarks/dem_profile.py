@@ -51,10 +51,10 @@ def main():
     T = np.zeros((N, 3))
     info = np.zeros(3)
     t_forces = _best(lambda: K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.vel, sim.omega,
-                                              sim.mass, start, nbr, hist, sim.walls, sim.whist, sim.prm, F, T,
+                                              sim.mass, start, nbr, hist, sim.walls, sim.whist, sim.params, sim.t, F, T,
                                               info), 200)
-    t_loads = _best(lambda: K.body_loads(F, T, sim.sarm, sim.sbody, sim.mass, sim.prm, sim.force, sim.torque), 200)
-    t_build = _best(lambda: K.build_neighbours(sim.spos, sim.srad, sim.sbody, sim.prm, start, nbr, hist), 10)
+    t_loads = _best(lambda: K.body_loads(F, T, sim.sarm, sim.sbody, sim.mass, sim.params, sim.force, sim.torque), 200)
+    t_build = _best(lambda: K.build_neighbours(sim.spos, sim.srad, sim.sbody, sim.params, start, nbr, hist), 10)
     s0, r0 = sim.steps, sim.rebuilds
     t0 = time.perf_counter()
     sim.run(2000)

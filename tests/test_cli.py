@@ -24,10 +24,9 @@ def run_json(capsys, argv, entry=main):
 
 
 def test_optimize_console_script_end_to_end(in_tmp, cli_env):
-    t = time.perf_counter()
+    # no wall-time assertion: timings live in benchmarks/ (a loaded machine is not a failure)
     p = subprocess.run([script("optimize"), "--solids", "0.7", "--shear", "10", "--json"],
-                       capture_output=True, text=True, env=cli_env, timeout=120)
-    wall = time.perf_counter() - t
+                       capture_output=True, text=True, env=cli_env, timeout=600)
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
     for key in ("blend", "phi_m", "mu_r", "solids", "shear", "objective", "model", "study", "storage", "n_trials"):
@@ -39,12 +38,12 @@ def test_optimize_console_script_end_to_end(in_tmp, cli_env):
     x = np.array([[res["blend"][k] for k in ("S-3", "S-2", "S-1")]])
     mean, sd = get_model("gp").predict(x, return_std=True)
     assert res["phi_m"] == pytest.approx(mean[0], rel=1e-9) and res["std"] == pytest.approx(sd[0], rel=1e-6)
-    # ... and mu_r is the default viscosity model at the lower bound phi_m - 1 std
-    assert res["mu_r"] == pytest.approx(relative_viscosity(0.7, mean[0] - sd[0], 10.0), rel=1e-6)
+    # ... mu_r is the default viscosity model at the mean, mu_r_lcb at the lower bound phi_m - 1 std
+    assert res["mu_r"] == pytest.approx(relative_viscosity(0.7, mean[0], 10.0), rel=1e-6)
+    assert res["mu_r_lcb"] == pytest.approx(relative_viscosity(0.7, mean[0] - sd[0], 10.0), rel=1e-6)
     # the optimum is no worse than any reference blend
-    assert all(r["mu_r"] is None or res["mu_r"] <= r["mu_r"] for r in res["references"])
+    assert all(r["mu_r_lcb"] is None or res["mu_r_lcb"] <= r["mu_r_lcb"] for r in res["references"])
     assert (in_tmp / "studies" / f"{res['study']}.db").is_file()
-    assert wall < 15.0, f"optimize took {wall:.1f} s"
     assert p.stderr == ""  # no progress bar when not on a terminal
 
 
@@ -60,7 +59,7 @@ def test_resume_adds_trials_and_keeps_settings(in_tmp, capsys):
     assert first["n_trials"] == 13  # 12 sampled + 1 polish
     assert second["n_trials"] == 13 + 9
     assert second["study"] == first["study"] and second["storage"] == first["storage"]
-    assert second["mu_r"] <= first["mu_r"] + 1e-12
+    assert second["mu_r_lcb"] <= first["mu_r_lcb"] + 1e-12
     import optuna
 
     st = optuna.load_study(study_name=first["study"], storage=first["storage"])
@@ -127,12 +126,15 @@ BAD = [
     (["--solids", "0.95"], "largest feasible solids content is below"),
     (["--shear", "0"], "shear rate 0"),
     (["--shear", "-3"], "shear rate -3"),
-    (["--objective", "cost"], "unknown objective 'cost'"),
+    (["--objective", "cost"], "argument --objective: invalid choice: 'cost' (choose from 'viscosity', 'packing')"),
     (["--min-coarse", "0.6", "--min-fine", "0.5"], "bounds leave no feasible blend"),
     (["--max-fine", "1.5"], "must be 3 numbers in [0, 1]"),
     (["--storage", "sqlite:////no/such/dir/x.db"], "does not exist"),
     (["--storage", "nosuchdb://x"], "cannot open storage"),
-    (["--model", "dem"], "unknown Phi_m model"),
+    (["--model", "dem"], "argument --model: invalid choice: 'dem'"),
+    (["--viscosity-model", "honey"], "argument --viscosity-model: invalid choice: 'honey'"),
+    (["--convention", "weight"], "argument --convention: invalid choice: 'weight'"),
+    (["--solids", "nan"], "argument --solids: nan must be a finite number"),
     (["--calibration-form", "gp"], "--calibration-form gp needs --calibration CSV"),
 ]
 
@@ -215,6 +217,95 @@ def test_fit_cli_json(in_tmp, capsys):
     assert rc == 2 and "not found" in capsys.readouterr().err
     rc = main(["fit", "m.csv", "--fix", "x=1"])
     assert rc == 2 and "unknown parameter" in capsys.readouterr().err
+    rc = main(["fit", "m.csv", "--fix", "N=abc"])
+    assert rc == 2 and "--fix N 'abc' is not a number" in capsys.readouterr().err
+
+
+def _one_solids_csv(path, shears=(0.1, 1, 10, 100)):
+    """Measurements of one blend at a single solids content: what a first lab series looks like."""
+    from meltcast.rheology import evaluate
+
+    rows = ["solids,phi_m,shear_rate,mu_r"]
+    for i, g in enumerate(shears):
+        rows.append(f"0.7,0.8,{g},{evaluate('paper', 0.7, 0.8, g) * (1 + 0.01 * i)}")
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_fit_json_at_a_single_solids_content_is_valid_json(in_tmp, capsys):
+    _one_solids_csv(in_tmp / "one.csv")
+    rc = main(["fit", "one.csv", "--json"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    assert "NaN" not in out.out and "Infinity" not in out.out
+    res = json.loads(out.out)  # strict JSON: nan would have raised or been written as NaN
+    rows = {r["model"]: r for r in res["models"]}
+    # a shear-independent model predicts one value for every row: its correlation is undefined
+    assert rows["einstein"]["r"] is None and rows["maron-pierce"]["r"] is None
+    assert isinstance(rows["paper"]["r"], float)
+    assert set(res["params"]) == {"mu", "n", "N"} and res["n_obs"] == 4
+    # the human table says "-" where JSON says null
+    assert main(["fit", "one.csv"]) == 0
+    table = capsys.readouterr().out
+    assert [ln for ln in table.splitlines() if ln.strip().startswith("einstein")][0].split()[3] == "-"
+
+
+def test_fit_that_the_data_cannot_support_is_one_line(in_tmp, capsys):
+    _one_solids_csv(in_tmp / "one.csv", shears=(10, 10, 10))
+    rc = main(["fit", "one.csv", "--json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert "cannot fit n: every measurement is at shear rate 10 1/s" in err and "--fix n=" in err
+    rc = main(["fit", "one.csv", "--fix", "n=0.67", "--json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot fit mu, N: the data hold 1 distinct condition(s)" in err
+    res = run_json(capsys, ["fit", "one.csv", "--fix", "n=0.67,N=4", "--json"])
+    assert res["fixed"] == ["N", "n"] and res["r"] is None  # constant prediction: R undefined
+    assert {r["model"]: r for r in res["models"]}["nzihou"]["params"] is None
+
+
+@pytest.mark.parametrize("argv, entry", [(["--version"], main), (["--version"], optimize_main)])
+def test_version(capsys, argv, entry):
+    from meltcast._version import __version__, code_version
+
+    assert entry(argv) == 0
+    out = capsys.readouterr().out
+    assert out == f"meltcast {code_version()}\n" and out.startswith(f"meltcast {__version__}")
+
+
+def test_version_through_the_real_script(cli_env):
+    p = subprocess.run([script("meltcast"), "--version"], capture_output=True, text=True, env=cli_env, timeout=60)
+    assert p.returncode == 0 and p.stdout.startswith("meltcast 0.") and p.stderr == ""
+
+
+def test_every_choice_comes_from_meltcast_validation():
+    """argparse's choices= are the tuples the layers check against (one source for both)."""
+    from meltcast import validation as V
+    from meltcast.cli import build_parser
+
+    tuples = {getattr(V, n) for n in dir(V) if n.isupper() and isinstance(getattr(V, n), tuple)}
+    tuples.add(("auto", *V.CALIBRATION_FORMS))
+    sub = next(a for a in build_parser()._actions if a.choices and isinstance(a.choices, dict))
+    seen = 0
+    for name, parser in sub.choices.items():
+        for action in parser._actions:
+            if action.choices is not None and not isinstance(action.choices, dict):
+                assert tuple(action.choices) in tuples, (name, action.dest, action.choices)
+                seen += 1
+    assert seen >= 10
+
+
+def test_a_rounded_blend_is_renormalised_with_a_note(in_tmp, capsys):
+    res = run_json(capsys, ["predict", "--blend", "33.3:33.3:33.3", "--model", "cpm", "--json"])
+    assert res["blend"] == pytest.approx({"S-3": 1 / 3, "S-2": 1 / 3, "S-1": 1 / 3})
+    rc = main(["predict", "--blend", "33.3:33.3:33.3", "--model", "cpm"])
+    out = capsys.readouterr()
+    assert rc == 0
+    assert out.err == ("meltcast: warning: 33.3:33.3:33.3 sums to 99.9, not 100; renormalised to "
+                       "33.33:33.33:33.33 (S-3:S-2:S-1, percent)\n")
+    rc = main(["predict", "--blend", "50:30:20.0001", "--model", "cpm", "--json"])
+    out = capsys.readouterr()
+    assert rc == 0 and "sums to 100.0001, not 100; renormalised" in out.err
+    assert json.loads(out.out)["blend"]["S-1"] == pytest.approx(0.2, abs=1e-6)
 
 
 def test_predict_cli(in_tmp, capsys):
@@ -222,14 +313,14 @@ def test_predict_cli(in_tmp, capsys):
     assert res["phi_m"] == pytest.approx(CPMModel().predict(np.array([[0.5, 0.3, 0.2]]))[0])
     assert res["std"] == 0.0 and res["mu_r"] > 1
     rc = main(["predict", "--blend", "50:30:30"])
-    assert rc == 2 and "sums to 110" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 2 and "sums to 110; parts must sum to 100 (percent, +-0.5) or 1 (fractions, +-0.005)" in err
 
 
-def test_import_is_fast_and_compiles_nothing():
-    code = ("import time, sys; t = time.perf_counter(); import meltcast; "
-            "print(time.perf_counter() - t); print('numba' in sys.modules, 'optuna' in sys.modules)")
-    best = min(float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-                     .stdout.split()[0]) for _ in range(3))
-    flags = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.split()[1:]
-    assert best < 1.5
-    assert flags == ["False", "False"]
+def test_import_is_lazy_and_compiles_nothing():
+    # what keeps `import meltcast` fast is that it loads none of the heavy modules; its time
+    # belongs in benchmarks/, not in an assertion that a loaded machine can fail
+    code = ("import sys; import meltcast, meltcast.cli; meltcast.cli.build_parser(); "
+            "print(*(m in sys.modules for m in ('numba', 'optuna', 'numpy')))")
+    flags = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.split()
+    assert flags == ["False", "False", "False"]

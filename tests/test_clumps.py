@@ -318,3 +318,34 @@ def test_box_crystal_like_shape():
     assert t.n_spheres >= 2
     assert 0.7 <= t.metrics["volume_ratio"] <= 1.0 + 3 * t.metrics["volume_ratio_stderr"]
     assert t.metrics["max_protrusion"] <= 1e-12
+
+
+def test_one_mass_properties_path(ell):
+    """The body frame and the template's mass properties come from shapes.mass_properties (the
+    one mesh mass-properties path), to the bit."""
+    from meltcast.geometry.shapes import mass_properties
+
+    mp = mass_properties(ell)
+    origin, rotation, moments = principal_frame(ell)
+    np.testing.assert_array_equal(origin, mp.centre_of_mass)
+    np.testing.assert_array_equal(rotation, mp.principal_axes)
+    np.testing.assert_array_equal(moments, mp.principal_moments)
+    t = medial_axis_clump(ell, max_spheres=3, metrics=False)
+    assert t.volume == mp.volume
+    np.testing.assert_array_equal(t.inertia, mp.principal_moments)
+
+
+def test_template_records_what_load_mesh_repaired(tmp_path):
+    from meltcast.geometry.shapes import load_mesh
+
+    box = trimesh.creation.box(extents=(1.0, 2.0, 1.0))
+    keep = ~np.all(np.isclose(box.vertices[box.faces][:, :, 2], 0.5), axis=1)
+    trimesh.Trimesh(box.vertices, box.faces[keep], process=False).export(tmp_path / "open.stl")
+    mesh = load_mesh(tmp_path / "open.stl")
+    t = medial_axis_clump(mesh, max_spheres=3)
+    assert t.metrics["repairs"] == ["filled 1 small hole(s)"]
+    assert ClumpTemplate.from_dict(json.loads(json.dumps(t.to_dict()))).metrics["repairs"] == t.metrics["repairs"]
+    g = greedy_inscribed_clump(mesh, n_spheres=3, metrics=False)
+    assert g.metrics == {"repairs": ["filled 1 small hole(s)"]}
+    clean = medial_axis_clump(trimesh.creation.box(extents=(1.0, 2.0, 1.0)), max_spheres=3)
+    assert "repairs" not in clean.metrics

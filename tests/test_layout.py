@@ -81,6 +81,9 @@ def test_the_cycle_finder_finds_a_cycle():
 FORBIDDEN = {
     "meltcast.errors": ("meltcast.",),
     "meltcast.resources": ("meltcast.",),
+    "meltcast.validation": ("meltcast.materials", "meltcast.simplex", "meltcast.rheology", "meltcast.dem",
+                            "meltcast.geometry", "meltcast.models", "meltcast.campaign", "meltcast.study",
+                            "meltcast.report", "meltcast.cli", "meltcast.progress", "meltcast.resources"),
     "meltcast.materials": ("meltcast.dem", "meltcast.geometry", "meltcast.models", "meltcast.campaign",
                            "meltcast.study", "meltcast.report", "meltcast.cli"),
     "meltcast.geometry": ("meltcast.dem", "meltcast.models", "meltcast.campaign", "meltcast.study",

@@ -1,12 +1,14 @@
 import math
+import warnings
 
 import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from meltcast.errors import CompositionError
-from meltcast.materials import (DNAN, HMX_CLASSES, REFERENCE_BLENDS, S1, S2, S3, Blend, ParticleClass,
-                                mass_to_volume_fraction, volume_to_mass_fraction)
+from meltcast.errors import CompositionError, MeltcastError, MeltcastWarning
+from meltcast.materials import (CLASS_NAMES, CLASS_ROLES, DNAN, HMX_CLASSES, REFERENCE_BLENDS, S1, S2, S3,
+                                SUM_TOLERANCE, Blend, ParticleClass, class_order, mass_to_volume_fraction,
+                                volume_to_mass_fraction)
 
 
 def test_reference_blends_are_the_nine_of_the_study():
@@ -17,32 +19,106 @@ def test_reference_blends_are_the_nine_of_the_study():
     assert [c.name for c in HMX_CLASSES] == ["S-3", "S-2", "S-1"]
 
 
+def test_class_names_and_roles_are_data():
+    assert CLASS_NAMES == tuple(c.name for c in HMX_CLASSES) == ("S-3", "S-2", "S-1")
+    assert CLASS_ROLES == ("coarse", "medium", "fine")
+    assert class_order() == "S-3:S-2:S-1"
+    two = (S3, S1.with_(name="F"))
+    assert class_order(two) == "S-3:F"
+    with pytest.raises(CompositionError, match=r"expected 2 \(S-3:F\)"):
+        Blend.parse("50:30:20", two)
+    assert Blend.parse("70:30", two).as_dict() == {"S-3": 0.7, "F": 0.3}
+
+
 @pytest.mark.parametrize("text", ["50:30:20", "0.5:0.3:0.2", " 50 : 30 : 20 ", "g-5"])
 def test_parse_accepts_percent_fractions_and_names(text):
-    assert Blend.parse(text) == Blend([0.5, 0.3, 0.2])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # exact input: no note
+        b = Blend.parse(text)
+    assert b == Blend([0.5, 0.3, 0.2]) and b.note is None
 
 
 @pytest.mark.parametrize("bad, words", [
-    ("50:30:10", "sums to 90"), ("50:30", "2 parts"), ("a:b:c", "cannot read"),
-    ("G-10", "cannot read"),
+    ("50:30:10", "sums to 90; parts must sum to 100 (percent, +-0.5) or 1 (fractions, +-0.005)"),
+    ("50:30", "2 parts"), ("a:b:c", "cannot read"), ("G-10", "cannot read"),
+    ("50:30:20.6", "sums to 100.6;"), ("0.5:0.3:0.194", "sums to 0.994;"),
+    ("60:-10:50", "part of S-2 is -10; parts must be >= 0"), ("nan:50:50", "part nan"),
 ])
 def test_parse_rejects_bad_text(bad, words):
-    with pytest.raises(CompositionError, match=words):
+    with pytest.raises(CompositionError, match=re_escape(words)):
         Blend.parse(bad)
 
 
+def re_escape(s):
+    import re
+
+    return re.escape(s)
+
+
+@pytest.mark.parametrize("text, total", [("33.3:33.3:33.3", "99.9"), ("50:30:20.0001", "100.0001"),
+                                         ("50:30:20.5", "100.5"), ("0.333:0.333:0.333", "0.999")])
+def test_parse_accepts_rounding_and_says_what_it_renormalised(text, total):
+    with pytest.warns(MeltcastWarning) as rec:
+        b = Blend.parse(text)
+    assert sum(b.fractions) == pytest.approx(1.0, abs=1e-15)
+    assert b.note == str(rec[0].message)
+    assert b.note.startswith(f"{text} sums to {total}, not ") and "renormalised to" in b.note
+    # the warning points at the caller, not at materials.py
+    assert rec[0].filename == __file__
+    vals = [float(v) for v in text.split(":")]
+    assert b.mass_fractions == pytest.approx(np.array(vals) / sum(vals), rel=1e-12)
+
+
+def test_the_rounded_thirds_say_so_in_the_documented_words():
+    with pytest.warns(MeltcastWarning):
+        b = Blend.parse("33.3:33.3:33.3")
+    assert b.note == "33.3:33.3:33.3 sums to 99.9, not 100; renormalised to 33.33:33.33:33.33 (S-3:S-2:S-1, percent)"
+    assert b == Blend([1 / 3, 1 / 3, 1 / 3])  # the note is not part of the blend's identity
+
+
+def test_the_tolerance_edge_is_where_the_documentation_says():
+    assert SUM_TOLERANCE == 0.005
+    with pytest.warns(MeltcastWarning):
+        Blend.parse("50:30:19.5")  # 99.5: within
+    with pytest.raises(CompositionError, match=r"sums to 99\.49;"):
+        Blend.parse("50:30:19.49")
+
+
 @pytest.mark.parametrize("fr, words", [
-    ([0.5, 0.3, 0.3], "sum to 1.1"), ([0.6, 0.5, -0.1], "S-1 is -0.1"),
-    ([0.5, float("nan"), 0.5], "finite"), ([0.5, 0.5, 1e-8], "not 1"),
+    ([0.5, 0.3, 0.3], "fractions 0.5:0.3:0.3 sum to 1.1, not 1 (tolerance +-0.005, so 0.995..1.005)"),
+    ([0.6, 0.5, -0.1], "fraction of S-1 is -0.1; fractions must be >= 0"),
+    ([0.5, float("nan"), 0.5], "finite"), ([0.5, 0.5, 0.01], "sum to 1.01"),
+    ([0.5, 0.5, -1e-12], "fraction of S-1 is -1e-12"),
 ])
-def test_blend_validation_is_strict(fr, words):
-    with pytest.raises(CompositionError, match=words):
+def test_blend_validation_refuses_beyond_the_tolerance(fr, words):
+    with pytest.raises(CompositionError, match=re_escape(words)):
         Blend(fr)
 
 
-def test_blend_within_tolerance_is_kept_unchanged():
-    b = Blend([0.5, 0.3, 0.2 + 5e-10])
-    assert b.fractions[2] == 0.2 + 5e-10  # no silent renormalising
+def test_blend_within_roundoff_is_kept_unchanged_and_within_tolerance_renormalised():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        b = Blend([0.5, 0.3, 0.2 + 5e-10])
+    assert b.fractions[2] == 0.2 + 5e-10 and b.note is None  # float round-off: left as given
+    with pytest.warns(MeltcastWarning, match="sums to 1.002, not 1; renormalised"):
+        c = Blend([0.5, 0.3, 0.202])
+    assert sum(c.fractions) == pytest.approx(1.0, abs=1e-15) and c.note
+
+
+@given(st.lists(st.floats(0.0, 100.0), min_size=3, max_size=3).filter(lambda v: sum(v) > 1.0))
+def test_parse_accepts_a_total_within_the_tolerance_and_no_other(parts):
+    s = sum(parts)
+    text = ":".join(repr(v) for v in parts)
+    within = abs(s - 100.0) <= 0.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MeltcastWarning)
+        if within:
+            b = Blend.parse(text)
+            assert sum(b.fractions) == pytest.approx(1.0, abs=1e-12)
+            assert np.all(np.asarray(b.fractions) >= 0)
+        else:
+            with pytest.raises(CompositionError, match="sums to"):
+                Blend.parse(text)
 
 
 def test_volume_fractions_follow_densities():
@@ -83,9 +159,22 @@ def test_log_base_changes_the_spread():
     assert S1.with_(log_base=math.e).sigma_ln == pytest.approx(0.514)
 
 
-@pytest.mark.parametrize("kw", [dict(d50_um=-1.0), dict(sigma=-0.1), dict(log_base=1.0), dict(phi_mono=1.2)])
-def test_particle_class_validation(kw):
+@pytest.mark.parametrize("kw, words", [
+    (dict(d50_um=-1.0), "X d50_um -1.0 must be > 0"), (dict(sigma=-0.1), "X sigma -0.1 must be >= 0"),
+    (dict(log_base=1.0), "X log_base 1.0 must be > 1"), (dict(phi_mono=1.2), "X phi_mono 1.2 must lie in (0, 1)"),
+    (dict(density=float("nan")), "X density nan must be > 0"),
+])
+def test_particle_class_validation(kw, words):
     args = dict(name="X", role="fine", d50_um=10.0, sigma=0.2)
     args.update(kw)
-    with pytest.raises(ValueError):
+    with pytest.raises(MeltcastError, match=re_escape(words)):
         ParticleClass(**args)
+
+
+def test_class_for_role():
+    from meltcast.materials import class_for_role
+
+    assert class_for_role("fine") is S1 and class_for_role("coarse") is S3
+    assert [class_for_role(r).name for r in CLASS_ROLES] == list(CLASS_NAMES)
+    with pytest.raises(MeltcastError, match="no particle class has role 'ultrafine'; the roles are coarse, medium, fine"):
+        class_for_role("ultrafine")

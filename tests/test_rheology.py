@@ -84,10 +84,28 @@ def test_bad_scalar_input(args, words):
 
 
 def test_unknown_model_and_convention():
-    with pytest.raises(MeltcastError, match="unknown viscosity model"):
+    with pytest.raises(MeltcastError, match="viscosity model 'nope' must be one of einstein, "):
         relative_viscosity(0.5, 0.8, model="nope")
-    with pytest.raises(MeltcastError, match="convention"):
+    with pytest.raises(MeltcastError, match="solids convention 'weight' must be one of mass, volume"):
         relative_viscosity(0.5, 0.8, convention="weight")
+
+
+def test_array_input_names_the_first_bad_element():
+    with pytest.raises(MeltcastError, match=r"^solids content 1\.5 must lie in \[0, 1\)$"):
+        relative_viscosity(np.array([0.5, 1.5, 2.0]), 0.8)
+    with pytest.raises(MeltcastError, match=r"^Phi_m nan must lie in \(0, 1\]$"):
+        relative_viscosity(0.5, np.array([0.8, np.nan]))
+    with pytest.raises(MeltcastError, match=r"^shear rate -1\.0 must be > 0$"):
+        relative_viscosity(np.array([0.5, 0.6]), 0.8, np.array([10.0, -1.0]))
+    # a shear-independent model does not look at the shear rate
+    assert np.isfinite(relative_viscosity(0.5, 0.8, -1.0, model="maron-pierce"))
+
+
+def test_max_castable_solids_refuses_a_limit_at_or_below_the_melt():
+    from meltcast.rheology import max_castable_solids
+
+    with pytest.raises(MeltcastError, match=r"mu_max 1\.0 must be > 1"):
+        max_castable_solids(0.8, 1.0)
 
 
 phis = st.floats(0.0, 0.78)
@@ -175,3 +193,44 @@ def test_parse_fixed():
     for bad in ("mu", "x=1", "mu=abc"):
         with pytest.raises(MeltcastError):
             parse_fixed(bad)
+    with pytest.raises(MeltcastError, match=r"^--fix mu 'abc' is not a number$"):
+        parse_fixed("mu=abc")
+    with pytest.raises(MeltcastError, match=r"^--fix N nan must lie in \[0\.001, 50\]$"):
+        parse_fixed("N=nan")
+    with pytest.raises(MeltcastError, match=r"^--fix mu 0\.0 must lie in \[1e-06, 1000\]$"):
+        parse_fixed("mu=0")
+
+
+def _one_condition_data(shears=(10.0,), n_rep=3):
+    """Replicates at a single solids content and Phi_m: what one blend measured at one solids gives."""
+    g = np.repeat(np.asarray(shears, float), n_rep)
+    y = evaluate("paper", 0.7, 0.8, g) * np.exp(0.01 * np.arange(g.size))
+    return np.full(g.size, 0.7), np.full(g.size, 0.8), g, y
+
+
+def test_fit_refuses_parameters_the_data_cannot_determine():
+    with pytest.raises(DataError, match=r"cannot fit n: every measurement is at shear rate 10 1/s"):
+        ModifiedModelFit().fit(*_one_condition_data())
+    with pytest.raises(DataError, match=r"cannot fit mu, N: the data hold 1 distinct condition\(s\)"):
+        ModifiedModelFit(fixed={"n": 0.67}).fit(*_one_condition_data())
+    with pytest.raises(DataError, match=r"cannot fit mu, n, N: the data hold 2 distinct"):
+        ModifiedModelFit().fit(*_one_condition_data((1.0, 10.0)))
+
+
+def test_fit_at_one_solids_content_is_honest_about_what_is_undefined():
+    w, pm, g, y = _one_condition_data((1.0, 10.0))
+    f = ModifiedModelFit(fixed={"n": 0.67, "N": 4.0}).fit(w, pm, g, y)
+    assert f.free_ == ("mu",) and np.isfinite(f.stderr_["mu"]) and f.stderr_["mu"] > 0
+    rows = {r["model"]: r for r in compare_models(w, pm, g, y, fit=f)}
+    # a constant prediction has no correlation with the data
+    assert np.isnan(rows["einstein"]["r"])
+    # Nzihou's three constants cannot come from two conditions: said, not invented
+    assert rows["nzihou"]["params"] is None and rows["nzihou"]["rmse_log"] is None
+    assert rows["nzihou"]["note"].startswith("not fitted: cannot fit mu, n, N")
+
+
+def test_fit_with_no_residual_degree_of_freedom_has_undefined_stderr():
+    w, pm, g, y = (np.array([0.5, 0.6]), np.array([0.8, 0.8]), np.array([10.0, 10.0]), np.array([20.0, 80.0]))
+    f = ModifiedModelFit(fixed={"n": 0.67}).fit(w, pm, g, y)
+    assert np.isnan(f.stderr_["mu"]) and np.isnan(f.stderr_["N"])
+    assert f.rmse_log_ < 1e-6  # two conditions, two parameters: an exact fit

@@ -203,7 +203,9 @@ def test_loads_valid_files_in_every_format(tmp_path):
     # STL stores unwelded triangles: welding is needed (and done) even without repair
     mesh = load_mesh(tmp_path / "hmx.stl", repair=False)
     assert mesh.volume == pytest.approx(ref.volume, rel=1e-6)
-    assert mesh.metadata["repairs"] == ["welded 78 duplicate vertices"]
+    # ... and it is reading, not repairing: counted apart, so a clean file reports no repairs
+    assert mesh.metadata["welded_vertices"] == 78 and mesh.metadata["repairs"] == []
+    assert load_mesh(tmp_path / "hmx.stl").metadata["repairs"] == []
 
 
 def test_hole_is_not_closed(tmp_path):

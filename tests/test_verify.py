@@ -28,9 +28,23 @@ def test_verify_runs_dem_and_records_it(in_tmp):
     assert ver[0].user_attrs["dem_phi_m"] == pytest.approx(
         next(v["dem_phi_m"] for v in res.verification if v["trial"] == ver[0].user_attrs["verifies"]))
     assert st.user_attrs["verification"] == res.verification
-    # verification trials never become the study's best on their own
-    assert st.best_trial.user_attrs.get("source") != "verify" or st.best_trial.value == st.trials[
-        st.best_trial.user_attrs["verifies"]].value
+    # a verification trial carries the value of the trial it verifies, so it never improves the best:
+    # the best value is that of the sampled/polished trials alone, and the result is one of them
+    by_number = {t.number: t for t in st.trials}
+    assert all(t.value == by_number[t.user_attrs["verifies"]].value for t in ver)
+    own = [t for t in st.trials if t.user_attrs.get("source") != "verify"]
+    assert st.best_trial.value == min(t.value for t in own)
+    assert res.blend.as_dict() == pytest.approx(min(own, key=lambda t: t.value).user_attrs["blend"], abs=1e-12)
+    # the verification runs went to the dataset given, and the result says where
+    assert {v["dataset"] for v in res.verification} == {str(ds)}
+
+
+def test_verify_without_a_dataset_writes_no_file(in_tmp):
+    # the API default: the runs are kept in the (in-memory) study and the result, nothing on disk
+    res = optimize(0.7, 10.0, trials=8, verify=1, verify_fidelity=TINY, executor=LocalExecutor(1), polish=False)
+    assert res.storage is None and len(res.verification) == 1 and res.verification[0]["dataset"] is None
+    assert 0.5 < res.verification[0]["dem_phi_m"] < 0.95
+    assert list(in_tmp.iterdir()) == []
 
 
 def test_verify_refuses_a_foreign_dataset_before_running(in_tmp):

@@ -4,7 +4,8 @@ Public API (heavy modules are imported lazily, so ``import meltcast`` stays fast
 
     from meltcast import optimize, Blend, relative_viscosity, max_packing_density
 
-- :class:`Blend` -- a blend of the S-3 : S-2 : S-1 HMX classes by mass (:mod:`meltcast.materials`)
+- :class:`Blend` -- a blend of the particle classes by mass, by default the HMX classes
+  S-3 : S-2 : S-1 (:mod:`meltcast.materials`; their names are :data:`CLASS_NAMES`)
 - :func:`max_packing_density` -- Phi_m of a blend (:mod:`meltcast.models`)
 - :func:`relative_viscosity` -- mu_r of a suspension (:mod:`meltcast.rheology`)
 - :func:`optimize` -- an Optuna study for the best blend (:mod:`meltcast.study`)
@@ -18,14 +19,18 @@ _LAZY = {
     "Blend": ("materials", "Blend"),
     "ParticleClass": ("materials", "ParticleClass"),
     "REFERENCE_BLENDS": ("materials", "REFERENCE_BLENDS"),
-    "max_packing_density": ("packing", "max_packing_density"),
-    "get_model": ("packing", "get_model"),
+    "HMX_CLASSES": ("materials", "HMX_CLASSES"),
+    "CLASS_NAMES": ("materials", "CLASS_NAMES"),
+    "max_packing_density": ("models", "max_packing_density"),
+    "get_model": ("models", "get_model"),
     "relative_viscosity": ("rheology", "relative_viscosity"),
     "ModifiedModelFit": ("rheology", "ModifiedModelFit"),
     "optimize": ("study", "optimize"),
     "OptimizeResult": ("study", "OptimizeResult"),
     "MeltcastError": ("errors", "MeltcastError"),
     "InfeasibleSolidsError": ("errors", "InfeasibleSolidsError"),
+    "CompositionError": ("errors", "CompositionError"),
+    "MeltcastWarning": ("errors", "MeltcastWarning"),
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -12,6 +12,12 @@ class MeltcastError(ValueError):
     """Base class of every user-facing meltcast error (a ``ValueError``: the input was wrong)."""
 
 
+class MeltcastWarning(UserWarning):
+    """Something meltcast did to an input that the user should know of (a composition that was
+    renormalised, a value that was rounded); the CLI prints it as one line on stderr,
+    ``meltcast: warning: ...``."""
+
+
 class CompositionError(MeltcastError):
     """A blend composition is not a valid point of the simplex (negative, non-finite, sum != 1)."""
 

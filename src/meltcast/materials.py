@@ -14,6 +14,17 @@ Conventions
   :func:`mass_to_volume_fraction` when a model needs one.
 - Particle sizes are in micrometres (``d50_um``) because that is how the field reports them;
   densities are in kg/m^3 (SI).
+- The classes, their names and their number are data (:data:`HMX_CLASSES`, :data:`CLASS_NAMES`,
+  :data:`CLASS_ROLES`); code that needs "the fine class" asks for a role, not for ``"S-1"``.
+
+Rounding of compositions
+------------------------
+A composition may miss its total by up to :data:`SUM_TOLERANCE` (relative: 0.5 %, i.e. percentages
+summing to 100 +- 0.5, or fractions to 1 +- 0.005), so that rounded figures such as
+``33.3:33.3:33.3`` are accepted. Such a blend is renormalised to sum to 1 exactly, and says so:
+:attr:`Blend.note` holds a one-line note and a :class:`~meltcast.errors.MeltcastWarning` is
+issued (the command line prints it on stderr). Float round-off (a total within 1e-9 of exact) is
+kept as given, without a note. A total further off, or a negative part, is an error.
 
 Sources
 -------
@@ -30,7 +41,8 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from meltcast.errors import CompositionError, MeltcastError
+from meltcast.errors import CompositionError, MeltcastError, MeltcastWarning
+from meltcast.validation import Interval, check_params
 
 __all__ = [
     "ParticleClass",
@@ -40,6 +52,11 @@ __all__ = [
     "S2",
     "S3",
     "HMX_CLASSES",
+    "CLASS_NAMES",
+    "CLASS_ROLES",
+    "SUM_TOLERANCE",
+    "class_order",
+    "class_for_role",
     "DNAN",
     "REFERENCE_BLENDS",
     "HMX_DENSITY",
@@ -50,7 +67,20 @@ __all__ = [
 #: Density of beta-HMX crystals, kg/m^3 (science.md: "about 1.905 g/cm3 (beta-HMX)").
 HMX_DENSITY = 1905.0
 
-_SUM_TOL = 1e-9
+#: Relative tolerance on the total of a composition (0.5 %): within it, a blend is renormalised
+#: with a note; beyond it, refused. See "Rounding of compositions" above.
+SUM_TOLERANCE = 0.005
+#: Totals within this of exact are float round-off: kept as given, without a note.
+_ROUNDOFF = 1e-9
+
+#: What the fields of a :class:`ParticleClass` may be.
+_CLASS_CONSTRAINTS = {
+    "d50_um": Interval(0.0, None, closed="neither"),
+    "sigma": Interval(0.0, None, closed="left"),
+    "log_base": Interval(1.0, None, closed="neither"),
+    "density": Interval(0.0, None, closed="neither"),
+    "phi_mono": Interval(0.0, 1.0, closed="neither"),
+}
 
 
 @dataclass(frozen=True)
@@ -72,7 +102,9 @@ class ParticleClass:
     name : str
         Label, e.g. ``"S-1"``.
     role : str
-        ``"coarse"``, ``"medium"`` or ``"fine"``.
+        What the class is in a blend, e.g. ``"coarse"``, ``"medium"`` or ``"fine"`` (the command
+        line's ``--min-fine`` and the reports name classes by role; the roles of one set of
+        classes must differ).
     d50_um : float
         Volume-median diameter, micrometres (> 0).
     sigma : float
@@ -105,16 +137,9 @@ class ParticleClass:
     source: str = ""
 
     def __post_init__(self) -> None:
-        for attr, lo in (("d50_um", 0.0), ("density", 0.0)):
-            v = getattr(self, attr)
-            if not (math.isfinite(v) and v > lo):
-                raise MeltcastError(f"{self.name}: {attr} = {v!r} must be a finite number > {lo}")
-        if not (math.isfinite(self.sigma) and self.sigma >= 0.0):
-            raise MeltcastError(f"{self.name}: sigma = {self.sigma!r} must be finite and >= 0")
-        if not (math.isfinite(self.log_base) and self.log_base > 1.0):
-            raise MeltcastError(f"{self.name}: log_base = {self.log_base!r} must be > 1")
-        if not (0.0 < self.phi_mono < 1.0):
-            raise MeltcastError(f"{self.name}: phi_mono = {self.phi_mono!r} must lie in (0, 1)")
+        # "S-1 d50_um -1.0 must be > 0": the class, the field, the value and the limit
+        check_params({f"{self.name} {k}": getattr(self, k) for k in _CLASS_CONSTRAINTS},
+                     {f"{self.name} {k}": c for k, c in _CLASS_CONSTRAINTS.items()})
 
     @property
     def sigma_ln(self) -> float:
@@ -201,7 +226,27 @@ S3 = ParticleClass(
 )
 
 #: The three HMX samples in blend order (coarse, medium, fine) = S-3 : S-2 : S-1.
-HMX_CLASSES: tuple[ParticleClass, ParticleClass, ParticleClass] = (S3, S2, S1)
+HMX_CLASSES: tuple[ParticleClass, ...] = (S3, S2, S1)
+#: Names of the default classes in blend order (the keys of :meth:`Blend.as_dict`, the columns of
+#: campaign and measurement files): use this, not the literals.
+CLASS_NAMES: tuple[str, ...] = tuple(c.name for c in HMX_CLASSES)
+#: Roles of the default classes in blend order (``("coarse", "medium", "fine")``).
+CLASS_ROLES: tuple[str, ...] = tuple(c.role for c in HMX_CLASSES)
+
+
+def class_order(classes: Sequence[ParticleClass] = HMX_CLASSES) -> str:
+    """The order a blend's parts are written in, e.g. ``"S-3:S-2:S-1"``."""
+    return ":".join(c.name for c in classes)
+
+
+def class_for_role(role: str, classes: Sequence[ParticleClass] = HMX_CLASSES) -> ParticleClass:
+    """The class that plays ``role`` (``"fine"`` -> S-1 by default), for code that means a role
+    and must not name a class."""
+    for c in classes:
+        if c.role == role:
+            return c
+    raise MeltcastError(f"no particle class has role {role!r}; the roles are "
+                        f"{', '.join(c.role for c in classes)}")
 
 #: Molten DNAN at the 105 C of the viscosity measurements.
 DNAN = Matrix(
@@ -243,31 +288,66 @@ def volume_to_mass_fraction(phi, rho_p: float = HMX_DENSITY, rho_m: float = DNAN
     return out if out.ndim else float(out)
 
 
-def _validate_fractions(values: Sequence[float], names: Sequence[str]) -> np.ndarray:
+def _num(v: float) -> str:
+    """A part or a total as the user would write it, with every digit that matters (12
+    significant: enough to tell 100.0001 from 100, without float noise such as 100.00009999)."""
+    return f"{v:.12g}"
+
+
+def _pct(v: float) -> str:
+    """A renormalised part, to 0.01 (``33.33``, ``50``)."""
+    return f"{v:.2f}".rstrip("0").rstrip(".")
+
+
+def _validate_fractions(values: Sequence[float], names: Sequence[str], *, scale: float = 1.0,
+                        text: str | None = None) -> tuple[np.ndarray, str | None]:
+    """Check a composition and bring it to fractions summing to 1.
+
+    ``scale`` is what the parts should sum to (1 for fractions, 100 for percent); ``text`` is how
+    the user wrote them, for the messages. Returns the fractions and a note (None when nothing
+    was changed).
+    """
     x = np.asarray(values, dtype=float)
+    order = ":".join(names)
     if x.shape != (len(names),):
-        raise CompositionError(f"a blend needs {len(names)} fractions ({':'.join(names)}), got {list(values)!r}")
+        raise CompositionError(f"a blend needs {len(names)} fractions ({order}), got {list(values)!r}")
+    what = "fraction" if text is None else "part"
     for n, v in zip(names, x):
         if not math.isfinite(v):
-            raise CompositionError(f"fraction of {n} is {v!r}; fractions must be finite")
+            raise CompositionError(f"{what} of {n} is {v!r}; {what}s must be finite")
         if v < 0.0:
-            raise CompositionError(f"fraction of {n} is {v:g}; fractions must be >= 0")
+            raise CompositionError(f"{what} of {n} is {_num(v)}; {what}s must be >= 0")
     s = float(x.sum())
-    if abs(s - 1.0) > _SUM_TOL:
+    shown = text if text is not None else ":".join(_num(v) for v in x)
+    unit = "percent" if scale == 100.0 else "fractions"
+    if not abs(s - scale) <= SUM_TOLERANCE * scale:
         raise CompositionError(
-            f"fractions {':'.join(f'{v:g}' for v in x)} sum to {s:.12g}, not 1 "
-            f"(tolerance {_SUM_TOL:g}); meltcast does not renormalise silently"
+            f"{unit} {shown} sum to {_num(s)}, not {scale:g} (tolerance +-{_num(SUM_TOLERANCE * scale)}, "
+            f"so {_num(scale * (1 - SUM_TOLERANCE))}..{_num(scale * (1 + SUM_TOLERANCE))})"
         )
-    return x
+    if abs(s - scale) <= _ROUNDOFF * scale:
+        return x / scale if scale != 1.0 else x, None
+    x = x / s
+    note = (f"{shown} sums to {_num(s)}, not {scale:g}; renormalised to "
+            f"{':'.join(_pct(100 * v) for v in x)} ({order}, percent)")
+    return x, note
 
 
 @dataclass(frozen=True)
 class Blend:
     """A blend of particle classes by **mass fraction of the solids**.
 
-    Fractions are validated: finite, non-negative and summing to 1 within 1e-9. Nothing is
-    renormalised behind your back. The default classes are the HMX samples in the order
-    S-3 : S-2 : S-1 (coarse : medium : fine).
+    Fractions are validated: finite, non-negative and summing to 1 within
+    :data:`SUM_TOLERANCE` (0.5 %). A total off by more than float round-off (1e-9) but within the
+    tolerance is renormalised, never silently: :attr:`note` says what was done and a
+    :class:`~meltcast.errors.MeltcastWarning` is issued. The default classes are
+    :data:`HMX_CLASSES`, the HMX samples in the order S-3 : S-2 : S-1 (coarse : medium : fine).
+
+    Attributes
+    ----------
+    note : str or None
+        What was renormalised (e.g. ``"33.3:33.3:33.3 sums to 99.9, not 100; renormalised to
+        33.33:33.33:33.33 (S-3:S-2:S-1, percent)"``), or None.
 
     Examples
     --------
@@ -275,13 +355,17 @@ class Blend:
     array([0.5, 0.3, 0.2])
     >>> Blend.reference("G-5") == Blend([0.5, 0.3, 0.2])
     True
+    >>> Blend.parse("33.3:33.3:33.3").note
+    '33.3:33.3:33.3 sums to 99.9, not 100; renormalised to 33.33:33.33:33.33 (S-3:S-2:S-1, percent)'
     """
 
     fractions: tuple[float, ...]
     classes: tuple[ParticleClass, ...] = field(default=HMX_CLASSES)
     name: str | None = field(default=None, compare=False)
+    note: str | None = field(default=None, compare=False)
 
-    def __init__(self, fractions, classes: Sequence[ParticleClass] = HMX_CLASSES, name: str | None = None):
+    def __init__(self, fractions, classes: Sequence[ParticleClass] = HMX_CLASSES, name: str | None = None,
+                 *, _scale: float = 1.0, _text: str | None = None, _stacklevel: int = 2):
         classes = tuple(classes)
         names = [c.name for c in classes]
         if isinstance(fractions, Mapping):
@@ -289,17 +373,25 @@ class Blend:
             if unknown:
                 raise CompositionError(f"unknown particle class {sorted(unknown)[0]!r}; expected {names}")
             fractions = [fractions.get(n, 0.0) for n in names]
-        x = _validate_fractions(list(fractions), names)
+        x, note = _validate_fractions(list(fractions), names, scale=_scale, text=_text)
         object.__setattr__(self, "fractions", tuple(float(v) for v in x))
         object.__setattr__(self, "classes", classes)
         object.__setattr__(self, "name", name)
+        object.__setattr__(self, "note", note)
+        if note:
+            import warnings
+
+            warnings.warn(note, MeltcastWarning, stacklevel=_stacklevel)
 
     # -- constructors -------------------------------------------------------------------------
     @classmethod
     def parse(cls, text: str, classes: Sequence[ParticleClass] = HMX_CLASSES) -> "Blend":
         """Parse ``"50:30:20"`` (percent, summing to 100) or ``"0.5:0.3:0.2"`` (fractions,
-        summing to 1) in S-3:S-2:S-1 order, or a reference blend name such as ``"G-5"``."""
+        summing to 1) in class order (S-3:S-2:S-1 by default), or a reference blend name such as
+        ``"G-5"``. Either total may be off by :data:`SUM_TOLERANCE` (0.5 %): the blend is then
+        renormalised and :attr:`note` says so."""
         t = text.strip()
+        order = class_order(classes)
         if t.upper() in REFERENCE_BLENDS:
             return cls.reference(t.upper())
         parts = re.split(r"\s*:\s*", t)
@@ -307,16 +399,27 @@ class Blend:
             vals = [float(p) for p in parts]
         except ValueError:
             raise CompositionError(
-                f"cannot read blend {text!r}: expected ratios like 50:30:20 (S-3:S-2:S-1) or a name G-1..G-9"
+                f"cannot read blend {text!r}: expected ratios like 50:30:20 ({order}) or a name G-1..G-9"
             ) from None
         if len(vals) != len(classes):
-            raise CompositionError(f"blend {text!r} has {len(vals)} parts; expected {len(classes)} (S-3:S-2:S-1)")
+            raise CompositionError(f"blend {text!r} has {len(vals)} parts; expected {len(classes)} ({order})")
+        bad = [v for v in vals if not math.isfinite(v)]
+        if bad:
+            raise CompositionError(f"blend {text!r} has a part {bad[0]!r}; parts must be finite")
         s = sum(vals)
-        if all(math.isfinite(v) for v in vals) and abs(s - 100.0) <= 100.0 * _SUM_TOL:
-            vals = [v / 100.0 for v in vals]
-        elif not (all(math.isfinite(v) for v in vals) and abs(s - 1.0) <= _SUM_TOL):
-            raise CompositionError(f"blend {text!r} sums to {s:g}; parts must sum to 100 (percent) or 1 (fractions)")
-        return cls(vals, classes)
+        tol = SUM_TOLERANCE
+        if abs(s - 1.0) <= tol:
+            scale = 1.0
+        elif abs(s - 100.0) <= 100.0 * tol:
+            scale = 100.0
+        else:
+            raise CompositionError(
+                f"blend {text!r} sums to {_num(s)}; parts must sum to 100 (percent, "
+                f"+-{_num(100 * tol)}) or 1 (fractions, +-{_num(tol)})"
+            )
+        # the note names the text as typed, and the warning points at the caller of parse
+        b = cls(vals, classes, _scale=scale, _text=t, _stacklevel=3)
+        return b
 
     @classmethod
     def reference(cls, name: str) -> "Blend":
@@ -324,7 +427,7 @@ class Blend:
         key = name.strip().upper()
         if key not in REFERENCE_BLENDS:
             raise CompositionError(f"unknown reference blend {name!r}; expected one of {', '.join(REFERENCE_BLENDS)}")
-        return cls([v / 100.0 for v in REFERENCE_BLENDS[key]], name=key)
+        return cls(REFERENCE_BLENDS[key], name=key, _scale=100.0)
 
     @classmethod
     def references(cls) -> list["Blend"]:
@@ -349,7 +452,7 @@ class Blend:
         return float(1.0 / np.sum(self.mass_fractions / np.array([c.density for c in self.classes])))
 
     def as_dict(self) -> dict[str, float]:
-        """``{"S-3": f, "S-2": f, "S-1": f}``: mass fractions keyed by class name."""
+        """Mass fractions keyed by class name (``{"S-3": f, "S-2": f, "S-1": f}`` by default)."""
         return {c.name: f for c, f in zip(self.classes, self.fractions)}
 
     def label(self) -> str:

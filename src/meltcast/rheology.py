@@ -42,6 +42,7 @@ import numpy as np
 
 from meltcast.errors import DataError, InfeasibleSolidsError, MeltcastError
 from meltcast.materials import DNAN, HMX_DENSITY, mass_to_volume_fraction, volume_to_mass_fraction
+from meltcast.validation import CONVENTIONS, Interval, Options, check, check_all, parse
 
 __all__ = [
     "MODELS",
@@ -57,8 +58,13 @@ __all__ = [
     "DEFAULT_MODEL",
 ]
 
-CONVENTIONS = ("mass", "volume")
 DEFAULT_MODEL = "paper"
+
+#: What the inputs of :func:`relative_viscosity` may be.
+_SOLIDS = Interval(0.0, 1.0, closed="left")
+_PHI_M = Interval(0.0, 1.0, closed="right")
+_SHEAR = Interval(0.0, None, closed="neither")
+_MU_MAX = Interval(1.0, None, closed="neither")
 
 
 def _reduced(phi, phi_m):
@@ -170,19 +176,17 @@ MODELS: dict[str, ViscosityModel] = {
     "paper": ViscosityModel("paper", modified, (), {"mu": 2.5, "n": 0.67, "N": 4.0}, True,
                             "(1 + (2.5 / gamma^0.67) Phi / (1 - Phi))^4"),
 }
+# The command line offers meltcast.validation.VISCOSITY_MODELS (it must not import numpy to build its
+# parser): a model added here is added there too (tests/test_validation.py compares the two).
 
 
 def _get_model(name: str) -> ViscosityModel:
-    key = name.strip().lower()
-    if key not in MODELS:
-        raise MeltcastError(f"unknown viscosity model {name!r}; expected one of {', '.join(MODELS)}")
-    return MODELS[key]
+    key = name.strip().lower() if isinstance(name, str) else name
+    return MODELS[check("viscosity model", key, Options(*MODELS))]
 
 
 def _check_convention(convention: str) -> str:
-    if convention not in CONVENTIONS:
-        raise MeltcastError(f"unknown solids convention {convention!r}; expected 'mass' or 'volume'")
-    return convention
+    return check("solids convention", convention, Options(*CONVENTIONS))
 
 
 def model_phi(solids, convention: str = "mass", rho_p: float = HMX_DENSITY, rho_m: float = DNAN.density):
@@ -243,16 +247,11 @@ def relative_viscosity(solids, phi_m, shear_rate=10.0, *, model: str = DEFAULT_M
     w = np.asarray(solids, dtype=float)
     pm = np.asarray(phi_m, dtype=float)
     g = np.asarray(shear_rate, dtype=float)
-    if not np.all(np.isfinite(w)) or np.any((w < 0) | (w >= 1)):
-        bad = float(w[~(np.isfinite(w) & (w >= 0) & (w < 1))].flat[0])
-        raise MeltcastError(f"solids content {bad!r} must be a mass fraction in [0, 1)")
-    if not np.all(np.isfinite(pm)) or np.any((pm <= 0) | (pm > 1)):
-        bad = float(pm[~(np.isfinite(pm) & (pm > 0) & (pm <= 1))].flat[0])
-        raise MeltcastError(f"Phi_m {bad!r} must lie in (0, 1]")
+    check_all("solids content", w, _SOLIDS)
+    check_all("Phi_m", pm, _PHI_M)
     m = _get_model(model)
-    if m.shear_dependent and (not np.all(np.isfinite(g)) or np.any(g <= 0)):
-        bad = float(g[~(np.isfinite(g) & (g > 0))].flat[0])
-        raise MeltcastError(f"shear rate {bad!r} 1/s must be > 0")
+    if m.shear_dependent:
+        check_all("shear rate", g, _SHEAR)
     phi = model_phi(w, convention, rho_p, rho_m)
     mu = m(phi, pm, g, **params)
     if scalar and not math.isfinite(mu):
@@ -299,6 +298,13 @@ class ModifiedModelFit:
     way the study reports its R (correlation of measured and predicted viscosities);
     ``r2_log_`` is R^2 of the fitted quantity.
 
+    What the data cannot determine is said, not invented: a free ``n`` needs two or more shear
+    rates, and the free parameters need at least as many distinct conditions (solids/Phi_m, shear
+    rate) as there are of them, else :meth:`fit` raises :class:`~meltcast.errors.DataError`
+    naming the parameter and what to fix. A standard error that the data leave undefined (no
+    residual degree of freedom, a singular Jacobian) is ``nan``, as is ``r_`` when the prediction
+    is constant (the command line writes these as ``null``).
+
     Parameters
     ----------
     fixed : mapping, optional
@@ -319,6 +325,7 @@ class ModifiedModelFit:
             raise MeltcastError(f"cannot fix {sorted(unknown)[0]!r}: the modified model's parameters are mu, n, N")
         phi, phi_m, g, y = _validate_data(phi, phi_m, shear_rate, mu_r)
         free = [p for p in _MOD_PARAMS if p not in self.fixed]
+        _check_identifiable(free, phi / phi_m, g)
         start = {"mu": 2.5, "n": 0.67, "N": 4.0, **self.initial}
         ly = np.log(y)
         crowd = (phi / phi_m) / (1.0 - phi / phi_m)
@@ -340,13 +347,16 @@ class ModifiedModelFit:
             sol = least_squares(resid, x0, bounds=(lo, hi), x_scale="jac", method="trf")
             theta = sol.x
             J = sol.jac
-            dof = max(y.size - len(free), 1)
-            s2 = float(np.sum(sol.fun**2)) / dof
-            try:
-                cov = np.linalg.inv(J.T @ J) * s2
-                se = np.sqrt(np.clip(np.diag(cov), 0, None))
-            except np.linalg.LinAlgError:
-                se = np.full(len(free), np.nan)
+            dof = y.size - len(free)
+            se = np.full(len(free), np.nan)  # undefined unless the data leave a residual to scale by
+            if dof > 0:
+                s2 = float(np.sum(sol.fun**2)) / dof
+                try:
+                    cov = np.linalg.inv(J.T @ J) * s2
+                    se = np.sqrt(np.clip(np.diag(cov), 0, None))
+                except np.linalg.LinAlgError:
+                    pass
+                se = np.where(np.isfinite(se), se, np.nan)
         else:
             theta, se = np.array([]), np.array([])
         self.params_ = unpack(theta)
@@ -363,6 +373,19 @@ class ModifiedModelFit:
 
     def predict(self, phi, phi_m, shear_rate):
         return modified(phi, phi_m, shear_rate, **self.params_)
+
+
+def _check_identifiable(free, Phi, g) -> None:
+    """Refuse a fit whose free parameters the data cannot determine (one line, what to do)."""
+    shears = np.unique(g)
+    if "n" in free and shears.size < 2:
+        raise DataError(f"cannot fit n: every measurement is at shear rate {shears[0]:g} 1/s; "
+                        "add another shear rate or fix n (e.g. --fix n=0.67)")
+    conditions = np.unique(np.column_stack([np.round(Phi, 12), g]), axis=0).shape[0]
+    if conditions < len(free):
+        raise DataError(f"cannot fit {', '.join(free)}: the data hold {conditions} distinct condition(s) "
+                        f"(solids/Phi_m, shear rate) for {len(free)} free parameters; fix "
+                        f"{len(free) - conditions} (e.g. --fix N=4) or add measurements")
 
 
 def _validate_data(phi, phi_m, shear_rate, mu_r):
@@ -399,12 +422,23 @@ def compare_models(phi, phi_m, shear_rate, mu_r, fit: ModifiedModelFit | None = 
     study did); the general modified model uses ``fit`` (fitted here with all parameters free if
     not given); ``paper`` is the study's fitted model. Each row: ``model``, ``equation``,
     ``n_fitted``, ``params``, ``rmse_log`` (RMS of ln residuals), ``r``, ``r2`` (linear mu_r).
+    Where the data cannot determine Nzihou's three constants, its row has ``params``,
+    ``rmse_log``, ``r`` and ``r2`` None and a ``note`` saying why. ``r`` is nan for a model whose
+    prediction is constant over the data (a correlation is undefined there).
     """
     phi, phi_m, g, y = _validate_data(phi, phi_m, shear_rate, mu_r)
     rows = []
-    nz = ModifiedModelFit().fit(phi, phi_m, g, y)
+    try:
+        nz = ModifiedModelFit().fit(phi, phi_m, g, y)
+    except DataError as exc:
+        # the reason without its advice to fix a parameter: Nzihou's constants are all free
+        nz, nz_note = None, "not fitted: " + str(exc).split(";")[0]
     gen = fit if fit is not None else ModifiedModelFit().fit(phi, phi_m, g, y)
     for name, m in MODELS.items():
+        if name == "nzihou" and nz is None:
+            rows.append({"model": name, "equation": m.equation, "n_fitted": 3, "params": None,
+                         "rmse_log": None, "r": None, "r2": None, "note": nz_note})
+            continue
         if name == "nzihou":
             params = {"D": nz.params_["mu"], "n": nz.params_["n"], "B": nz.params_["N"]}
             n_fit = 3
@@ -475,12 +509,9 @@ def parse_fixed(text: str | None) -> dict[str, float]:
         k, v = (s.strip() for s in part.split("=", 1))
         if k not in _MOD_PARAMS:
             raise MeltcastError(f"--fix: unknown parameter {k!r}; the modified model has mu, n, N")
-        try:
-            out[k] = float(v)
-        except ValueError:
-            raise MeltcastError(f"--fix: value {v!r} for {k} is not a number") from None
-        if not math.isfinite(out[k]):
-            raise MeltcastError(f"--fix: value {v!r} for {k} must be finite")
+        lo, hi = _BOUNDS[k]
+        # the fit's own bounds: a value outside them could never be a fitted one either
+        out[k] = parse(f"--fix {k}", v, Interval(lo, hi))
     return out
 
 
@@ -493,9 +524,7 @@ def max_castable_solids(phi_m, mu_max: float, shear_rate: float = 10.0, *, model
     the answer is the root of ``mu_r(w) = mu_max`` on ``[0, max_feasible_solids)``, found by
     bisection (vectorised over ``phi_m``). ``mu_max`` must exceed 1 (the matrix alone).
     """
-    mu_max = float(mu_max)
-    if not (math.isfinite(mu_max) and mu_max > 1.0):
-        raise MeltcastError(f"viscosity limit mu_max {mu_max:g} must be > 1 (relative to the melt)")
+    mu_max = float(check("viscosity limit mu_max", float(mu_max), _MU_MAX))
     phi_m = np.atleast_1d(np.asarray(phi_m, dtype=float))
     lo = np.zeros_like(phi_m)
     hi = np.asarray(max_feasible_solids(phi_m, convention, rho_p, rho_m), dtype=float) * (1 - 1e-12)

@@ -27,7 +27,7 @@ import numpy as np
 
 from meltcast.errors import MeltcastError
 
-__all__ = ["SimplexMap"]
+__all__ = ["SimplexMap", "ternary_xy"]
 
 _EPS = 1e-12
 
@@ -155,10 +155,28 @@ class SimplexMap:
                 & (np.abs(x.sum(axis=1) - 1.0) <= tol))
 
 
-def _to_plane(x: np.ndarray) -> np.ndarray:
-    """Barycentric (n, 3) -> Cartesian (n, 2) in an equilateral triangle of unit side."""
-    x = np.atleast_2d(x)
+def ternary_xy(x) -> np.ndarray:
+    """Barycentric -> Cartesian: ``(n, 3)`` (or ``(3,)``) fractions to ``(n, 2)`` points in an
+    equilateral triangle of unit side. The one ternary transform of meltcast: every ternary
+    figure (report HTML and PNG, the figures stored for the dashboard) and the GP's barycentric
+    features use it, so they all share one orientation.
+
+    Orientation, in blend order (``HMX_CLASSES``: S-3 coarse, S-2 medium, S-1 fine):
+
+    - column 0 (S-3) at the bottom left ``(0, 0)``;
+    - column 1 (S-2) at the bottom right ``(1, 0)``;
+    - column 2 (S-1) at the top ``(1/2, sqrt(3)/2)``.
+
+    A point's distance from the edge opposite a corner is, in units of the triangle's height,
+    that corner's fraction.
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    if x.shape[-1] != 3:
+        raise MeltcastError(f"ternary_xy needs 3 fractions per blend, got shape {x.shape}")
     return np.column_stack([x[:, 1] + 0.5 * x[:, 2], (np.sqrt(3) / 2) * x[:, 2]])
+
+
+_to_plane = ternary_xy  # the name SimplexMap's geometry (and its tests) use
 
 
 def _tri_area(a, b, c) -> float:

@@ -52,3 +52,48 @@ def test_compress_refuses_clumps():
 
     with pytest.raises(MeltcastError, match="spheres only"):
         pack(mono_mm=1.0, shape="cube", protocol="compress", n_particles=20)
+
+
+def _box_without_a_face(path):
+    """A cube whose +z face (two triangles) is missing: a quad hole that load_mesh patches."""
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    top = np.all(np.isclose(box.vertices[box.faces][:, :, 2], 0.5), axis=1)
+    assert top.sum() == 2
+    trimesh.Trimesh(box.vertices, box.faces[~top], process=False).export(path)
+    return path
+
+
+def test_clump_cli_says_what_was_repaired(in_tmp, capsys):
+    path = _box_without_a_face(in_tmp / "open_box.stl")
+    rc = main(["clump", "--shape", str(path), "--max-spheres", "4", "--json"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    res = json.loads(out.out)
+    assert res["repairs"] == ["filled 1 small hole(s)"]
+    assert len(res["warnings"]) == 1 and "repaired on load (filled 1 small hole(s))" in res["warnings"][0]
+    assert out.err.startswith("meltcast: warning: shape ") and out.err.count("\n") == 1
+    # a clean mesh file: nothing repaired, nothing said (welding an STL's corners is reading it)
+    trimesh.creation.box(extents=(1.0, 1.0, 1.0)).export(in_tmp / "box.stl")
+    assert main(["clump", "--shape", str(in_tmp / "box.stl"), "--max-spheres", "4", "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["warnings"] == [] and out.err == ""
+
+
+def test_pack_says_what_was_repaired(in_tmp):
+    path = _box_without_a_face(in_tmp / "open_box.stl")
+    r = pack(mono_mm=1.0, shape=str(path), clump_max_spheres=4, n_particles=20, lateral_mm=8.0, max_steps=20)
+    assert r.settings["clumps"][str(path)]["repairs"] == ["filled 1 small hole(s)"]
+    assert any("repaired on load" in w and "open_box.stl" in w for w in r.warnings)
+    assert r.to_dict()["warnings"] == r.warnings
+
+
+def test_clump_cli_save_path_is_refused_before_the_work(in_tmp, capsys, monkeypatch):
+    import meltcast.dem.pack as P
+
+    def no_work(*a, **k):
+        raise AssertionError("the template was built although its output path was unusable")
+
+    monkeypatch.setattr(P, "clump_template", no_work)
+    rc = main(["clump", "--shape", "cube", "--save", "/proc/nope/t.json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot write clump template '/proc/nope/t.json'" in err and err.count("\n") == 1

@@ -87,7 +87,7 @@ def test_forces_are_equal_and_opposite_and_torques_balance():
     F = np.zeros((n, 3))
     T = np.zeros((n, 3))
     K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.vel, sim.omega, sim.mass, start, nbr, hist,
-                     sim.walls, sim.whist, sim.prm, F, T, np.zeros(3))
+                     sim.walls, sim.whist, sim.params, sim.t, F, T, np.zeros(3))
     assert np.abs(F).max() > 0
     scale = np.abs(F).max()
     np.testing.assert_allclose(F.sum(axis=0), 0.0, atol=1e-12 * scale * n)
@@ -105,8 +105,7 @@ def test_sphere_on_an_incline_rolls_or_slides_as_coulomb_says(tilt_deg, mu):
     m = Material(friction=mu, restitution=0.5)
     sim = Simulation.from_spheres(np.array([[0.002, 0.005, R * 0.999]]), np.array([R]), m,
                                   Container("periodic", (0.02, 0.01)), gravity=g)
-    sim.prm[K.P_GX] = g * math.sin(th)
-    sim.prm[K.P_GZ] = -g * math.cos(th)
+    sim.set_params(gx=g * math.sin(th), gz=-g * math.cos(th))
     sim.run(500)  # settle the normal contact
     x0, v0, t0 = sim.pos[0, 0], sim.vel[0, 0], sim.time
     sim.run(2000)
@@ -142,7 +141,7 @@ def test_time_step_follows_the_rayleigh_bound():
 
 def test_too_large_a_step_is_stopped_by_the_guard():
     sim = two_spheres(Material(restitution=0.5, friction=0.0), v=2.0)
-    sim.prm[K.P_DT] = 20 * sim.dt
+    sim.set_params(dt=20 * sim.dt)
     with pytest.raises(UnstableSimulationError) as ei:
         sim.run(4000)
     msg = str(ei.value)

@@ -13,7 +13,9 @@ from scipy import integrate, stats
 from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
+from meltcast.dem.engine import Container
 from meltcast.dem.insert import _allocate, insert_random, sample_diameters
+from meltcast.errors import MeltcastError
 from meltcast.materials import S1, S2, S3, ParticleClass
 
 # --------------------------------------------------------------------------------------------
@@ -29,21 +31,21 @@ def _poly_diameters(n: int, seed: int, ratio: float = 10.0, d_small: float = 1e-
     return rng.permutation(d)
 
 
-def _container_for(d: np.ndarray, kind: str, phi: float = 0.25, aspect: float = 3.0) -> dict:
+def _container_for(d: np.ndarray, kind: str, phi: float = 0.25, aspect: float = 3.0) -> Container:
     """A container whose insertion height is about ``aspect`` times its width at ``phi``."""
     vol = math.pi / 6.0 * float(np.sum(d**3)) / phi
     if kind == "cylinder":
         D = (4.0 * vol / (math.pi * aspect)) ** (1.0 / 3.0)
-        return {"kind": kind, "size": D}
+        return Container(kind, (D,))
     L = (vol / aspect) ** (1.0 / 3.0)
-    return {"kind": kind, "size": (L, L)}
+    return Container(kind, (L, L))
 
 
-def _max_overlap(pos: np.ndarray, d: np.ndarray, container: dict) -> float:
+def _max_overlap(pos: np.ndarray, d: np.ndarray, container: Container) -> float:
     """Largest ``(r_i + r_j) - dist_ij`` over all pairs closer than ``d.max()`` (-inf if none);
     periodic distances through cKDTree's ``boxsize``."""
-    if container["kind"] == "periodic":
-        lx, ly = container["size"]
+    if container.kind in ("periodic", "cube"):
+        lx, ly = (container.size * 2)[:2]
         zspan = float(pos[:, 2].max() + d.max()) * 4.0  # no wrap in z
         p = pos.copy()
         p[:, 0] %= lx
@@ -65,10 +67,10 @@ def _max_overlap(pos: np.ndarray, d: np.ndarray, container: dict) -> float:
     return float(np.max(0.5 * (d[pairs[:, 0]] + d[pairs[:, 1]]) - dist))
 
 
-def _area(container: dict) -> float:
-    if container["kind"] == "cylinder":
-        return math.pi * container["size"] ** 2 / 4.0
-    lx, ly = container["size"]
+def _area(container: Container) -> float:
+    if container.kind == "cylinder":
+        return math.pi * container.size[0] ** 2 / 4.0
+    lx, ly = (container.size * 2)[:2]
     return lx * ly
 
 
@@ -77,17 +79,17 @@ def _check_inside(pos, d, container, height):
     tol = 1e-12 * height
     assert np.all(pos[:, 2] - r >= -tol), "sphere below the floor"
     assert np.all(pos[:, 2] + r <= height + tol), "sphere above the insertion volume"
-    kind = container["kind"]
+    kind = container.kind
     if kind == "box":
-        lx, ly = container["size"]
+        lx, ly = container.size
         assert np.all(pos[:, 0] - r >= -tol) and np.all(pos[:, 0] + r <= lx + tol)
         assert np.all(pos[:, 1] - r >= -tol) and np.all(pos[:, 1] + r <= ly + tol)
     elif kind == "cylinder":
-        R = 0.5 * container["size"]
+        R = 0.5 * container.size[0]
         rho = np.hypot(pos[:, 0], pos[:, 1])
         assert np.all(rho + r <= R * (1.0 + 1e-12))
     else:
-        lx, ly = container["size"]
+        lx, ly = (container.size * 2)[:2]
         assert np.all((pos[:, 0] >= 0) & (pos[:, 0] < lx) & (pos[:, 1] >= 0) & (pos[:, 1] < ly))
 
 
@@ -106,9 +108,9 @@ def test_overlap_checker_sees_overlaps():
     """The checker itself: a planted overlap (also across the periodic seam) is reported."""
     d = np.array([1.0, 1.0, 1.0])
     pos = np.array([[0.1, 5.0, 1.0], [9.5, 5.0, 1.0], [5.0, 5.0, 1.0]])
-    per = {"kind": "periodic", "size": (10.0, 10.0)}
+    per = Container("periodic", (10.0, 10.0))
     assert _max_overlap(pos, d, per) == pytest.approx(0.4)
-    assert _max_overlap(pos, d, {"kind": "box", "size": (10.0, 10.0)}) == -math.inf
+    assert _max_overlap(pos, d, Container("box", (10.0, 10.0))) == -math.inf
 
 
 @pytest.mark.parametrize("kind", ["periodic", "box", "cylinder"])
@@ -169,13 +171,28 @@ def test_impossible_phi_init_raises_one_line():
 
 
 @pytest.mark.parametrize(
+    "kind, size, match",
+    [
+        ("sphere", 1.0, "kind 'sphere' is not one of periodic, box, cylinder, cube"),
+        ("box", 1.0, "pair"),
+        ("cylinder", (1e-3, 1e-3), "inner diameter"),
+        ("periodic", (0.0, 1.0), "must be > 0"),
+        ("cube", (float("nan"),), "must be > 0"),
+    ],
+)
+def test_container_checks_its_size_once(kind, size, match):
+    with pytest.raises(MeltcastError, match=match) as exc:
+        Container(kind, size)
+    assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize(
     "container, kwargs, match",
     [
-        ({"kind": "sphere", "size": 1.0}, {}, "kind"),
-        ({"kind": "box", "size": 1.0}, {}, "pair"),
-        ({"kind": "box", "size": (1e-5, 1.0)}, {}, "largest diameter"),
-        ({"kind": "cylinder", "size": 1e-3}, {"phi_init": 1.2}, "phi_init"),
-        ({"kind": "cylinder", "size": 1e-3}, {"height": 1e-5}, "height"),
+        (Container("box", (1e-5, 1.0)), {}, "largest diameter"),
+        (Container("cylinder", 1e-3), {"phi_init": 1.2}, "phi_init"),
+        (Container("cylinder", 1e-3), {"height": 1e-5}, "height"),
+        ({"kind": "cylinder", "size": 1e-3}, {}, "must be a meltcast.dem.engine.Container, got dict"),
     ],
 )
 def test_insert_bad_inputs(container, kwargs, match):
@@ -184,14 +201,18 @@ def test_insert_bad_inputs(container, kwargs, match):
         insert_random(d, container, np.random.default_rng(0), **kwargs)
 
 
-def test_insert_accepts_object_container():
-    class Cyl:
-        kind = "cylinder"
-        size = 3e-3
-
+def test_one_container_type_for_insertion_engine_and_measurement():
+    """The engine's Container is what insertion takes: a bare cylinder diameter is its one-tuple,
+    and a cube is filled as a periodic cell (what compress inserts into)."""
+    assert Container("cylinder", 3e-3).size == (3e-3,)
     d = np.full(200, 2e-4)
-    pos, h = insert_random(d, Cyl(), np.random.default_rng(0))
-    _check_inside(pos, d, {"kind": "cylinder", "size": 3e-3}, h)
+    cyl = Container("cylinder", 3e-3)
+    pos, h = insert_random(d, cyl, np.random.default_rng(0))
+    _check_inside(pos, d, cyl, h)
+    cube = Container("cube", (2e-3,))
+    pos, h = insert_random(d, cube, np.random.default_rng(0), height=2e-3)
+    assert h == 2e-3 and _max_overlap(pos, d, cube) <= 1e-12 * d.max()
+    _check_inside(pos, d, cube, h)
 
 
 # --------------------------------------------------------------------------------------------
@@ -322,7 +343,7 @@ def test_narrow_periodic_column():
     grid search wraps onto the same cells; still no overlap through the seams."""
     d = _poly_diameters(1500, seed=5, ratio=4.0)
     L = 1.2 * float(d.max())
-    cont = {"kind": "periodic", "size": (L, L)}
+    cont = Container("periodic", (L, L))
     pos, height = insert_random(d, cont, np.random.default_rng(0), phi_init=0.25)
     assert _max_overlap(pos, d, cont) <= 1e-12 * d.max()
     _check_inside(pos, d, cont, height)

@@ -372,3 +372,52 @@ def test_slab_matches_monte_carlo(sph, z_lo, dz, seed):
     z_hi = z_lo + dz
     each = [slab_volume(pos[i : i + 1], rad[i : i + 1], z_lo, z_hi) for i in range(rad.size)]
     _mc_check(pos, rad, each, lambda p: (p[:, 2] >= z_lo) & (p[:, 2] <= z_hi), seed)
+
+
+# --------------------------------------------------------------------------------------------
+# measure_packing: a bed in its container
+# --------------------------------------------------------------------------------------------
+
+
+def _lattice_bed(nx: int, nz: int, d: float = 1.0):
+    """Simple-cubic spheres of diameter d filling [0, nx d]^2 x [0, nz d] (phi = pi/6)."""
+    g = (np.arange(nx) + 0.5) * d
+    z = (np.arange(nz) + 0.5) * d
+    pos = np.array([[x, y, zz] for x in g for y in g for zz in z])
+    return pos, np.full(len(pos), d / 2)
+
+
+def test_measure_packing_core_of_a_lattice_is_pi_over_6():
+    from meltcast.dem.engine import Container
+    from meltcast.dem.measure import measure_packing
+
+    pos, rad = _lattice_bed(6, 12)
+    m = measure_packing(pos, rad, Container("periodic", (6.0, 6.0)), margin=2.0)
+    assert m.warning is None
+    assert m.z_surf == pytest.approx(12.0)
+    # the core runs from 2 d to 10 d: whole layers, so exactly the lattice's pi/6
+    assert m.phi_core == pytest.approx(PI / 6, rel=1e-12)
+    assert m.phi_bulk == pytest.approx(PI / 6, rel=1e-12)
+    assert m.profile_z.size == m.profile_phi.size > 4
+
+
+@pytest.mark.parametrize("kind, size, what", [
+    ("periodic", (6.0, 6.0), "the bed (4 mm)"),
+    ("box", (3.0, 3.0), "the box (3 mm)"),
+    ("cylinder", (3.0,), "the cylinder (3 mm)"),
+])
+def test_measure_packing_without_a_core_says_why(kind, size, what):
+    """No core region: phi_core is NaN *and* a one-line warning names the bed or the container,
+    the margin, and that phi_bulk is still measured; phi_bulk stays finite."""
+    from meltcast.dem.engine import Container
+    from meltcast.dem.measure import measure_packing
+
+    n_side = 6 if kind == "periodic" else 3
+    pos, rad = _lattice_bed(n_side, 4 if kind == "periodic" else 20, d=1e-3)
+    if kind == "cylinder":
+        pos[:, :2] -= 1.5e-3
+    m = measure_packing(pos, rad, Container(kind, tuple(s * 1e-3 for s in size)), margin=2.0)
+    assert math.isnan(m.phi_core) and math.isfinite(m.phi_bulk) and m.phi_bulk > 0
+    assert m.warning.startswith("no core region: ") and what in m.warning
+    assert "2 x margin (2 x 2 largest diameters = 4 mm)" in m.warning and "phi_bulk" in m.warning
+    assert "\n" not in m.warning

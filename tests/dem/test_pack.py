@@ -6,12 +6,15 @@ import numpy as np
 import pytest
 
 from meltcast.cli import main
-from meltcast.dem.pack import pack
+from meltcast.dem.pack import ContactSettings, RunSettings, SceneSettings, pack, run_pack
+from meltcast.errors import MeltcastError
+
+POURED = dict(mono_mm=1.0, n_particles=800, friction=0.5, lateral_mm=8.0, seed=3)
 
 
 @pytest.fixture(scope="module")
 def poured():
-    return pack(mono_mm=1.0, n_particles=800, friction=0.5, lateral_mm=8.0, seed=3)
+    return pack(**POURED)
 
 
 def test_pour_reaches_rest_with_a_plausible_packing(poured):
@@ -36,24 +39,39 @@ def test_results_do_not_depend_on_the_thread_count():
     import numba
 
     kw = dict(mono_mm=1.0, n_particles=400, lateral_mm=8.0, max_steps=3000, seed=4)
-    one = pack(**kw)
     n = numba.config.NUMBA_NUM_THREADS
     numba.set_num_threads(n)
     try:
-        many = pack(**kw)
+        one = pack(**kw)  # the default is one thread, whatever the caller uses ...
+        assert numba.get_num_threads() == n  # ... and the caller's count comes back
+        numba.set_num_threads(1)
+        many = pack(threads=n, **kw)
+        assert numba.get_num_threads() == 1
     finally:
         numba.set_num_threads(1)
     np.testing.assert_array_equal(one.positions, many.positions)
-    assert many.settings["threads"] == n
+    assert one.settings["threads"] == 1 and many.settings["threads"] == n
 
 
-def test_tapping_does_not_loosen_the_bed():
-    r = pack(mono_mm=1.0, n_particles=600, friction=0.5, lateral_mm=8.0, protocol="tap", max_taps=3,
-             tap_window=2, seed=1)
+def test_threads_are_checked_before_work():
+    import numba
+
+    with pytest.raises(MeltcastError, match=r"threads 0 must be a whole number in 1\.\."):
+        pack(mono_mm=1.0, threads=0)
+    rc = main(["pack", "--mono", "1", "--threads", str(numba.config.NUMBA_NUM_THREADS + 1)])
+    assert rc == 2
+
+
+def test_tapping_does_not_loosen_the_bed(poured):
+    """Tap the very bed the fixture pours (same scene and seed: the tap run's pour phase is the
+    poured run, step for step) and compare the tapped phi_core with the poured one."""
+    r = pack(**POURED, protocol="tap", max_taps=3, tap_window=2)
+    assert [h for h in r.history if "ke_ratio" in h] == poured.history  # the same poured bed
     taps = [h["phi_core"] for h in r.history if "tap" in h]
     assert 1 <= r.n_taps <= 3 and len(taps) == r.n_taps
     assert r.phi_core == pytest.approx(taps[-1], abs=1e-12)
-    assert r.phi_core > 0.55
+    assert r.phi_core >= poured.phi_core - 1e-3  # not looser than poured (1e-3: measurement noise)
+    assert r.n_steps > poured.n_steps
 
 
 def test_compress_frictionless_jams_near_random_close_packing():
@@ -130,3 +148,106 @@ def test_tapping_works_for_clumps():
     taps = [h["phi_core"] for h in r.history if "tap" in h]
     assert r.n_taps == 1 and len(taps) == 1 and 0.4 < taps[0] < 0.9
     assert 0.4 < r.phi_core < 0.8
+
+
+# --------------------------------------------------------------------------------------------
+# errors before work, and output that says what it means
+# --------------------------------------------------------------------------------------------
+
+
+def _no_run(*a, **k):
+    raise AssertionError("the run started although its output path was unusable")
+
+
+@pytest.mark.parametrize("path, words", [
+    ("/proc/nope/x.vtk", "the folder '/proc/nope' does not exist"),
+    ("missing/bed.npz", "the folder 'missing' does not exist"),
+    ("bed.csv", "use a .npz, .vtk or .xyz file name"),
+    ("afolder.vtk", "it is a folder"),
+])
+def test_cli_pack_save_path_is_refused_before_the_run(in_tmp, capsys, monkeypatch, path, words):
+    import meltcast.dem.pack as P
+
+    (in_tmp / "afolder.vtk").mkdir()
+    monkeypatch.setattr(P, "pack", _no_run)
+    rc = main(["pack", "--mono", "1", "--save", path])
+    err = capsys.readouterr().err
+    assert rc == 2 and words in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_save_path_check_leaves_nothing_behind(in_tmp):
+    from meltcast.dem.pack import check_save_path
+
+    assert check_save_path("bed.vtk").name == "bed.vtk"
+    assert not (in_tmp / "bed.vtk").exists()  # the probe file is removed
+    (in_tmp / "old.xyz").write_text("keep")
+    check_save_path("old.xyz")
+    assert (in_tmp / "old.xyz").read_text() == "keep"  # an existing file is not truncated
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--container", "cylinder", "--container-diameter", "0"], "container_diameter_mm 0.0 mm must be > 0"),
+    (["--container", "cylinder", "--container-diameter", "-3"], "must be > 0 (leave it out for an automatic size)"),
+    (["--lateral", "0"], "lateral_mm 0.0 mm must be > 0"),
+    (["--container-diameter", "5"], "container_diameter_mm applies to a cylinder container, not 'periodic'"),
+    (["--container", "cylinder", "--lateral", "5"], "lateral_mm applies to a periodic or box container"),
+])
+def test_cli_pack_non_positive_or_misplaced_sizes_are_errors(in_tmp, capsys, monkeypatch, args, words):
+    import meltcast.dem.pack as P
+
+    monkeypatch.setattr(P, "_run", _no_run)  # refused while the settings are made, before any work
+    rc = main(["pack", "--mono", "1", *args])
+    err = capsys.readouterr().err
+    assert rc == 2 and words in err and err.count("\n") == 1
+
+
+def test_cli_pack_without_a_core_region_warns_and_gives_phi_bulk(in_tmp, capsys):
+    args = ["pack", "--mono", "1", "--n-particles", "50", "--max-steps", "1500"]
+    assert main([*args, "--json"]) == 0
+    out = capsys.readouterr()
+    res = json.loads(out.out)  # strict JSON: no NaN
+    assert res["phi_core"] is None and res["phi_bulk"] > 0
+    assert len(res["warnings"]) == 1 and res["warnings"][0].startswith("no core region: the bed")
+    assert "thinner than 2 x margin" in res["warnings"][0]
+    assert out.err.startswith("meltcast: warning: no core region") and out.err.count("\n") == 1
+    assert main(args) == 0
+    out = capsys.readouterr()
+    assert "phi_core: none (no core region" in out.out and f"phi_bulk = {res['phi_bulk']:.4f}" in out.out
+    assert "nan" not in out.out and "meltcast: warning: no core region" in out.err
+
+
+def test_a_bed_with_a_core_has_no_warnings(poured):
+    assert poured.warnings == [] and poured.to_dict()["warnings"] == []
+
+
+# --------------------------------------------------------------------------------------------
+# settings objects
+# --------------------------------------------------------------------------------------------
+
+
+def test_settings_objects_give_the_keyword_result():
+    kw = dict(mono_mm=1.0, n_particles=120, lateral_mm=5.0, friction=0.3, max_steps=400, seed=7)
+    by_kw = pack(**kw)
+    scene = SceneSettings(mono_mm=1.0, n_particles=120, lateral_mm=5.0)
+    by_obj = run_pack(scene, ContactSettings(friction=0.3), RunSettings(max_steps=400, seed=7))
+    mixed = pack(scene=scene, contact=ContactSettings(friction=0.9), friction=0.3, max_steps=400, seed=7)
+    for r in (by_obj, mixed):
+        np.testing.assert_array_equal(r.positions, by_kw.positions)
+        assert r.to_dict()["settings"] == by_kw.to_dict()["settings"]
+
+
+def test_settings_are_frozen_and_checked_once():
+    s = SceneSettings(blend="50:30:20")
+    assert s.blend.as_dict() == pytest.approx({"S-3": 0.5, "S-2": 0.3, "S-1": 0.2})  # parsed once
+    with pytest.raises(Exception, match="cannot assign"):
+        s.n_particles = 5
+    with pytest.raises(MeltcastError, match="exactly one of"):
+        SceneSettings()
+    with pytest.raises(MeltcastError, match="restitution"):
+        ContactSettings(restitution=0.0)
+    with pytest.raises(MeltcastError, match="protocol 'shake' must be one of pour, tap, compress"):
+        RunSettings(protocol="shake")
+    with pytest.raises(MeltcastError, match="spheres only"):
+        pack(mono_mm=1.0, shape="cube", protocol="compress")
+    with pytest.raises(TypeError, match="'frictoin'"):
+        pack(mono_mm=1.0, frictoin=0.3)

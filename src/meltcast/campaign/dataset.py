@@ -3,6 +3,12 @@
 Rows are appended one at a time with flush + fsync; a torn last line (a crash mid-write) is
 detected on reading and cut off before the next append, so an interrupted campaign resumes and
 loses nothing already written. Runs are identified by ``(blend, fidelity, seed)``.
+
+The dataset shipped with meltcast (:func:`meltcast.resources.shipped_path`) is read-only input:
+:func:`open_dataset` names it by the word ``shipped``, refuses to open it for writing
+(``write=True``) and :meth:`Dataset.append` refuses it too, so new runs always land in a user
+dataset (:data:`meltcast.resources.DEFAULT_USER_DATASET` by default). :func:`open_datasets`
+reads several datasets as one (e.g. the shipped runs plus the user's own).
 """
 
 from __future__ import annotations
@@ -18,8 +24,9 @@ from typing import Sequence
 import numpy as np
 
 from meltcast.errors import DataError, MeltcastError
+from meltcast.resources import DEFAULT_USER_DATASET, dataset_path, is_shipped
 
-__all__ = ["Dataset", "SQLDataset", "open_dataset", "FIELDS"]
+__all__ = ["Dataset", "SQLDataset", "CombinedDataset", "open_dataset", "open_datasets", "FIELDS"]
 
 
 FIELDS = ("S-3", "S-2", "S-1", "fidelity", "seed", "status", "phi_m", "phi_core", "phi_bulk",
@@ -72,8 +79,15 @@ class Dataset:
         return {run_key((r["S-3"], r["S-2"], r["S-1"]), r["fidelity"], r["seed"])
                 for r in self.rows() if r["status"] == "ok"}
 
+    def check_writable(self) -> None:
+        """Refuse (one line) a dataset that must not be written: the shipped one."""
+        if is_shipped(self.path):
+            raise DataError(f"{self.path} is the dataset shipped with meltcast (read-only); new runs go to a "
+                            f"dataset of your own, e.g. --dataset {DEFAULT_USER_DATASET} (the default)")
+
     def append(self, row: dict) -> None:
         """Write one row and fsync it; first cut a torn last line left by a crash."""
+        self.check_writable()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         new = not self.path.exists() or self.path.stat().st_size == 0
         if not new:
@@ -108,6 +122,35 @@ class Dataset:
                 and math.isfinite(r["phi_m"])]
         if not rows:
             raise DataError(f"{self.path} holds no successful runs at fidelity {fidelity!r}")
+        X = np.array([[r["S-3"], r["S-2"], r["S-1"]] for r in rows])
+        return X, np.array([r["phi_m"] for r in rows])
+
+
+class CombinedDataset(Dataset):
+    """Several datasets read as one (rows in the order given); never written."""
+
+    def __init__(self, parts: Sequence[Dataset]):
+        self.parts = list(parts)
+        self.path = None
+        self.where = " + ".join(p.where for p in self.parts)
+
+    def rows(self) -> list[dict]:
+        return [r for p in self.parts for r in p.rows()]
+
+    def check_writable(self) -> None:
+        raise DataError(f"datasets {self.where} are combined for reading only; name one --dataset to add runs to")
+
+    def append(self, row: dict) -> None:
+        self.check_writable()
+
+    def training_data(self, fidelity: str = "campaign") -> tuple[np.ndarray, np.ndarray]:
+        for p in self.parts:  # a missing part is an error, not an empty one
+            if p.path is not None and not p.path.exists():
+                raise DataError(f"dataset {p.path} does not exist")
+        rows = [r for r in self.rows() if r["status"] == "ok" and r["fidelity"] == fidelity
+                and math.isfinite(r["phi_m"])]
+        if not rows:
+            raise DataError(f"{self.where} hold no successful runs at fidelity {fidelity!r}")
         X = np.array([[r["S-3"], r["S-2"], r["S-1"]] for r in rows])
         return X, np.array([r["phi_m"] for r in rows])
 
@@ -184,6 +227,9 @@ class SQLDataset(Dataset):
             out.append(d)
         return out
 
+    def check_writable(self) -> None:
+        return None  # a database table is never the shipped file
+
     def append(self, row: dict) -> None:
         tab = self._ensure()
         full = {k: row.get(k) for k in FIELDS}
@@ -200,10 +246,28 @@ class SQLDataset(Dataset):
             c.execute(tab.insert().values(**full))
 
 
-def open_dataset(spec: str | Path) -> Dataset:
-    """A CSV file path, or a database URL with an optional ``#table`` (see :class:`SQLDataset`)."""
-    s = str(spec)
+def open_dataset(spec: str | Path, *, write: bool = False) -> Dataset:
+    """A CSV file path, the word ``shipped`` (the installed shipped campaign), or a database URL
+    with an optional ``#table`` (see :class:`SQLDataset`).
+
+    ``write=True``: the caller will append runs, so the shipped dataset is refused here, before
+    any work (:class:`~meltcast.errors.DataError`, one line).
+    """
+    s = dataset_path(spec)
     if "://" in s:
         url, _, table = s.partition("#")
-        return SQLDataset(url, table or "meltcast_campaign")
-    return Dataset(s)
+        ds = SQLDataset(url, table or "meltcast_campaign")
+    else:
+        ds = Dataset(s)
+    if write:
+        ds.check_writable()
+    return ds
+
+
+def open_datasets(specs: Sequence[str | Path]) -> Dataset:
+    """One dataset for reading from one or several specs (see :func:`open_dataset`); several are
+    read as a :class:`CombinedDataset`."""
+    parts = [open_dataset(s) for s in specs]
+    if not parts:
+        raise MeltcastError("give at least one dataset")
+    return parts[0] if len(parts) == 1 else CombinedDataset(parts)

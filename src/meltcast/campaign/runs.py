@@ -123,7 +123,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                protocol=fidelity.protocol, seed=seed, span=fidelity.span, t_max=fidelity.t_max,
                core_margin=fidelity.core_margin, ke_ratio=fidelity.ke_ratio, shape=fidelity.shape,
                clump_max_spheres=fidelity.clump_max_spheres, lateral_min_dmax=fidelity.lateral_dmax,
-               dt_scale=fidelity.dt_scale)
+               dt_scale=fidelity.dt_scale, threads=P.current_threads())  # pack's own default is 1
     wall = time.perf_counter() - t0
     if not math.isfinite(r.phi_core):
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "

@@ -2,18 +2,20 @@
 
 Every user error ends in one line on stderr (``meltcast: error: ...``) and exit code 2, never a
 traceback; Ctrl-C ends with exit code 130 after saying what was kept. ``--json`` output goes to
-stdout alone (progress bars, if any, go to stderr).
+stdout alone (progress bars, if any, go to stderr). A :class:`~meltcast.errors.MeltcastWarning`
+(e.g. a blend renormalised from ``33.3:33.3:33.3``) is one ``meltcast: warning: ...`` line on stderr.
 """
 
 from __future__ import annotations
 
-from __future__ import annotations
-
 import sys
+import warnings
 from typing import Sequence
 
-from meltcast.cli.common import EXIT_INTERRUPTED, EXIT_USAGE, _Parser
-from meltcast.errors import MeltcastError, is_interrupt
+from meltcast.cli.common import CALIBRATION_FORMS, EXIT_INTERRUPTED, EXIT_USAGE, _add_version, _Parser
+from meltcast.errors import MeltcastError, MeltcastWarning, is_interrupt
+
+__all__ = ["main", "optimize_main", "build_parser", "CALIBRATION_FORMS", "EXIT_USAGE", "EXIT_INTERRUPTED"]
 
 #: sub-command modules, in the order ``meltcast --help`` lists them
 _MODULES = ("optimize", "data", "dem", "report")
@@ -24,6 +26,7 @@ def build_parser():
     import importlib
 
     p = _Parser(prog="meltcast", description="Inverse design of low-viscosity HMX/DNAN melt-cast blends.")
+    _add_version(p)
     sub = p.add_subparsers(dest="command", parser_class=_Parser, required=True)
     for name in _MODULES:
         for cmd, run in importlib.import_module(f"meltcast.cli.{name}").register(sub).items():
@@ -32,6 +35,22 @@ def build_parser():
 
 
 def _guarded(fn, args) -> int:
+    before = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        # a MeltcastWarning is one line for the user; any other warning goes where it went before
+        if issubclass(category, MeltcastWarning):
+            print(f"meltcast: warning: {message}", file=sys.stderr)
+        else:
+            before(message, category, filename, lineno, file, line)
+
+    with warnings.catch_warnings():  # restores the filters and showwarning afterwards
+        warnings.simplefilter("always", MeltcastWarning)  # every renormalised blend, not the first only
+        warnings.showwarning = show
+        return _run(fn, args)
+
+
+def _run(fn, args) -> int:
     try:
         return fn(args)
     except MeltcastError as exc:
@@ -64,9 +83,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def optimize_main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``optimize`` (the same as ``meltcast optimize``)."""
-    p = _Parser(prog="optimize", description="Find the best S-3:S-2:S-1 blend (Optuna study).")
+    p = _Parser(prog="optimize", description="Find the best blend of the particle classes (Optuna study).")
     from meltcast.cli.optimize import _add_optimize_args, _run_optimize
 
+    _add_version(p)
     _add_optimize_args(p)
     try:
         args = p.parse_args(argv)

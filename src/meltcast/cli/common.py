@@ -1,12 +1,19 @@
 """What the sub-commands share: the parser with one-line errors, exit codes, argument types,
-calibration arguments and the Phi_m model that ``--model/--surrogate/--calibration`` name."""
+calibration arguments and the Phi_m model that ``--model/--surrogate/--calibration`` name.
+
+Argument types are built from :mod:`meltcast.validation` constraints (:func:`~meltcast.validation.argtype`),
+and ``choices=`` come from its tuples, so the command line and the API refuse the same values in
+the same words.
+"""
 
 from __future__ import annotations
 
 import argparse
 import math
 
+from meltcast import validation as V
 from meltcast.errors import MeltcastError
+from meltcast.validation import Interval, argtype
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -19,16 +26,35 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    return v
+class _VersionAction(argparse.Action):
+    """``--version``: print ``meltcast <version>`` and exit 0. The version (with the git commit
+    in a checkout, as saved results record it) is looked up only when asked for."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0,
+                         help=help or "print meltcast's version and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from meltcast._version import code_version
+
+        print(f"meltcast {code_version()}")
+        parser.exit(0)
 
 
-#: ``auto`` and :data:`meltcast.models.calibration.FORMS` (spelt out: the parser must not import numpy).
-CALIBRATION_FORMS = ("auto", "bias", "affine", "fines", "gp")
+def _add_version(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--version", action=_VersionAction)
+
+
+#: Any finite number (the layer that takes it checks its range, naming the parameter).
+_fraction = argtype(Interval(None, None), float, "a number")
+#: A number > 0.
+_positive = argtype(Interval(0.0, None, closed="neither"), float, "a number")
+#: A whole number >= 1.
+_count = argtype(Interval(1, None, integer=True), int, "a whole number")
+
+#: ``auto`` and :data:`meltcast.validation.CALIBRATION_FORMS` (the forms of
+#: :mod:`meltcast.models.calibration`; validation holds them so the parser need not import numpy).
+CALIBRATION_FORMS = ("auto", *V.CALIBRATION_FORMS)
 
 
 def _add_calibration_args(p: argparse.ArgumentParser) -> None:
@@ -42,8 +68,19 @@ def _fmt_mu(mu) -> str:
     return "not flowable" if mu is None or not math.isfinite(mu) else f"{mu:,.1f}"
 
 
-def _nan_to_none(o):
-    return None
+def _json_safe(o):
+    """``o`` with every non-finite float (nan, +-inf) replaced by None, recursively: JSON has no
+    such numbers, and a figure that is undefined (a correlation of a constant prediction) is
+    honestly ``null``."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if hasattr(o, "item") and getattr(o, "ndim", None) == 0:  # a numpy scalar
+        return _json_safe(o.item())
+    return o
 
 
 def _phi_model(a):
@@ -69,11 +106,20 @@ def _phi_model(a):
     return model
 
 
+_SEED = Interval(0, None, integer=True)
+
+
 def _seeds(text: str) -> list[int]:
+    """``"1,2,3"`` -> ``[1, 2, 3]``: whole numbers >= 0 (numpy refuses negative seeds)."""
     try:
         out = [int(t) for t in text.split(",") if t.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"seeds {text!r} must be whole numbers separated by commas") from None
     if not out:
         raise argparse.ArgumentTypeError("give at least one seed")
+    try:
+        for v in out:
+            V.check("seed", v, _SEED)
+    except MeltcastError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return out

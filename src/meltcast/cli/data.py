@@ -4,14 +4,23 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 
+from meltcast import validation as V
 from meltcast.errors import MeltcastError
+from meltcast.resources import DEFAULT_USER_DATASET, SHIPPED
 
-from meltcast.cli.common import EXIT_INTERRUPTED, _nan_to_none, _seeds
+from meltcast.cli.common import EXIT_INTERRUPTED, _json_safe, _seeds
+
+
+def _num(v, spec: str, blank: str = "-") -> str:
+    """``v`` formatted, or ``blank`` where the figure is undefined (None, nan, inf)."""
+    return format(v, spec) if v is not None and math.isfinite(v) else format(blank, f">{spec.split('.')[0]}")
 
 
 def _run_fit(a) -> int:
+    """Fit the modified model; undefined figures are ``null`` in JSON and ``-`` in the table."""
     from meltcast.rheology import ModifiedModelFit, compare_models, load_viscosity_csv, parse_fixed
 
     fixed = parse_fixed(a.fix)
@@ -22,26 +31,34 @@ def _run_fit(a) -> int:
            "r2": fit.r2_, "r2_log": fit.r2_log_, "rmse_log": fit.rmse_log_, "n_obs": fit.n_obs_,
            "convention": a.convention, "models": table}
     if a.json:
-        print(json.dumps(out, indent=2, allow_nan=False, default=_nan_to_none))
+        print(json.dumps(_json_safe(out), indent=2, allow_nan=False))
         return 0
     print(f"Modified model fitted to {fit.n_obs_} measurements ({a.convention} convention):")
     for k in ("mu", "n", "N"):
-        tag = " (fixed)" if k in fixed else f" +- {fit.stderr_[k]:.4g}"
+        se = fit.stderr_[k]
+        tag = " (fixed)" if k in fixed else (f" +- {se:.4g}" if math.isfinite(se) else
+                                             " (standard error undetermined by these data)")
         print(f"  {k:>2} = {fit.params_[k]:.4g}{tag}")
-    print(f"  R = {fit.r_:.4f}   R^2 = {fit.r2_:.4f}   RMS ln-residual = {fit.rmse_log_:.4f}")
+    print(f"  R = {_num(fit.r_, '.4f')}   R^2 = {_num(fit.r2_, '.4f')}   RMS ln-residual = {fit.rmse_log_:.4f}")
     print(f"\n  {'model':<18} {'fitted':>6} {'RMS ln':>8} {'R':>8} {'R^2':>8}")
     for row in table:
-        print(f"  {row['model']:<18} {row['n_fitted']:>6} {row['rmse_log']:8.4f} {row['r']:8.4f} {row['r2']:8.4f}")
+        print(f"  {row['model']:<18} {row['n_fitted']:>6} {_num(row['rmse_log'], '8.4f')} "
+              f"{_num(row['r'], '8.4f')} {_num(row['r2'], '8.4f')}")
+    notes = [f"  {row['model']}: {row['note']}" for row in table if row.get("note")]
+    if notes:
+        print("\n".join(["", *notes]))
     return 0
 
 
 def _run_surrogate(a) -> int:
-    from meltcast.campaign import open_dataset
+    from meltcast.campaign.dataset import open_datasets
     from meltcast.models.surrogate import select_surrogate
 
-    X, y = open_dataset(a.dataset).training_data(a.fidelity)
+    specs = a.dataset or [SHIPPED]  # default: the shipped campaign, wherever meltcast is installed
+    ds = open_datasets(specs)
+    X, y = ds.training_data(a.fidelity)
     model, table = select_surrogate(X, y, seed=a.seed)
-    model.meta_.update(dataset=str(a.dataset), fidelity=a.fidelity, n_runs=int(y.size))
+    model.meta_.update(dataset=" + ".join(str(s) for s in specs), fidelity=a.fidelity, n_runs=int(y.size))
     from meltcast._version import code_version
 
     model.meta_["version"] = code_version()
@@ -53,7 +70,7 @@ def _run_surrogate(a) -> int:
     if a.json:
         print(json.dumps(out, indent=2))
         return 0
-    print(f"GP surrogate on {y.size} runs ({table[0]['n_blends']} blends) of {a.dataset}")
+    print(f"GP surrogate on {y.size} runs ({table[0]['n_blends']} blends) of {ds.where}")
     print(f"  replicate std of DEM Phi_m: {model.replicate_var_**0.5:.4f}")
     print(f"  {'transform':<12} {'prior':<6} {'CV RMSE':>8} {'MAE':>8} {'max':>8} {'z rms':>6}")
     for r in table:
@@ -65,13 +82,14 @@ def _run_surrogate(a) -> int:
 
 
 def _run_campaign(a) -> int:
-    from meltcast.campaign import FIDELITIES, design, open_dataset, run_campaign
+    from meltcast.campaign import FIDELITIES, design, run_campaign
+    from meltcast.campaign.dataset import open_dataset, open_datasets
     from meltcast.campaign.executor import get_executor
 
     if a.fidelity not in FIDELITIES:
         raise MeltcastError(f"unknown fidelity {a.fidelity!r}; expected one of {', '.join(FIDELITIES)}")
     fid = FIDELITIES[a.fidelity]
-    ds = open_dataset(a.dataset)
+    ds = open_dataset(a.dataset, write=True)  # the shipped dataset is read-only: refused here
     ds.rows()  # refuse a foreign or broken file before any run
     ex = get_executor(a.scheduler, a.workers)
     quiet = a.quiet or a.json
@@ -79,7 +97,8 @@ def _run_campaign(a) -> int:
     if a.adaptive:
         from meltcast.models.surrogate import adaptive_blends
 
-        X, y = ds.training_data(fid.name)
+        # what the shipped surrogate learned from plus the runs added since
+        X, y = open_datasets([SHIPPED, a.dataset]).training_data(fid.name)
         blends = adaptive_blends(X, y, a.adaptive, seed=a.design_seed)
         seeds = a.seeds[:1]
     else:
@@ -114,26 +133,29 @@ def register(sub) -> dict:
     pf = sub.add_parser("fit", help="fit the modified viscosity model to measurements")
     pf.add_argument("data", help="CSV with header solids,phi_m,shear_rate,mu_r")
     pf.add_argument("--fix", default=None, help="parameters held fixed, e.g. mu=2.5,N=4")
-    pf.add_argument("--convention", default="mass", choices=("mass", "volume"),
+    pf.add_argument("--convention", default="mass", choices=V.CONVENTIONS,
                     help="units of the solids column (default mass fraction)")
     pf.add_argument("--json", action="store_true")
     ps = sub.add_parser("surrogate", help="fit the GP surrogate to a campaign dataset (cross-validated)")
-    ps.add_argument("--dataset", default="surrogate/hmx_campaign.csv")
+    ps.add_argument("--dataset", action="append", default=None, metavar="CSV|URL#table|shipped",
+                    help="campaign dataset to fit to (repeat to combine; 'shipped': the dataset installed with "
+                         "meltcast, the default; e.g. --dataset shipped --dataset " + DEFAULT_USER_DATASET + ")")
     ps.add_argument("--fidelity", default="campaign")
     ps.add_argument("-o", "--output", default=None, metavar="FILE.json", help="save the fitted surrogate")
     ps.add_argument("--seed", type=int, default=0)
     ps.add_argument("--json", action="store_true")
     pg = sub.add_parser("campaign", help="DEM packing runs over the simplex, appended to a dataset")
-    pg.add_argument("--dataset", default="surrogate/hmx_campaign.csv",
-                    help="CSV to append to (created if absent), or a database URL with the table after '#' "
+    pg.add_argument("--dataset", default=DEFAULT_USER_DATASET,
+                    help=f"CSV to append to (created if absent; default {DEFAULT_USER_DATASET} under the working "
+                         "directory; the shipped dataset is read-only), or a database URL with the table after '#' "
                          "(e.g. postgresql://host/db#campaign; default table meltcast_campaign)")
     pg.add_argument("--fidelity", default="campaign", help="fidelity level (default campaign)")
     pg.add_argument("--n-space", type=int, default=28, help="space-filling interior blends (default 28)")
     pg.add_argument("--design-seed", type=int, default=0, help="seed of the Sobol design (default 0)")
     pg.add_argument("--seeds", type=_seeds, default=[1, 2], help="DEM seeds per blend (default 1,2)")
     pg.add_argument("--adaptive", type=int, default=0, metavar="K",
-                    help="instead of the design, add K runs where the surrogate is least certain "
-                         "or the optimum most likely")
+                    help="instead of the design, add K runs where a surrogate of the shipped runs plus "
+                         "--dataset's is least certain or the optimum most likely")
     pg.add_argument("--workers", type=int, default=None, help="parallel runs (default: all cores)")
     pg.add_argument("--scheduler", default=None,
                     help="executor: local processes (default), local-dask (a Dask LocalCluster) or "

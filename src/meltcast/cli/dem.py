@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 import json
+import math
+import sys
 
-from meltcast.errors import MeltcastError
+from meltcast import validation as V
 
 from meltcast.cli.common import _fraction
+
+
+def _warn(lines) -> None:
+    """What the user should know beside a result: one ``meltcast: warning:`` line each (stderr,
+    so that ``--json`` output stays clean)."""
+    for w in lines:
+        print(f"meltcast: warning: {w}", file=sys.stderr)
 
 
 def _run_pack(a) -> int:
@@ -14,43 +23,44 @@ def _run_pack(a) -> int:
 
     if a.save:
         check_save_path(a.save)  # refuse before a possibly long run, not after it
-
-    if a.threads is not None:
-        import numba
-
-        if not 1 <= a.threads <= numba.config.NUMBA_NUM_THREADS:
-            raise MeltcastError(f"--threads {a.threads} must lie in 1..{numba.config.NUMBA_NUM_THREADS}")
-        numba.set_num_threads(a.threads)
     res = pack(mono_mm=a.mono, blend=a.blend, n_particles=a.n_particles, friction=a.friction,
                restitution=a.restitution, rolling_friction=a.rolling_friction,
                youngs_modulus=a.youngs_modulus, law=a.law, protocol=a.protocol,
                container=a.container, container_diameter_mm=a.container_diameter,
                lateral_mm=a.lateral, seed=a.seed, dt_scale=a.dt_scale, max_steps=a.max_steps,
                span=a.span, d_min_um=a.d_min, shape=a.shape, clump_rho=a.rho, clump_theta=a.theta,
-               clump_max_spheres=a.max_spheres, quiet=a.quiet or a.json)
+               clump_max_spheres=a.max_spheres, threads=a.threads, quiet=a.quiet or a.json)
     if a.save:
         res.save(a.save)
+    _warn(res.warnings)
     if a.json:
         print(json.dumps(res.to_dict(), indent=2, default=float))
         return 0
     print(f"{res.protocol}: {res.n_particles} particles, {res.n_steps} steps of {res.dt:.3g} s "
           f"in {res.wall_s:.1f} s ({res.psteps_per_s:,.0f} particle-steps/s)")
-    print(f"  phi_core = {res.phi_core:.4f}   phi_bulk = {res.phi_bulk:.4f}")
+    if math.isfinite(res.phi_core):
+        print(f"  phi_core = {res.phi_core:.4f}   phi_bulk = {res.phi_bulk:.4f}")
+    else:
+        print(f"  phi_core: none (no core region, see the warning)   phi_bulk = {res.phi_bulk:.4f}")
     if a.save:
         print(f"  saved {a.save}")
     return 0
 
 
 def _run_clump(a) -> int:
-    from meltcast.dem.pack import clump_template
+    from meltcast.dem.pack import clump_template, repair_warning
+    from meltcast.paths import writable_file
 
+    if a.save:
+        writable_file(a.save, "clump template")  # refuse before the work, not after it
     t = clump_template(a.shape, rho=a.rho, theta=a.theta, max_spheres=a.max_spheres, method=a.method)
     if a.save:
         t.save(a.save)
+    warnings = [w for w in [repair_warning(a.shape, t.metrics.get("repairs"))] if w]
+    _warn(warnings)
     out = {"shape": a.shape, "method": a.method, "rho": a.rho, "theta": a.theta,
            "max_spheres": a.max_spheres, "n_spheres": t.n_spheres, **t.metrics,
-           "centres": t.centres.tolist(), "radii": t.radii.tolist(), "d_eq": t.d_eq}
-    out["n_spheres"] = t.n_spheres
+           "centres": t.centres.tolist(), "radii": t.radii.tolist(), "d_eq": t.d_eq, "warnings": warnings}
     if a.json:
         print(json.dumps(out, indent=2, default=float))
         return 0
@@ -74,10 +84,11 @@ def register(sub) -> dict:
     pk.add_argument("--restitution", type=_fraction, default=0.5)
     pk.add_argument("--rolling-friction", type=_fraction, default=0.0)
     pk.add_argument("--youngs-modulus", type=_fraction, default=5e6, help="Pa (default 5e6, softened)")
-    pk.add_argument("--law", default="hertz", choices=("hertz", "linear"))
-    pk.add_argument("--protocol", default="pour", choices=("pour", "tap", "compress"))
-    pk.add_argument("--container", default="periodic", choices=("periodic", "box", "cylinder"))
-    pk.add_argument("--container-diameter", type=_fraction, default=None, metavar="D_MM")
+    pk.add_argument("--law", default="hertz", choices=V.CONTACT_LAWS)
+    pk.add_argument("--protocol", default="pour", choices=V.PROTOCOLS)
+    pk.add_argument("--container", default="periodic", choices=V.CONTAINERS)
+    pk.add_argument("--container-diameter", type=_fraction, default=None, metavar="D_MM",
+                    help="cylinder diameter, mm (default automatic)")
     pk.add_argument("--lateral", type=_fraction, default=None, metavar="L_MM",
                     help="lateral size of a periodic or box container, mm (default automatic)")
     pk.add_argument("--shape", default=None,
@@ -93,7 +104,8 @@ def register(sub) -> dict:
     pk.add_argument("--seed", type=int, default=0)
     pk.add_argument("--dt-scale", type=_fraction, default=1.0)
     pk.add_argument("--max-steps", type=int, default=5_000_000)
-    pk.add_argument("--threads", type=int, default=None, help="Numba threads (default: all cores)")
+    pk.add_argument("--threads", type=int, default=None,
+                    help="Numba threads (default 1: safe on a busy machine; results are the same for any count)")
     pk.add_argument("--save", default=None, metavar="FILE", help="write particles (.npz, .vtk or .xyz)")
     pk.add_argument("--json", action="store_true")
     pk.add_argument("--quiet", action="store_true")
@@ -102,7 +114,7 @@ def register(sub) -> dict:
     pc.add_argument("--rho", type=_fraction, default=0.3)
     pc.add_argument("--theta", type=_fraction, default=160.0)
     pc.add_argument("--max-spheres", type=int, default=None)
-    pc.add_argument("--method", default="medial", choices=("medial", "greedy"))
+    pc.add_argument("--method", default="medial", choices=V.CLUMP_METHODS)
     pc.add_argument("--save", default=None, metavar="FILE.json")
     pc.add_argument("--json", action="store_true")
     return {"pack": _run_pack, "clump": _run_clump}

@@ -4,20 +4,24 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from dataclasses import replace
 
+from meltcast import validation as V
+from meltcast.resources import DEFAULT_USER_DATASET
 
 from meltcast.cli.common import (EXIT_INTERRUPTED, _add_calibration_args, _fmt_mu, _fraction,
-                                 _phi_model)
+                                 _json_safe, _phi_model)
 
 
 def _add_optimize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solids", type=_fraction, default=0.7,
                    help="solids content, mass fraction of the suspension in (0, 1) (default 0.7)")
     p.add_argument("--shear", type=_fraction, default=10.0, help="shear rate, 1/s (default 10)")
-    p.add_argument("--objective", default="viscosity",
+    p.add_argument("--objective", default="viscosity", choices=V.OBJECTIVES,
                    help="viscosity (minimise mu_r, default) or packing (maximise Phi_m)")
-    p.add_argument("--model", default="gp",
+    p.add_argument("--model", default="gp", choices=V.PHI_MODELS,
                    help="Phi_m model: gp (default: the DEM surrogate shipped with meltcast), cpm or farr-groot")
     p.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
     _add_calibration_args(p)
@@ -25,14 +29,18 @@ def _add_optimize_args(p: argparse.ArgumentParser) -> None:
                    help="optimise Phi_m - kappa*std, the lower confidence bound (default 1; 0: the mean)")
     p.add_argument("--verify", type=int, default=0, metavar="K",
                    help="verify the K best distinct blends by direct DEM (campaign fidelity)")
-    p.add_argument("--dataset", default="surrogate/hmx_campaign.csv",
-                   help="campaign dataset that --verify runs are appended to")
+    p.add_argument("--verify-fidelity", default="campaign", metavar="LEVEL",
+                   help="DEM fidelity level of --verify runs (default campaign, that of the shipped dataset; "
+                        "smoke: seconds a run, for trying the pipeline)")
+    p.add_argument("--dataset", default=DEFAULT_USER_DATASET,
+                   help=f"campaign dataset that --verify runs are appended to (default {DEFAULT_USER_DATASET} "
+                        f"under the working directory; the shipped dataset is read-only)")
     p.add_argument("--workers", type=int, default=None, help="parallel DEM runs for --verify (default: min(K, 2))")
     p.add_argument("--scheduler", default=None,
                    help="executor for --verify: local (default), local-dask or tcp://HOST:PORT (also $MELTCAST_SCHEDULER)")
-    p.add_argument("--viscosity-model", default="paper",
+    p.add_argument("--viscosity-model", default="paper", choices=V.VISCOSITY_MODELS,
                    help="relative viscosity model (default: paper, the study's fitted model)")
-    p.add_argument("--convention", default="mass", choices=("mass", "volume"),
+    p.add_argument("--convention", default="mass", choices=V.CONVENTIONS,
                    help="solids fraction entering Phi = phi/Phi_m (default mass, as the study)")
     p.add_argument("--trials", type=int, default=None, help="sampler trials to add (default 150)")
     p.add_argument("--seed", type=int, default=0, help="sampler seed (default 0)")
@@ -59,49 +67,89 @@ def _bounds_from_args(a) -> dict:
 
 
 def _run_optimize(a) -> int:
-    from meltcast.study import optimize
+    from meltcast.study import OptimizeSettings, default_study_name, run_study, study_identity
+    from meltcast.study.storage import default_storage
 
     model = _phi_model(a)
+    settings = OptimizeSettings(
+        solids=a.solids, shear=a.shear, objective=a.objective, model=model, trials=a.trials, seed=a.seed,
+        study=a.study, storage=a.storage, bounds=_bounds_from_args(a), convention=a.convention,
+        viscosity_model=a.viscosity_model, quiet=a.quiet or a.json, polish=not a.no_polish, kappa=a.kappa,
+        verify=a.verify, dataset=a.dataset, verify_fidelity=a.verify_fidelity)
+    if settings.storage is None:
+        # the command line's documented default: one SQLite file per study in ./studies
+        names = [c.name for c in model.classes]
+        name = settings.study or default_study_name(study_identity(settings, model, names))
+        settings = replace(settings, study=name, storage=default_storage(name))
     executor = None
-    if a.verify > 0:  # a bad --verify is refused by optimize itself
+    if a.verify > 0:
         from meltcast.campaign.executor import get_executor
 
         executor = get_executor(a.scheduler, a.workers or min(a.verify, 2))
-    try:
-        res = optimize(a.solids, a.shear, objective=a.objective, model=model, trials=a.trials,
-                       seed=a.seed, study=a.study, storage=a.storage, bounds=_bounds_from_args(a),
-                       convention=a.convention, viscosity_model=a.viscosity_model,
-                       quiet=a.quiet or a.json, polish=not a.no_polish, kappa=a.kappa,
-                       verify=a.verify, dataset=a.dataset, executor=executor)
+        settings = replace(settings, executor=executor)
+    try:  # the shipped or a foreign --dataset is refused inside, before any trial
+        res = run_study(settings)
     except KeyboardInterrupt as exc:
         print(f"meltcast: {exc or 'interrupted'}; every completed trial is saved in the study",
               file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        if executor is not None:
+            executor.close()
     from meltcast.report import annotate_study
 
     annotate_study(res.optuna_study, res.storage, res.to_dict())
     if a.json:
-        print(json.dumps(res.to_dict(), indent=2))
+        print(json.dumps(_json_safe(res.to_dict()), indent=2))
         return 0
-    b = res.blend
-    print(f"Best blend ({res.objective}, Phi_m model {res.model}, {res.n_trials} trials in study "
+    _print_result(res)
+    print(f"Saved: {res.storage}")
+    return 0
+
+
+def _pm(total) -> str:
+    return f" +- {total:.4f}" if total is not None and math.isfinite(total) else ""
+
+
+def _print_result(res) -> None:
+    """The human-readable result: every figure says what it is."""
+    b, best = res.blend, res.best
+    print(f"Best blend ({res.objective} objective, Phi_m model {res.model}, {res.n_trials} trials in study "
           f"{res.study!r})")
-    sd = f" +- {res.best.std:.4f}" if res.best.std else ""
-    print(f"  S-3:S-2:S-1 = {b.label()} wt%   Phi_m = {res.phi_m:.4f}{sd}   mu_r = {_fmt_mu(res.mu_r)}"
-          f"   at {res.solids:g} solids (mass), {res.shear:g} 1/s")
-    if res.best.std and res.kappa:
-        print(f"  (objective on the lower bound Phi_m - {res.kappa:g} std; mu_r evaluated there)")
+    print(f"  S-3:S-2:S-1 = {b.label()} wt%")
+    print(f"  Phi_m = {best.phi_m:.4f}{_pm(best.total_std)}   maximum packing fraction (solid volume fraction "
+          f"at which the blend jams)")
+    print(f"  mu_r  = {_fmt_mu(best.mu_r)}   relative viscosity (suspension over molten DNAN) at the mean Phi_m, "
+          f"{res.solids:g} solids ({res.convention} fraction), {res.shear:g} 1/s")
+    if best.std and res.kappa:
+        print(f"          {_fmt_mu(best.mu_r_lcb)} at the lower bound Phi_m - {res.kappa:g} x {best.std:.4f} "
+              f"(model std) = {best.phi_lcb:.4f}, which the search optimised")
+    u = res.uncertainty
+    if best.total_std is not None and math.isfinite(best.total_std):
+        parts = ", ".join(f"{k} {u[f'{k}_std']:.4f}" for k in ("surrogate", "fidelity", "calibration")
+                          if u.get(f"{k}_std"))
+        print(f"  +- is one standard deviation: {u['covers']} ({parts})")
+    else:
+        print(f"  Phi_m has no +-: {u['covers']}")
+    if res.region_note:
+        print(f"  Note: {res.region_note}")
     if res.references:
-        print("Reference blends (same models):")
-        print(f"  {'blend':<5} {'S-3:S-2:S-1':<12} {'Phi_m':>7} {'std':>7} {'mu_r':>14}")
+        lcb = bool(res.kappa) and any(r.std for r in res.references)
+        print("Reference blends (same models; +- as above; mu_r at the mean Phi_m"
+              + (", and at the lower bound the search uses):" if lcb else "):"))
+        head = f"  {'blend':<5} {'S-3:S-2:S-1':<12} {'Phi_m':>7} {'+-':>7} {'mu_r':>14}"
+        print(head + (f" {'mu_r (bound)':>14}" if lcb else ""))
         for r in res.references:
-            print(f"  {r.blend.name:<5} {r.blend.label():<12} {r.phi_m:7.4f} {r.std:7.4f} {_fmt_mu(r.mu_r):>14}")
+            pm = f"{r.total_std:7.4f}" if r.total_std is not None and math.isfinite(r.total_std) else f"{'-':>7}"
+            line = f"  {r.blend.name:<5} {r.blend.label():<12} {r.phi_m:7.4f} {pm} {_fmt_mu(r.mu_r):>14}"
+            print(line + (f" {_fmt_mu(r.mu_r_lcb):>14}" if lcb else ""))
     if res.verification:
-        print("Verification by direct DEM (campaign fidelity):")
+        print(f"Verification by direct DEM ({res.verification[0].get('dem_fidelity', 'campaign')} fidelity; "
+              f"+- the surrogate's std and the DEM replicate std):")
         print(f"  {'trial':>5} {'S-3:S-2:S-1':<16} {'predicted':>17} {'DEM':>17} {'z':>6}")
         for v in res.verification:
             x = v["blend"]
-            lab = ":".join(f"{100 * x[k]:.1f}" for k in ("S-3", "S-2", "S-1"))
+            lab = ":".join(f"{100 * x[k]:.1f}" for k in x)
             pred = f"{v['predicted_phi_m']:.4f} +- {v['predicted_std']:.4f}"
             if "error" in v:
                 print(f"  {v['trial']:>5} {lab:<16} {pred:>17} failed: {v['error']}")
@@ -109,37 +157,47 @@ def _run_optimize(a) -> int:
             dem = f"{v['dem_phi_m']:.4f} +- {v['dem_std']:.4f}"
             z = f"{v['z']:6.2f}" if v.get("z") is not None else "     -"
             print(f"  {v['trial']:>5} {lab:<16} {pred:>17} {dem:>17} {z}")
-    print(f"Saved: {res.storage}")
-    return 0
+        where = res.verification[0].get("dataset")
+        if where:
+            print(f"  runs appended to {where}")
 
 
 def _run_predict(a) -> int:
     from meltcast.materials import Blend
-    from meltcast.rheology import relative_viscosity
+    from meltcast.study import predict_blends
+    from meltcast.study.uncertainty import region_note, total_uncertainty, uncertainty_covers
 
     blend = Blend.parse(a.blend)
     model = _phi_model(a)
-    phi_m, std = model.predict(blend.mass_fractions[None, :], return_std=True)
-    out = {"blend": blend.as_dict(), "phi_m": float(phi_m[0]), "std": float(std[0]), "model": model.name}
+    # the same function as optimize's reference table: the same mu_r for the same blend
+    p = predict_blends(model, [blend], solids=a.solids, shear=a.shear, convention=a.convention)[0]
+    u = total_uncertainty(model, blend.mass_fractions[None, :])
+    out = {"blend": blend.as_dict(), "phi_m": p.phi_m, "std": p.std, "total_std": p.total_std,
+           "uncertainty": {"covers": uncertainty_covers(model),
+                           **{f"{k}_std": float(u[k][0]) for k in ("surrogate", "fidelity", "calibration")}},
+           "model": model.name, "region_note": region_note(model, blend.mass_fractions)}
     if a.calibration:
         d = model.describe()
         out["calibration"] = {k: d[k] for k in ("form", "coef", "loo_rmse", "noise", "source", "gp") if k in d}
     if a.solids is not None:
-        out.update(solids=a.solids, shear=a.shear, convention=a.convention,
-                   mu_r=relative_viscosity(a.solids, float(phi_m[0]), a.shear, convention=a.convention))
+        out.update(solids=a.solids, shear=a.shear, convention=a.convention, mu_r=p.mu_r)
     if a.json:
-        print(json.dumps(out, indent=2))
-    else:
-        name = model.name
-        if "calibration" in out:
-            c = out["calibration"]
-            loo = c["loo_rmse"][c["form"]]
-            name += f", calibrated: {c['form']}, " + (f"leave-one-out RMSE {loo:.4f}" if loo is not None else
-                                                    "one measurement: no leave-one-out error")
-        line = f"{blend}: Phi_m = {out['phi_m']:.4f} +- {out['std']:.4f} ({name})"
-        if "mu_r" in out:
-            line += f", mu_r = {out['mu_r']:,.1f} at {a.solids:g} solids, {a.shear:g} 1/s"
-        print(line)
+        print(json.dumps(_json_safe(out), indent=2, allow_nan=False))
+        return 0
+    name = model.name
+    if "calibration" in out:
+        c = out["calibration"]
+        loo = c["loo_rmse"][c["form"]]
+        name += f", calibrated: {c['form']}, " + (f"leave-one-out RMSE {loo:.4f}" if loo is not None else
+                                                "one measurement: no leave-one-out error")
+    print(f"{blend}: Phi_m = {p.phi_m:.4f}{_pm(p.total_std)} ({name}; maximum packing fraction)")
+    print(f"  +- is one standard deviation: {out['uncertainty']['covers']}" if _pm(p.total_std) else
+          f"  Phi_m has no +-: {out['uncertainty']['covers']}")
+    if "mu_r" in out:
+        print(f"  mu_r = {_fmt_mu(p.mu_r)} (relative viscosity, suspension over molten DNAN) at the mean Phi_m, "
+              f"{a.solids:g} solids ({a.convention} fraction), {a.shear:g} 1/s")
+    if out["region_note"]:
+        print(f"  Note: {out['region_note']}")
     return 0
 
 
@@ -149,11 +207,11 @@ def register(sub) -> dict:
     _add_optimize_args(po)
     pp = sub.add_parser("predict", help="Phi_m (and mu_r) of one blend")
     pp.add_argument("--blend", required=True, help="S-3:S-2:S-1 as 50:30:20, or G-1..G-9")
-    pp.add_argument("--model", default="gp", help="Phi_m model: gp (default: the shipped DEM surrogate), cpm, farr-groot")
+    pp.add_argument("--model", default="gp", choices=V.PHI_MODELS, help="Phi_m model: gp (default: the shipped DEM surrogate), cpm, farr-groot")
     pp.add_argument("--surrogate", default=None, metavar="FILE.json", help="a saved GP surrogate instead of the shipped one")
     _add_calibration_args(pp)
     pp.add_argument("--solids", type=_fraction, default=None, help="also give mu_r at this solids mass fraction")
     pp.add_argument("--shear", type=_fraction, default=10.0)
-    pp.add_argument("--convention", default="mass", choices=("mass", "volume"))
+    pp.add_argument("--convention", default="mass", choices=V.CONVENTIONS)
     pp.add_argument("--json", action="store_true")
     return {"optimize": _run_optimize, "predict": _run_predict}

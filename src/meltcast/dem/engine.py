@@ -1,9 +1,18 @@
 """The DEM engine's state and stepping, between the Numba kernels and the protocols.
 
 A :class:`Simulation` owns flat arrays (bodies, member spheres, neighbour list, springs), the
-parameter vector the kernels read, and the walls; :meth:`Simulation.run` advances it in chunks of
-kernel steps and turns a kernel status flag into :class:`UnstableSimulationError`, so a run never
-returns NaN or a silently exploded packing.
+named kernel parameters (:class:`~meltcast.dem.kernels.Params`, built by :func:`kernel_params`
+and changed by :meth:`Simulation.set_params`), the clock and the walls; :meth:`Simulation.run`
+advances it in chunks of kernel steps and turns a kernel status flag into
+:class:`UnstableSimulationError`, so a run never returns NaN or a silently exploded packing.
+
+Ctrl-C
+------
+SIGINT is held back (``pthread_sigmask``) while a kernel runs and delivered between two kernel
+calls, where the state is consistent, as a plain :class:`KeyboardInterrupt`: a signal that lands
+inside Numba's dispatcher or an OpenMP parallel region could otherwise leave an exception set
+under compiled code (a ``SystemError``) or crash a threaded run. Kernel calls last about
+:data:`INTERRUPT_LATENCY_S` each, so an interrupt is answered that fast.
 
 Units: SI throughout (m, kg, s, Pa). Materials: :class:`Material`. Containers:
 :class:`Container` (``periodic`` in x and y with a floor, ``box`` with side walls, ``cylinder``,
@@ -19,7 +28,10 @@ the linear law the bound is ``T_c / 50`` with ``T_c = pi sqrt(m_min / k_n)``.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -28,9 +40,97 @@ import numpy as np
 from meltcast.errors import MeltcastError, is_interrupt
 from meltcast.dem import kernels as K
 
-__all__ = ["Material", "Container", "BodyShape", "Simulation", "UnstableSimulationError", "rayleigh_time"]
+__all__ = ["Material", "Container", "BodyShape", "Simulation", "UnstableSimulationError", "rayleigh_time",
+           "kernel_params"]
 
 G_EARTH = 9.81
+
+#: Wall time a kernel call aims at, s: how long a Ctrl-C may wait for the kernel to return.
+INTERRUPT_LATENCY_S = 0.2
+
+
+def kernel_params(**fields) -> K.Params:
+    """The kernels' :class:`~meltcast.dem.kernels.Params`, every field a ``float`` (the one place
+    they are built: a field given as an ``int`` or a NumPy scalar would make Numba compile and
+    cache another copy of every kernel). Fields not given are 0.0.
+
+    Raises
+    ------
+    MeltcastError
+        For a name that is not a field, or a value that is not a finite number.
+    """
+    unknown = sorted(set(fields) - set(K.Params._fields))
+    if unknown:
+        raise MeltcastError(f"unknown kernel parameter {unknown[0]!r}; known: {', '.join(K.Params._fields)}")
+    values = {}
+    for name in K.Params._fields:
+        v = fields.get(name, 0.0)
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise MeltcastError(f"kernel parameter {name} = {v!r} is not a number") from None
+        if not math.isfinite(v):
+            raise MeltcastError(f"kernel parameter {name} = {v!r} must be finite")
+        values[name] = v
+    return K.Params(**values)
+
+
+class _DeferredInterrupt:
+    """Ctrl-C deferred to the gaps between kernel calls (see the module's "Ctrl-C" note).
+
+    Within ``with _DeferredInterrupt() as di:`` a SIGINT only records itself (a Python handler
+    that raises nothing, so no exception can be set while Numba's dispatcher boxes a kernel's
+    result), ``with di.held():`` blocks SIGINT on this thread around one kernel call, and
+    :meth:`check` calls the handler that was installed before (Python's default raises
+    :class:`KeyboardInterrupt`) once the state is consistent. A no-op off the main thread and
+    where SIGINT is not handled by a Python function (ignored, or the OS default).
+    """
+
+    def __init__(self):
+        self._hit = None
+        self._old = None
+        self._active = False
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            old = signal.getsignal(signal.SIGINT)
+            if callable(old):
+                self._old = old
+                signal.signal(signal.SIGINT, self._record)
+                self._active = True
+        return self
+
+    def __exit__(self, *exc):
+        if self._active:
+            signal.signal(signal.SIGINT, self._old)
+            self._active = False
+        self.check()  # an interrupt that came during the last call
+        return False
+
+    def _record(self, signum, frame):
+        self._hit = (signum, frame)
+
+    @contextlib.contextmanager
+    def held(self):
+        """Block SIGINT on this thread for one kernel call. Threads Numba starts inside (its
+        OpenMP pool on the first parallel launch) inherit the mask and never take it either."""
+        if not (self._active and hasattr(signal, "pthread_sigmask")):
+            yield
+            return
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            yield
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)  # a pending SIGINT is recorded now
+
+    def check(self) -> None:
+        """Act on a recorded SIGINT: call the previous handler (raises KeyboardInterrupt)."""
+        hit, self._hit = self._hit, None
+        if hit is not None and self._old is not None:
+            if self._active:
+                signal.signal(signal.SIGINT, self._old)
+                self._active = False
+            self._old(*hit)
 
 
 class UnstableSimulationError(MeltcastError):
@@ -164,24 +264,46 @@ def _quat_matrix(q) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Container:
-    """Where particles pack.
+    """Where particles pack: the one description of a container, read by insertion
+    (:func:`meltcast.dem.insert.insert_random`), the engine (walls, periodic lengths) and the
+    measurement (:func:`meltcast.dem.measure.measure_packing`).
 
+    Parameters
+    ----------
     kind : {"periodic", "box", "cylinder", "cube"}
         ``periodic``: x and y periodic with period ``size = (Lx, Ly)``, floor at z = 0.
         ``box``: walls at x = 0, Lx and y = 0, Ly, floor at z = 0. ``cylinder``: inner wall of
         diameter ``size[0]`` around the z axis, floor at z = 0. ``cube``: periodic in x, y, z
         with side ``size[0]`` (no walls, no gravity; for ``compress``).
-    size : tuple of float, metres.
+    size : tuple of float
+        Metres: ``(Lx, Ly)`` for ``periodic`` and ``box``; ``(D,)`` for ``cylinder`` and ``(L,)``
+        for ``cube`` (a bare number stands for that one-tuple). Stored as a tuple of floats.
     """
 
     kind: str
     size: tuple
 
+    #: The kinds of container (not a dataclass field: no annotation).
+    KINDS = ("periodic", "box", "cylinder", "cube")
+
     def __post_init__(self):
-        if self.kind not in ("periodic", "box", "cylinder", "cube"):
-            raise MeltcastError(f"container {self.kind!r}: expected periodic, box, cylinder or cube")
-        if not all(math.isfinite(s) and s > 0 for s in self.size):
-            raise MeltcastError(f"container size {self.size!r} must be positive")
+        if self.kind not in self.KINDS:
+            raise MeltcastError(f"container kind {self.kind!r} is not one of {', '.join(self.KINDS)}")
+        pair = self.kind in ("periodic", "box")
+        what = ("a pair (Lx, Ly)" if pair else
+                "its inner diameter (D,)" if self.kind == "cylinder" else "its side (L,)")
+        raw = self.size
+        if not pair and isinstance(raw, (int, float, np.integer, np.floating)):
+            raw = (raw,)
+        try:
+            size = tuple(float(s) for s in raw)
+        except (TypeError, ValueError):
+            raise MeltcastError(f"{self.kind} size must be {what} in metres, got {self.size!r}") from None
+        if len(size) != (2 if pair else 1):
+            raise MeltcastError(f"{self.kind} size must be {what} in metres, got {self.size!r}")
+        if not all(math.isfinite(s) and s > 0 for s in size):
+            raise MeltcastError(f"{self.kind} size {self.size!r} must be > 0 (metres)")
+        object.__setattr__(self, "size", size)
 
     @property
     def periodic_axes(self) -> tuple[bool, bool, bool]:
@@ -236,7 +358,7 @@ class Simulation:
     srad: np.ndarray  # (ns,)
     material: Material
     container: Container
-    prm: np.ndarray
+    params: K.Params
     walls: np.ndarray
     dt_stable: float
     gravity: float = G_EARTH
@@ -248,7 +370,9 @@ class Simulation:
     order: np.ndarray = field(default=None)
     angmom: np.ndarray = field(default=None)  # (nb, 3) body-frame angular momentum of clumps
     rigid: np.ndarray = field(default=None)  # (nb,) int64: 1 for clumps, 0 for spheres
+    t: float = 0.0  # simulated time, s
     _nl: tuple = field(default=None, repr=False)
+    _steps_per_call: int = field(default=100, repr=False)  # adapted by run()
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
@@ -319,27 +443,20 @@ class Simulation:
                 raise MeltcastError(
                     f"periodic length {L[a] * 1e3:.3g} mm is too small for particles of diameter "
                     f"{2e3 * rmax:.3g} mm (needs more than {2e3 * (2 * rmax + skin):.3g} mm)")
-        prm = np.zeros(K.N_PRM)
-        prm[K.P_DT] = dt_scale * dt_ok
-        prm[K.P_ESTAR], prm[K.P_GSTAR], prm[K.P_BETA] = material.e_star, material.g_star, material.beta
-        prm[K.P_MU] = material.friction
-        prm[K.P_MUROLL] = material.rolling_friction
-        prm[K.P_MUWALL] = material.friction if material.wall_friction is None else material.wall_friction
-        prm[K.P_GZ] = -gravity
-        prm[K.P_SKIN] = skin
-        prm[K.P_MAXOV] = max_overlap
-        prm[K.P_LAW] = 0.0 if material.law == "hertz" else 1.0
-        prm[K.P_KN] = cls._linear_kn(r, material)
-        prm[K.P_KTRATIO] = material.kt_ratio
         if v_max is None:
             # free fall from the top of the domain, with a generous margin
             v_max = 20.0 * math.sqrt(2.0 * max(gravity, 1.0) * max(H, 10 * rmax)) + 1.0
-        prm[K.P_VMAX] = v_max
-        prm[K.P_LX], prm[K.P_LY], prm[K.P_LZ] = L
-        prm[K.P_PERX], prm[K.P_PERY], prm[K.P_PERZ] = (1.0 if p else 0.0 for p in per)
+        params = kernel_params(
+            dt=dt_scale * dt_ok, law=K.LAW_HERTZ if material.law == "hertz" else K.LAW_LINEAR,
+            e_star=material.e_star, g_star=material.g_star, beta=material.beta,
+            kn=cls._linear_kn(r, material), kt_ratio=material.kt_ratio,
+            mu=material.friction, mu_roll=material.rolling_friction,
+            mu_wall=material.friction if material.wall_friction is None else material.wall_friction,
+            gz=-gravity, skin=skin, max_overlap=max_overlap, v_max=v_max,
+            lx=L[0], ly=L[1], lz=L[2], per_x=per[0], per_y=per[1], per_z=per[2])
         sim = cls(pos=pos.copy(), vel=np.zeros((nb, 3)), omega=np.zeros((nb, 3)), quat=quat,
                   mass=mass, inertia=inertia, sbody=sbody, soff=soff, srad=r.copy(),
-                  material=material, container=container, prm=prm, walls=container.walls(),
+                  material=material, container=container, params=params, walls=container.walls(),
                   dt_stable=dt_ok, gravity=gravity)
         sim.order = order
         sim.angmom = np.zeros((nb, 3))
@@ -385,7 +502,7 @@ class Simulation:
         self.spos = np.empty((ns, 3))
         self.sarm = np.empty((ns, 3))
         K.sphere_positions(self.pos, self.quat, self.sbody, self.soff, self.spos, self.sarm)
-        start, nbr, hist = K.build_neighbours(self.spos, self.srad, self.sbody, self.prm,
+        start, nbr, hist = K.build_neighbours(self.spos, self.srad, self.sbody, self.params,
                                               np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
         self._nl = (start, nbr, hist, self.spos.copy())
         self.whist = np.zeros((ns * max(self.walls.shape[0], 1), 3))  # row = sphere * n_walls + wall
@@ -394,9 +511,11 @@ class Simulation:
         info = np.zeros(3)
         sforce = np.zeros((ns, 3))
         storque = np.zeros((ns, 3))
-        K.compute_forces(self.spos, self.sarm, self.srad, self.sbody, self.vel, self.omega, self.mass,
-                         start, nbr, hist, self.walls, self.whist, self.prm, sforce, storque, info)
-        K.body_loads(sforce, storque, self.sarm, self.sbody, self.mass, self.prm, self.force, self.torque)
+        with _DeferredInterrupt() as interrupt, interrupt.held():  # the first parallel launch
+            K.compute_forces(self.spos, self.sarm, self.srad, self.sbody, self.vel, self.omega, self.mass,
+                             start, nbr, hist, self.walls, self.whist, self.params, self.t, sforce, storque,
+                             info)
+        K.body_loads(sforce, storque, self.sarm, self.sbody, self.mass, self.params, self.force, self.torque)
 
     def scale_radii(self, factor: float) -> None:
         """Inflate every sphere (and body offset) by ``factor`` at fixed centres; masses and
@@ -407,17 +526,22 @@ class Simulation:
         self.inertia *= factor**5
         start, nbr, hist, ref = self._nl
         K.sphere_positions(self.pos, self.quat, self.sbody, self.soff, self.spos, self.sarm)
-        start, nbr, hist = K.build_neighbours(self.spos, self.srad, self.sbody, self.prm, start, nbr, hist)
+        start, nbr, hist = K.build_neighbours(self.spos, self.srad, self.sbody, self.params, start, nbr, hist)
         self._nl = (start, nbr, hist, self.spos.copy())
+
+    def set_params(self, **changes) -> None:
+        """Change kernel parameters by name (fields of :class:`~meltcast.dem.kernels.Params`,
+        e.g. ``damp=``, ``gx=``, ``dt=``); the rest keep their values."""
+        self.params = kernel_params(**{**self.params._asdict(), **changes})
 
     # -- properties ------------------------------------------------------------------------
     @property
     def dt(self) -> float:
-        return float(self.prm[K.P_DT])
+        return self.params.dt
 
     @property
     def time(self) -> float:
-        return float(self.prm[K.P_TIME])
+        return float(self.t)
 
     @property
     def n_particles(self) -> int:
@@ -443,39 +567,50 @@ class Simulation:
     def set_vibration(self, amplitude: float, frequency: float) -> None:
         """Move all walls vertically as ``A sin(2 pi f (t - t_now))`` from now on (``amplitude``
         m, ``frequency`` Hz); ``amplitude = 0`` stops them (at rest position after whole cycles)."""
-        self.prm[K.P_VIBAMP] = amplitude
-        self.prm[K.P_VIBOMEGA] = 2.0 * math.pi * frequency
-        self.prm[K.P_VIBT0] = self.prm[K.P_TIME]
+        self.set_params(vib_amp=amplitude, vib_omega=2.0 * math.pi * frequency, vib_t0=self.t)
 
     # -- stepping --------------------------------------------------------------------------
     def run(self, n_steps: int, chunk: int = 2000) -> None:
-        """Advance ``n_steps``; raise :class:`UnstableSimulationError` on a kernel flag."""
+        """Advance ``n_steps``; raise :class:`UnstableSimulationError` on a kernel flag.
+
+        The steps go to the kernel in calls of at most ``chunk`` steps, fewer where a call would
+        take longer than :data:`INTERRUPT_LATENCY_S` (how the steps are split does not change
+        the result). A Ctrl-C during the run ends it between two calls, with the state
+        consistent, as a :class:`KeyboardInterrupt`.
+        """
         start, nbr, hist, ref = self._nl
         info = np.zeros(3)
         done = 0
         t0 = time.perf_counter()
-        while done < n_steps:
-            k = min(chunk, n_steps - done)
-            try:
-                start, nbr, hist, status, did, rb = K.run_steps(
-                    k, self.pos, self.vel, self.omega, self.quat, self.angmom, self.rigid, self.mass,
-                    self.inertia, self.sbody,
-                    self.soff, self.srad, self.spos, self.sarm, start, nbr, hist, ref, self.walls, self.whist,
-                    self.prm, self.force, self.torque, info)
-            except SystemError as exc:
-                # Ctrl-C inside compiled code surfaces as "returned a result with an exception
-                # set": give the caller the KeyboardInterrupt it means
-                if is_interrupt(exc):
-                    raise KeyboardInterrupt from None
-                raise
-            done += did
-            self.steps += did
-            self.rebuilds += rb
-            if status != K.ST_OK:
+        with _DeferredInterrupt() as interrupt:
+            while done < n_steps:
+                k = min(chunk, n_steps - done, self._steps_per_call)
+                tc = time.perf_counter()
+                try:
+                    with interrupt.held():
+                        start, nbr, hist, status, did, rb, t = K.run_steps(
+                            k, self.pos, self.vel, self.omega, self.quat, self.angmom, self.rigid, self.mass,
+                            self.inertia, self.sbody, self.soff, self.srad, self.spos, self.sarm, start, nbr,
+                            hist, ref, self.walls, self.whist, self.params, self.t, self.force, self.torque,
+                            info)
+                except SystemError as exc:
+                    # off the main thread a Ctrl-C inside compiled code can still surface as
+                    # "returned a result with an exception set": give the KeyboardInterrupt it means
+                    if is_interrupt(exc):
+                        raise KeyboardInterrupt from None
+                    raise
+                self.t = t
+                done += did
+                self.steps += did
+                self.rebuilds += rb
                 self._nl = (start, nbr, hist, ref)
-                self.wall_s += time.perf_counter() - t0
-                raise self._instability(status, info)
-        self._nl = (start, nbr, hist, ref)
+                if status != K.ST_OK:
+                    self.wall_s += time.perf_counter() - t0
+                    raise self._instability(status, info)
+                # the next call's length: about INTERRUPT_LATENCY_S of work
+                per_step = (time.perf_counter() - tc) / max(did, 1)
+                self._steps_per_call = max(1, min(chunk, int(INTERRUPT_LATENCY_S / max(per_step, 1e-9))))
+                interrupt.check()
         self.wall_s += time.perf_counter() - t0
 
     def _instability(self, status, info) -> UnstableSimulationError:
@@ -493,15 +628,15 @@ class Simulation:
         elif status & K.ST_OVERLAP:
             value = float(info[1])
             msg = (f"unstable simulation: overlap {100 * value:.1f} % of the smaller radius at "
-                   f"particle {i}, above the {100 * self.prm[K.P_MAXOV]:.0f} % guard ({where}); {hint}")
+                   f"particle {i}, above the {100 * self.params.max_overlap:.0f} % guard ({where}); {hint}")
         else:
             value = float(info[2])
             msg = (f"unstable simulation: particle {i} reached {value:.3g} m/s, above the "
-                   f"{self.prm[K.P_VMAX]:.3g} m/s energy-growth guard ({where}); {hint}")
+                   f"{self.params.v_max:.3g} m/s energy-growth guard ({where}); {hint}")
         return UnstableSimulationError(msg, particle=i, value=value, step=self.steps, dt=dt, stable_dt=stable)
 
     def settings(self) -> dict:
         return {"material": asdict(self.material), "geometry": {"kind": self.container.kind,
                 "size_m": list(self.container.size)}, "dt": self.dt, "dt_stable": self.dt_stable,
-                "skin_m": float(self.prm[K.P_SKIN]), "max_overlap": float(self.prm[K.P_MAXOV]),
+                "skin_m": self.params.skin, "max_overlap": self.params.max_overlap,
                 "gravity": self.gravity}

@@ -41,17 +41,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from numba import njit
 
 from meltcast.errors import MeltcastError
+from meltcast.dem.engine import Container
 
-__all__ = ["ParticleDraw", "sample_diameters", "insert_random", "CONTAINER_KINDS"]
-
-#: Container kinds understood by :func:`insert_random`.
-CONTAINER_KINDS = ("periodic", "box", "cylinder")
+__all__ = ["ParticleDraw", "sample_diameters", "insert_random"]
 
 _KIND_CODE = {"periodic": 0, "box": 1, "cylinder": 2}
 _UM_PER_M = 1e6  # micrometres per metre (divide: 80 / 1e6 is exactly the double 80e-6)
@@ -445,27 +443,21 @@ def _rsa_kernel(r, lev, cell_w, n_cell, cell_off, n_cells_total, kind, lx, ly, h
     return n
 
 
-def _container(container) -> tuple[str, float, float, float]:
-    """(kind, lx, ly, floor area) from a dict or an object with ``kind`` and ``size``."""
-    if isinstance(container, Mapping):
-        kind, size = container.get("kind"), container.get("size")
-    else:
-        kind, size = getattr(container, "kind", None), getattr(container, "size", None)
-    if kind not in _KIND_CODE:
-        raise MeltcastError(f"container kind {kind!r} is not one of {', '.join(CONTAINER_KINDS)}")
-    if kind == "cylinder":
-        arr = np.atleast_1d(np.asarray(size, dtype=float))
-        if arr.shape != (1,) or not (math.isfinite(arr[0]) and arr[0] > 0):
-            raise MeltcastError(f"cylinder size must be its inner diameter D > 0 in metres, got {size!r}")
-        D = float(arr[0])
-        return kind, D, D, math.pi * D * D / 4.0
-    try:
-        lx, ly = (float(s) for s in size)
-    except (TypeError, ValueError):
-        raise MeltcastError(f"{kind} size must be a pair (Lx, Ly) in metres, got {size!r}") from None
-    if not (math.isfinite(lx) and math.isfinite(ly) and lx > 0 and ly > 0):
-        raise MeltcastError(f"{kind} size must be a pair (Lx, Ly) > 0 in metres, got {size!r}")
-    return kind, lx, ly, lx * ly
+def _container(container: Container) -> tuple[str, float, float, float]:
+    """(kind for the kernel, lx, ly, floor area) of a :class:`~meltcast.dem.engine.Container`.
+
+    A ``cube`` (periodic in x, y and z) is inserted as a periodic cell: insertion fills the
+    height it is given and the kernel never wraps z."""
+    if not isinstance(container, Container):
+        raise MeltcastError(f"container must be a meltcast.dem.engine.Container, got {type(container).__name__}")
+    if container.kind == "cylinder":
+        D = container.size[0]
+        return "cylinder", D, D, math.pi * D * D / 4.0
+    if container.kind == "cube":
+        L = container.size[0]
+        return "periodic", L, L, L * L
+    lx, ly = container.size
+    return container.kind, lx, ly, lx * ly
 
 
 def _build_grid(r_sorted: np.ndarray, extent: tuple[float, float, float]):
@@ -513,12 +505,11 @@ def insert_random(
     ----------
     diameters : (n,) float
         Sphere diameters, metres (> 0), e.g. :attr:`ParticleDraw.diameters`.
-    container : dict or object
-        ``kind`` in ``{"periodic", "box", "cylinder"}`` and ``size``: for ``"periodic"`` and
-        ``"box"`` a pair ``(Lx, Ly)`` in metres (periodic: x and y wrap, distances are minimum
-        image, ``0 <= x < Lx``; box: walls at 0 and Lx, 0 and Ly, spheres fully inside); for
-        ``"cylinder"`` the inner diameter ``D`` in metres (axis along z through (0, 0), spheres
-        fully inside radius D/2). The floor is ``z = 0``.
+    container : meltcast.dem.engine.Container
+        ``periodic`` (x and y wrap, distances are minimum image, ``0 <= x < Lx``), ``box`` (walls
+        at 0 and Lx, 0 and Ly, spheres fully inside), ``cylinder`` (axis along z through (0, 0),
+        spheres fully inside radius D/2) or ``cube`` (filled as a periodic cell up to
+        ``height``). The floor is ``z = 0``.
     rng : numpy.random.Generator
         Source of randomness (one integer is drawn from it to seed the compiled kernel); an int
         seed or None is passed through ``np.random.default_rng``.

@@ -1,19 +1,22 @@
 """Numba kernels of the DEM engine: neighbour lists, the contact loop and the integrator.
 
 Everything here is a pure ``@njit(cache=True)`` function over flat float64/int64 arrays in SI
-units. Nothing imports the API layer, nothing raises: problems come back as status bits
-(:data:`ST_NONFINITE`, :data:`ST_OVERLAP`, :data:`ST_SPEED`) with the offending sphere and value
-in an ``info`` array, and :mod:`meltcast.dem.engine` turns them into exceptions.
+units and one :class:`Params` tuple of named settings. Nothing imports the API layer, nothing
+raises: problems come back as status bits (:data:`ST_NONFINITE`, :data:`ST_OVERLAP`,
+:data:`ST_SPEED`) with the offending sphere and value in an ``info`` array, and
+:mod:`meltcast.dem.engine` turns them into exceptions.
 
 Model
 -----
 Particles are rigid **bodies** made of one or more member **spheres** (a plain sphere is a body
 of one member at its centre). The contact loop runs over member spheres of different bodies and
 applies one scalar contact law (:func:`contact_law`) to every sphere-sphere and sphere-wall
-contact; member forces are then summed to body forces and torques about the body's centre of
-mass. One loop therefore serves spheres and clumps.
+contact, with the same scalar kinematics (:func:`point_velocity`, :func:`arm_torque`) and
+rolling torque (:func:`rolling_torque`) in the pair loop and the wall loop; member forces are then
+summed to body forces and torques about the body's centre of mass. One loop therefore serves
+spheres and clumps.
 
-Contact laws (``law`` parameter):
+Contact laws (``Params.law``):
 
 0. Hertz-Mindlin with "tangential history" (Di Renzo & Di Maio, Chem. Eng. Sci. 59 (2004) 525;
    the damping of Tsuji et al., Powder Technol. 71 (1992) 239, in the form used by LIGGGHTS'
@@ -42,6 +45,7 @@ itself, within ``2 r_i + skin``: fines search a few cells, the few coarse sphere
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -51,12 +55,45 @@ ST_NONFINITE = 1
 ST_OVERLAP = 2
 ST_SPEED = 4
 
-# Layout of the float64 parameter vector ``prm``.
-P_DT, P_ESTAR, P_GSTAR, P_BETA, P_MU, P_MUROLL = 0, 1, 2, 3, 4, 5
-P_GX, P_GY, P_GZ, P_SKIN, P_MAXOV, P_LAW, P_KN, P_KTRATIO = 6, 7, 8, 9, 10, 11, 12, 13
-P_MUWALL, P_VIBAMP, P_VIBOMEGA, P_TIME, P_VMAX, P_DAMP = 14, 15, 16, 17, 18, 19
-P_LX, P_LY, P_LZ, P_PERX, P_PERY, P_PERZ, P_GROW, P_VIBT0 = 20, 21, 22, 23, 24, 25, 26, 27
-N_PRM = 28
+LAW_HERTZ, LAW_LINEAR = 0.0, 1.0  # values of ``Params.law``
+
+
+class Params(NamedTuple):
+    """Named settings the kernels read, all float64 in SI units (build with ``Params(**fields)``
+    through :func:`meltcast.dem.engine.kernel_params`, which casts every field to ``float``: one
+    field typed ``int`` would make Numba compile, and cache, a second copy of every kernel).
+
+    A tuple, not an array: Numba passes it by value, so the fields live in registers and the
+    contact loop reads no parameter memory; the engine replaces it (``_replace``) to change one.
+    """
+
+    dt: float  #: time step, s
+    law: float  #: LAW_HERTZ or LAW_LINEAR
+    e_star: float  #: effective Young's modulus E* of two like bodies, Pa (Hertz)
+    g_star: float  #: effective shear modulus G*, Pa (Hertz)
+    beta: float  #: ln e / sqrt(ln^2 e + pi^2), <= 0
+    kn: float  #: normal stiffness of the linear law, N/m
+    kt_ratio: float  #: k_t / k_n of the linear law
+    mu: float  #: sliding friction between particles
+    mu_wall: float  #: sliding friction against walls
+    mu_roll: float  #: rolling resistance coefficient (0: none)
+    gx: float  #: gravity, m/s^2
+    gy: float
+    gz: float
+    damp: float  #: viscous damping rate of body velocities, 1/s (0: none)
+    skin: float  #: Verlet skin, m
+    max_overlap: float  #: overlap guard, fraction of the smaller radius
+    v_max: float  #: speed guard, m/s
+    lx: float  #: domain lengths, m (the period along periodic axes)
+    ly: float
+    lz: float
+    per_x: float  #: 1.0 where the axis is periodic, else 0.0
+    per_y: float
+    per_z: float
+    vib_amp: float  #: wall vibration amplitude, m: z_wall = A sin(omega (t - t0))
+    vib_omega: float  #: wall vibration angular frequency, rad/s
+    vib_t0: float  #: time the vibration started, s
+
 
 # Wall rows: type (0 plane, 1 inner cylinder along z), point (3), normal (3), radius.
 W_PLANE, W_CYL = 0, 1
@@ -65,26 +102,28 @@ N_CHUNKS = 2  # fixed, so results do not depend on the number of threads
 
 
 @njit(cache=True)
-def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, prm, mu):
+def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, p, mu):
     """One contact: force on sphere i from j (or a wall), updating the tangential spring.
 
     ``d`` overlap (> 0), ``n`` unit normal from j to i, ``v`` velocity of i relative to j at
-    the contact point, ``R``, ``m`` effective radius and mass, ``hist[row]`` the spring.
-    Returns ``(Fn, Ftx, Fty, Ftz)``: normal magnitude along n and the tangential force.
+    the contact point (:func:`point_velocity`), ``R``, ``m`` effective radius and mass,
+    ``hist[row]`` the spring, ``p`` the :class:`Params`, ``mu`` the sliding friction of this
+    pair (particles or wall). Returns ``(Fn, Ftx, Fty, Ftz)``: normal magnitude along n and the
+    tangential force (Coulomb-capped).
     """
-    dt = prm[P_DT]
-    beta = prm[P_BETA]
-    if prm[P_LAW] == 0.0:
+    dt = p.dt
+    beta = p.beta
+    if p.law == LAW_HERTZ:
         srd = math.sqrt(R * d)
-        sn = 2.0 * prm[P_ESTAR] * srd
-        st = 8.0 * prm[P_GSTAR] * srd
+        sn = 2.0 * p.e_star * srd
+        st = 8.0 * p.g_star * srd
         kn = (2.0 / 3.0) * sn
         kt = st
         gn = -1.8257418583505538 * beta * math.sqrt(sn * m)  # 2 sqrt(5/6)
         gt = gn * math.sqrt(st / sn)
     else:
-        kn = prm[P_KN]
-        kt = prm[P_KTRATIO] * kn
+        kn = p.kn
+        kt = p.kt_ratio * kn
         gn = -2.0 * beta * math.sqrt(m * kn)
         gt = -2.0 * beta * math.sqrt(m * kt)
     vn = vx * nx + vy * ny + vz * nz
@@ -135,6 +174,37 @@ def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, prm, mu):
     hist[row, 1] = hy
     hist[row, 2] = hz
     return fn, fx, fy, fz
+
+
+@njit(cache=True, inline="always")
+def point_velocity(vel, omega, b, cx, cy, cz):
+    """Velocity ``v_b + w_b x c`` of the point at arm ``c`` from body ``b``'s centre of mass."""
+    w0, w1, w2 = omega[b, 0], omega[b, 1], omega[b, 2]
+    return (vel[b, 0] + w1 * cz - w2 * cy,
+            vel[b, 1] + w2 * cx - w0 * cz,
+            vel[b, 2] + w0 * cy - w1 * cx)
+
+
+@njit(cache=True, inline="always")
+def arm_torque(a, nx, ny, nz, fx, fy, fz):
+    """Moment ``(-a n) x f`` about a sphere's centre of a force ``f`` at the contact point, which
+    lies at ``-a n`` from the centre (``n`` points from the contact partner to the sphere)."""
+    return -a * (ny * fz - nz * fy), -a * (nz * fx - nx * fz), -a * (nx * fy - ny * fx)
+
+
+@njit(cache=True, inline="always")
+def rolling_torque(rx, ry, rz, R, fn, mu_roll):
+    """Constant-torque rolling resistance on i, ``-mu_r R* F_n w_rel / |w_rel|`` (Ai et al.
+    2011), for the angular velocity ``w_rel`` of i relative to j (or to a wall at rest).
+
+    Returns zero while the pair does not roll (``w_rel = 0``); the caller skips the call when
+    ``mu_roll = 0``.
+    """
+    wr = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if wr > 0.0:
+        s = mu_roll * R * fn / wr
+        return -(s * rx), -(s * ry), -(s * rz)
+    return 0.0, 0.0, 0.0
 
 
 @njit(cache=True, inline="always")
@@ -231,7 +301,7 @@ def _neighbour_pass(fill, spos, srad, sbody, skin, L, per, lo, ncell, hcell, cid
 
 
 @njit(cache=True)
-def build_neighbours(spos, srad, sbody, prm, old_start, old_nbr, old_hist):
+def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     """Verlet list (CSR by sphere) of pairs closer than ``r_i + r_j + skin``.
 
     Each pair is stored once, under the larger sphere (ties: the lower index), and pairs inside
@@ -239,10 +309,10 @@ def build_neighbours(spos, srad, sbody, prm, old_start, old_nbr, old_hist):
     Returns ``(start (ns+1,), nbr (np,), hist (np, 3))``.
     """
     ns = srad.size
-    skin = prm[P_SKIN]
+    skin = p.skin
     rmin = srad.min()
-    L = np.array([prm[P_LX], prm[P_LY], prm[P_LZ]])
-    per = np.array([prm[P_PERX], prm[P_PERY], prm[P_PERZ]])
+    L = np.array([p.lx, p.ly, p.lz])
+    per = np.array([p.per_x, p.per_y, p.per_z])
     h = 2.0 * rmin + skin
     lo = np.empty(3)
     ncell = np.empty(3, np.int64)
@@ -327,19 +397,21 @@ def build_neighbours(spos, srad, sbody, prm, old_start, old_nbr, old_hist):
 
 @njit(cache=True, parallel=True)
 def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, hist, walls, whist,
-                   prm, sforce, storque, info):
+                   p, t, sforce, storque, info):
     """Contact forces on member spheres: pairs (parallel over fixed chunks) and walls.
 
-    ``sforce``/``storque`` (ns, 3) are overwritten: force on each sphere and torque about the
-    sphere's own centre. Returns a status (bit set) with details in ``info``:
+    ``p`` the :class:`Params`, ``t`` the time (it moves vibrating walls). ``sforce``/``storque``
+    (ns, 3) are overwritten: force on each sphere and torque about the sphere's own centre. Both
+    loops apply the same scalar pieces: :func:`point_velocity`, :func:`contact_law`,
+    :func:`arm_torque` and :func:`rolling_torque`. Returns a status (bit set) with details in ``info``:
     ``info[0]`` sphere index, ``info[1]`` overlap / smaller radius.
     """
     ns = srad.size
-    L0, L1, L2 = prm[P_LX], prm[P_LY], prm[P_LZ]
-    p0, p1, p2 = prm[P_PERX], prm[P_PERY], prm[P_PERZ]
-    mu = prm[P_MU]
-    muroll = prm[P_MUROLL]
-    maxov = prm[P_MAXOV]
+    L0, L1, L2 = p.lx, p.ly, p.lz
+    p0, p1, p2 = p.per_x, p.per_y, p.per_z
+    mu = p.mu
+    muroll = p.mu_roll
+    maxov = p.max_overlap
     buf_f = np.zeros((N_CHUNKS, ns, 3))
     buf_t = np.zeros((N_CHUNKS, ns, 3))
     worst = np.zeros(N_CHUNKS)
@@ -386,16 +458,14 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
                 cjx = sarm[j, 0] + aj * nx
                 cjy = sarm[j, 1] + aj * ny
                 cjz = sarm[j, 2] + aj * nz
-                wi0, wi1, wi2 = bomega[bi, 0], bomega[bi, 1], bomega[bi, 2]
-                wj0, wj1, wj2 = bomega[bj, 0], bomega[bj, 1], bomega[bj, 2]
-                vx = (bvel[bi, 0] + wi1 * ciz - wi2 * ciy) - (bvel[bj, 0] + wj1 * cjz - wj2 * cjy)
-                vy = (bvel[bi, 1] + wi2 * cix - wi0 * ciz) - (bvel[bj, 1] + wj2 * cjx - wj0 * cjz)
-                vz = (bvel[bi, 2] + wi0 * ciy - wi1 * cix) - (bvel[bj, 2] + wj0 * cjy - wj1 * cjx)
+                uix, uiy, uiz = point_velocity(bvel, bomega, bi, cix, ciy, ciz)
+                ujx, ujy, ujz = point_velocity(bvel, bomega, bj, cjx, cjy, cjz)
                 R = ri * rj / rs
                 mi = bmass[bi]
                 mj = bmass[bj]
                 m = mi * mj / (mi + mj)
-                fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, q, prm, mu)
+                fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix - ujx, uiy - ujy, uiz - ujz, R, m,
+                                                hist, q, p, mu)
                 fx = fn * nx + ftx
                 fy = fn * ny + fty
                 fz = fn * nz + ftz
@@ -405,39 +475,35 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
                 F[j, 0] -= fx
                 F[j, 1] -= fy
                 F[j, 2] -= fz
-                # torque about each sphere's centre: arm x F (arm_i = -ai n, arm_j = +aj n);
-                # only the tangential force has a moment about a member's own centre
-                cx = ny * ftz - nz * fty
-                cy = nz * ftx - nx * ftz
-                cz = nx * fty - ny * ftx
-                T[i, 0] -= ai * cx
-                T[i, 1] -= ai * cy
-                T[i, 2] -= ai * cz
-                T[j, 0] -= aj * cx
-                T[j, 1] -= aj * cy
-                T[j, 2] -= aj * cz
+                # torque about each sphere's centre (arm_i = -ai n, arm_j = +aj n): only the
+                # tangential force has a moment about a member's own centre
+                mx, my, mz = arm_torque(ai, nx, ny, nz, ftx, fty, ftz)
+                T[i, 0] += mx
+                T[i, 1] += my
+                T[i, 2] += mz
+                mx, my, mz = arm_torque(aj, nx, ny, nz, ftx, fty, ftz)
+                T[j, 0] += mx
+                T[j, 1] += my
+                T[j, 2] += mz
                 if muroll > 0.0:
-                    rx, ry, rz = wi0 - wj0, wi1 - wj1, wi2 - wj2
-                    wr = math.sqrt(rx * rx + ry * ry + rz * rz)
-                    if wr > 0.0:
-                        s = muroll * R * fn / wr
-                        T[i, 0] -= s * rx
-                        T[i, 1] -= s * ry
-                        T[i, 2] -= s * rz
-                        T[j, 0] += s * rx
-                        T[j, 1] += s * ry
-                        T[j, 2] += s * rz
+                    mx, my, mz = rolling_torque(bomega[bi, 0] - bomega[bj, 0], bomega[bi, 1] - bomega[bj, 1],
+                                                bomega[bi, 2] - bomega[bj, 2], R, fn, muroll)
+                    T[i, 0] += mx
+                    T[i, 1] += my
+                    T[i, 2] += mz
+                    T[j, 0] -= mx
+                    T[j, 1] -= my
+                    T[j, 2] -= mz
     # walls (each sphere touches few; serial and cheap)
     F = buf_f[0]
     T = buf_t[0]
     nw = walls.shape[0]
-    t = prm[P_TIME]
-    amp = prm[P_VIBAMP]
-    om = prm[P_VIBOMEGA]
-    ph = om * (t - prm[P_VIBT0])
+    amp = p.vib_amp
+    om = p.vib_omega
+    ph = om * (t - p.vib_t0)
     wz = amp * math.sin(ph)
     wvz = amp * om * math.cos(ph)
-    muw = prm[P_MUWALL]
+    muw = p.mu_wall
     for i in range(ns):
         ri = srad[i]
         bi = sbody[i]
@@ -473,27 +539,27 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
             cx = sarm[i, 0] - a * nx
             cy = sarm[i, 1] - a * ny
             cz = sarm[i, 2] - a * nz
-            w0, w1, w2 = bomega[bi, 0], bomega[bi, 1], bomega[bi, 2]
-            vx = bvel[bi, 0] + w1 * cz - w2 * cy
-            vy = bvel[bi, 1] + w2 * cx - w0 * cz
-            vz = bvel[bi, 2] + w0 * cy - w1 * cx - wvz
-            fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, vx, vy, vz, R, bmass[bi], whist, row, prm, muw)
+            # the wall: a body of infinite mass that translates along z at wvz and does not spin
+            uix, uiy, uiz = point_velocity(bvel, bomega, bi, cx, cy, cz)
+            fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix, uiy, uiz - wvz, R, bmass[bi], whist, row,
+                                            p, muw)
             fx = fn * nx + ftx
             fy = fn * ny + fty
             fz = fn * nz + ftz
             F[i, 0] += fx
             F[i, 1] += fy
             F[i, 2] += fz
-            T[i, 0] += -a * (ny * fz - nz * fy)
-            T[i, 1] += -a * (nz * fx - nx * fz)
-            T[i, 2] += -a * (nx * fy - ny * fx)
+            # n x (Fn n) is zero but for round-off; the wall loop has always taken the moment of
+            # the whole force, and keeps doing so to keep its results bit for bit
+            mx, my, mz = arm_torque(a, nx, ny, nz, fx, fy, fz)
+            T[i, 0] += mx
+            T[i, 1] += my
+            T[i, 2] += mz
             if muroll > 0.0:
-                wr = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-                if wr > 0.0:
-                    s = muroll * R * fn / wr
-                    T[i, 0] -= s * w0
-                    T[i, 1] -= s * w1
-                    T[i, 2] -= s * w2
+                mx, my, mz = rolling_torque(bomega[bi, 0], bomega[bi, 1], bomega[bi, 2], R, fn, muroll)
+                T[i, 0] += mx
+                T[i, 1] += my
+                T[i, 2] += mz
     # reduce the chunk buffers in a fixed order (reproducible whatever the thread count)
     for i in prange(ns):
         for a in range(3):
@@ -521,13 +587,13 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
 
 
 @njit(cache=True)
-def body_loads(sforce, storque, sarm, sbody, bmass, prm, bforce, btorque):
+def body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque):
     """Sum member forces into body force and torque about the centre of mass; add gravity."""
     nb = bmass.size
     for b in range(nb):
-        bforce[b, 0] = bmass[b] * prm[P_GX]
-        bforce[b, 1] = bmass[b] * prm[P_GY]
-        bforce[b, 2] = bmass[b] * prm[P_GZ]
+        bforce[b, 0] = bmass[b] * p.gx
+        bforce[b, 1] = bmass[b] * p.gy
+        bforce[b, 2] = bmass[b] * p.gz
         btorque[b, 0] = 0.0
         btorque[b, 1] = 0.0
         btorque[b, 2] = 0.0
@@ -611,34 +677,32 @@ def _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, h):
 
 @njit(cache=True)
 def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binertia, sbody, soff, srad,
-              spos, sarm, start, nbr, hist, ref, walls, whist, prm, bforce, btorque, info):
-    """Advance ``n_steps`` velocity-Verlet steps; stop early on a status flag.
+              spos, sarm, start, nbr, hist, ref, walls, whist, p, t, bforce, btorque, info):
+    """Advance ``n_steps`` velocity-Verlet steps from time ``t``; stop early on a status flag.
 
     Bodies with ``brigid[b] == 0`` are isotropic spheres (``binertia[b, 0]`` is the moment of
     inertia, ``bomega`` integrated directly); rigid clumps (``brigid[b] == 1``) carry their
     body-frame angular momentum ``bangmom`` in the principal frame of ``binertia`` and rotate by
     :func:`_free_rotation` between the two half kicks. State arrays are updated in place; the
     neighbour list may be rebuilt, so the current ``(start, nbr, hist)`` are returned with
-    ``(status, steps_done, n_rebuilds)``.
+    ``(status, steps_done, n_rebuilds, t)``.
 
-    Checks each step: non-finite positions, overlap above ``prm[P_MAXOV]`` of the smaller
-    radius, any body faster than ``prm[P_VMAX]`` (a sign of energy growth).
+    Checks each step: non-finite positions, overlap above ``p.max_overlap`` of the smaller
+    radius, any body faster than ``p.v_max`` (a sign of energy growth).
     """
     nb = bpos.shape[0]
     ns = srad.size
-    dt = prm[P_DT]
+    dt = p.dt
     half = 0.5 * dt
-    skin = prm[P_SKIN]
-    damp = prm[P_DAMP]
-    vmax2 = prm[P_VMAX] * prm[P_VMAX]
-    L = np.array([prm[P_LX], prm[P_LY], prm[P_LZ]])
-    per = np.array([prm[P_PERX], prm[P_PERY], prm[P_PERZ]])
-    grow = prm[P_GROW]
+    skin = p.skin
+    damp = p.damp
+    vmax2 = p.v_max * p.v_max
+    L = np.array([p.lx, p.ly, p.lz])
+    per = np.array([p.per_x, p.per_y, p.per_z])
     sforce = np.zeros((ns, 3))
     storque = np.zeros((ns, 3))
     status = ST_OK
     rebuilds = 0
-    grown = 0.0
     step = 0
     inv_m = 1.0 / bmass
     inv_i = 1.0 / binertia[:, 0]
@@ -664,18 +728,8 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
                     if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
                         x -= L[a] * math.floor(x / L[a])
                 bpos[b, a] = x
-        if grow != 0.0:
-            f = 1.0 + grow
-            for s in range(ns):
-                srad[s] *= f
-            for b in range(nb):
-                bmass[b] *= f * f * f
-                binertia[b, 0] *= f ** 5
-                inv_m[b] = 1.0 / bmass[b]
-                inv_i[b] = 1.0 / binertia[b, 0]
-            grown += grow * srad.max()
         sphere_positions(bpos, bquat, sbody, soff, spos, sarm)
-        # Verlet list: rebuild when any sphere moved more than half the skin (growth eats skin)
+        # Verlet list: rebuild when any sphere moved more than half the skin
         dmax2 = 0.0
         for s in range(ns):
             dx = _min_image(spos[s, 0] - ref[s, 0], L[0], per[0])
@@ -684,18 +738,17 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
             d2 = dx * dx + dy * dy + dz * dz
             if d2 > dmax2:
                 dmax2 = d2
-        if math.sqrt(dmax2) + grown > 0.5 * skin:
-            start, nbr, hist = build_neighbours(spos, srad, sbody, prm, start, nbr, hist)
+        if math.sqrt(dmax2) > 0.5 * skin:
+            start, nbr, hist = build_neighbours(spos, srad, sbody, p, start, nbr, hist)
             for s in range(ns):
                 ref[s, 0] = spos[s, 0]
                 ref[s, 1] = spos[s, 1]
                 ref[s, 2] = spos[s, 2]
-            grown = 0.0
             rebuilds += 1
-        prm[P_TIME] += dt
+        t += dt
         st = compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, hist, walls,
-                            whist, prm, sforce, storque, info)
-        body_loads(sforce, storque, sarm, sbody, bmass, prm, bforce, btorque)
+                            whist, p, t, sforce, storque, info)
+        body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque)
         # kick (half), damping, checks
         for b in range(nb):
             im = inv_m[b]
@@ -721,5 +774,5 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
                 info[2] = math.sqrt(v2) if math.isfinite(v2) else v2
         if st != ST_OK:
             status = st
-            return start, nbr, hist, status, step + 1, rebuilds
-    return start, nbr, hist, status, n_steps, rebuilds
+            return start, nbr, hist, status, step + 1, rebuilds, t
+    return start, nbr, hist, status, n_steps, rebuilds, t

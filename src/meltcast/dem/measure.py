@@ -18,6 +18,10 @@ Regions
   circle-circle (lens) overlap area.
 - :func:`height_profile`, :func:`radial_profile`: solid fraction in horizontal slabs and in
   coaxial annuli.
+- :func:`measure_packing`: a bed in its :class:`~meltcast.dem.engine.Container`: ``phi_core``
+  (a core region away from floor, walls and free surface), ``phi_bulk``, the free surface and
+  the height profile; a bed without a core region gets a NaN ``phi_core`` *with* a warning
+  that says why.
 
 Spheres are measured one at a time and summed: where two spheres overlap, the shared volume is
 counted twice. DEM contacts overlap by ~1e-3 of a radius, so the error is of order 1e-6 of the
@@ -71,6 +75,7 @@ dimensionless). Any consistent length unit works.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -83,6 +88,8 @@ __all__ = [
     "cylinder_volume",
     "height_profile",
     "radial_profile",
+    "measure_packing",
+    "PackingMeasurement",
 ]
 
 # --------------------------------------------------------------------------------------------
@@ -662,3 +669,114 @@ def radial_profile(pos, rad, r_edges, z_lo: float, z_hi: float, axis_xy=(0.0, 0.
         cyl = np.zeros(e.size)
     shell = _PI * (e[1:] ** 2 - e[:-1] ** 2) * (z_hi - z_lo)
     return np.diff(cyl) / shell
+
+
+# ------------------------------------------------------------------------------------------------
+# A packed bed in its container: phi_core, phi_bulk, the free surface and the height profile
+# ------------------------------------------------------------------------------------------------
+class PackingMeasurement(NamedTuple):
+    """What :func:`measure_packing` finds (SI units; phi are solid volume fractions).
+
+    ``phi_core`` is NaN exactly when the bed has no core region; ``warning`` then says why in
+    one line (and is None otherwise), so no NaN reaches a user without its reason.
+    """
+
+    phi_core: float
+    phi_bulk: float
+    z_surf: float
+    profile_z: np.ndarray
+    profile_phi: np.ndarray
+    warning: str | None = None
+
+
+def _z_surface(pos, rad, container, d_max: float) -> float:
+    """Mean over lateral cells (about 2 d_max wide) of the highest sphere top."""
+    top = pos[:, 2] + rad
+    if container.kind == "cylinder":
+        R = container.size[0] / 2
+        lo = np.array([-R, -R])
+        span = np.array([2 * R, 2 * R])
+    else:
+        lo = np.zeros(2)
+        span = np.array(container.size[:2], dtype=float)
+    nc = np.maximum(1, (span // (2 * d_max)).astype(int))
+    ij = np.clip(((pos[:, :2] - lo) / span * nc).astype(int), 0, nc - 1)
+    cell = ij[:, 0] * nc[1] + ij[:, 1]
+    best = np.full(nc[0] * nc[1], -np.inf)
+    np.maximum.at(best, cell, top)
+    return float(np.mean(best[np.isfinite(best)]))
+
+
+def _no_core(what: str, size: float, margin: float, m: float) -> str:
+    return (f"no core region: the {what} ({1e3 * size:.3g} mm) is thinner than 2 x margin "
+            f"(2 x {margin:g} largest diameters = {2e3 * m:.3g} mm), so phi_core is undefined; "
+            "use more particles, a wider container or a smaller core margin (phi_bulk is still measured)")
+
+
+def measure_packing(pos, rad, container, *, margin: float = 3.0, n_bins: int | None = None) -> PackingMeasurement:
+    """Packing fractions of a bed in its container (exact solid volumes).
+
+    Parameters
+    ----------
+    pos : (n, 3) float
+        Sphere centres, m.
+    rad : (n,) float
+        Radii, m.
+    container : meltcast.dem.engine.Container
+        The container the bed lies in.
+    margin : float
+        Width of the band left out of the core region next to the floor, the side walls and the
+        free surface, in largest diameters.
+    n_bins : int, optional
+        Bins of the height profile (default: half a largest diameter each).
+
+    Returns
+    -------
+    PackingMeasurement
+        ``phi_core``: solid fraction in the core region ``margin`` largest diameters away from
+        the floor, the walls and the free surface (the whole periodic cross-section; or the box
+        or cylinder shrunk by the margin). ``phi_bulk``: all solid over the container volume up
+        to the free surface ``z_surf``, the mean over lateral cells (2 d_max wide) of the highest
+        sphere top. In a fully periodic ``cube`` both are the total solid fraction. The profile:
+        solid fraction in horizontal slabs from the floor to ``z_surf``.
+    """
+    d_max = 2.0 * float(rad.max())
+    vol = (4.0 / 3.0) * math.pi * rad**3
+    if container.kind == "cube":
+        L = container.size[0]
+        phi = float(vol.sum() / L**3)
+        edges = np.linspace(0, L, (n_bins or max(4, int(L / (d_max / 2)))) + 1)
+        wrapped = pos.copy()
+        wrapped[:, 2] %= L
+        prof = height_profile(wrapped, rad, edges, L * L)
+        return PackingMeasurement(phi, phi, L, 0.5 * (edges[1:] + edges[:-1]), prof)
+    z_surf = _z_surface(pos, rad, container, d_max)
+    m = margin * d_max
+    z_lo, z_hi = m, z_surf - m
+    A = container.cross_section
+    warning = None
+    if z_hi <= z_lo:
+        phi_core = float("nan")
+        warning = _no_core("bed", z_surf, margin, m)
+    elif container.kind == "periodic":
+        phi_core = slab_volume(pos, rad, z_lo, z_hi) / (A * (z_hi - z_lo))
+    elif container.kind == "box":
+        Lx, Ly = container.size
+        if Lx <= 2 * m or Ly <= 2 * m:
+            phi_core = float("nan")
+            warning = _no_core("box", min(Lx, Ly), margin, m)
+        else:
+            lo, hi = np.array([m, m, z_lo]), np.array([Lx - m, Ly - m, z_hi])
+            phi_core = box_volume(pos, rad, lo, hi) / float(np.prod(hi - lo))
+    else:
+        Rc = container.size[0] / 2 - m
+        if Rc <= 0:
+            phi_core = float("nan")
+            warning = _no_core("cylinder", container.size[0], margin, m)
+        else:
+            phi_core = cylinder_volume(pos, rad, Rc, z_lo, z_hi) / (math.pi * Rc**2 * (z_hi - z_lo))
+    phi_bulk = float(vol.sum() / (A * z_surf))
+    nb = n_bins or max(4, int(z_surf / (d_max / 2)))
+    edges = np.linspace(0.0, z_surf, nb + 1)
+    prof = height_profile(pos, rad, edges, A)
+    return PackingMeasurement(float(phi_core), phi_bulk, z_surf, 0.5 * (edges[1:] + edges[:-1]), prof, warning)

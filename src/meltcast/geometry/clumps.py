@@ -111,6 +111,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import qmc
 
 from meltcast.errors import DataError, MeltcastError
+from meltcast.geometry.shapes import mass_properties
 
 __all__ = [
     "ClumpTemplate",
@@ -199,11 +200,6 @@ def _check_mesh(mesh: Any) -> trimesh.Trimesh:
 # --------------------------------------------------------------------------------------------
 
 
-def _mass_props(mesh: trimesh.Trimesh) -> tuple[float, np.ndarray, np.ndarray]:
-    mp = trimesh.triangles.mass_properties(np.asarray(mesh.triangles), density=1.0)
-    return float(mp.volume), np.asarray(mp.center_mass, float), np.asarray(mp.inertia, float)
-
-
 def principal_frame(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centre of mass, principal axes and principal moments of a solid mesh at unit density.
 
@@ -224,15 +220,9 @@ def principal_frame(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray, np.n
         Principal moments of inertia per unit density about the centre of mass, ascending,
         ``L^5``.
     """
-    m = _check_mesh(mesh)
-    _, com, inertia = _mass_props(m)
-    moments, axes = np.linalg.eigh(0.5 * (inertia + inertia.T))
-    for j in range(3):
-        if axes[np.argmax(np.abs(axes[:, j])), j] < 0:
-            axes[:, j] = -axes[:, j]
-    if np.linalg.det(axes) < 0:
-        axes[:, 2] = -axes[:, 2]
-    return com, axes, moments
+    # shapes.mass_properties orders and signs the principal axes by the same convention
+    mp = mass_properties(_check_mesh(mesh))
+    return np.array(mp.centre_of_mass), np.array(mp.principal_axes), np.array(mp.principal_moments)
 
 
 # --------------------------------------------------------------------------------------------
@@ -429,9 +419,11 @@ def _d_eq(volume: float) -> float:
 
 def _prepare(mesh: Any, frame: tuple[np.ndarray, np.ndarray] | None = None) -> _Prepared:
     m = _check_mesh(mesh)
-    volume, com, inertia = _mass_props(m)
+    mp = mass_properties(m)  # the one mesh mass-properties path (shapes)
+    volume, inertia = mp.volume, np.array(mp.inertia)
     if frame is None:
-        origin, rotation, moments = principal_frame(m)
+        origin, rotation, moments = (np.array(mp.centre_of_mass), np.array(mp.principal_axes),
+                                     np.array(mp.principal_moments))
     else:
         origin, rotation = (np.asarray(x, float) for x in frame)
         moments = np.diag(rotation.T @ inertia @ rotation).copy()
@@ -752,7 +744,10 @@ class ClumpTemplate:
     def save(self, path: str | Path) -> Path:
         """Write the template as JSON to ``path``; returns the path."""
         p = Path(path)
-        p.write_text(json.dumps(self.to_dict(), indent=1) + "\n", encoding="utf-8")
+        try:
+            p.write_text(json.dumps(self.to_dict(), indent=1) + "\n", encoding="utf-8")
+        except OSError as exc:
+            raise DataError(f"cannot write clump template {str(p)!r}: {exc.strerror or exc}") from None
         return p
 
     @classmethod
@@ -766,6 +761,13 @@ class ClumpTemplate:
         except json.JSONDecodeError as exc:
             raise DataError(f"clump template {str(p)!r} is not valid JSON (line {exc.lineno})") from None
         return cls.from_dict(data)
+
+
+def _with_repairs(met: dict, mesh: trimesh.Trimesh) -> dict:
+    """``met`` plus ``repairs``, what :func:`meltcast.geometry.shapes.load_mesh` repaired in the
+    source mesh (only when it repaired something, so a clean mesh's metrics are unchanged)."""
+    repairs = list((getattr(mesh, "metadata", None) or {}).get("repairs", []))
+    return {**met, "repairs": repairs} if repairs else met
 
 
 def _template(prep: _Prepared, cc: np.ndarray, rr: np.ndarray, settings: dict, metrics: dict) -> ClumpTemplate:
@@ -839,7 +841,7 @@ def medial_axis_clump(mesh: trimesh.Trimesh, rho: float = 0.3, theta: float = 16
                 "n_surface": n_surface, "seed": seed, "n_candidates": int(len(rr)),
                 "angle_convention": "theta_12 = 180 - alpha, cos(alpha) = (r1^2 + r2^2 - d^2)/(2 r1 r2)"}
     met = _metrics_unit(prep, sc, sr, seed=seed) if metrics else {}
-    return _template(prep, sc, sr, settings, met)
+    return _template(prep, sc, sr, settings, _with_repairs(met, mesh))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1024,7 +1026,7 @@ def greedy_inscribed_clump(mesh: trimesh.Trimesh, n_spheres: int = 100, resoluti
                 "resolution": resolution, "min_gain": min_gain, "seed": seed,
                 "voxel_pitch_rel": h, "voxel_coverage": n_covered / n_in}
     met = _metrics_unit(prep, sc, sr, seed=seed) if metrics else {}
-    return _template(prep, sc, sr, settings, met)
+    return _template(prep, sc, sr, settings, _with_repairs(met, mesh))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1132,7 +1134,7 @@ def clump_metrics(clump: ClumpTemplate | tuple[np.ndarray, np.ndarray], mesh: tr
     seed = _check_int("seed", seed, 0)
     if isinstance(clump, ClumpTemplate):
         m = _check_mesh(mesh)
-        vol = float(m.volume)
+        vol = mass_properties(m).volume
         s = clump.d_eq / _d_eq(vol)
         scaled = trimesh.Trimesh(vertices=np.asarray(m.vertices) * s, faces=m.faces, process=False)
         prep = _prepare(scaled, frame=(clump.origin, clump.rotation))

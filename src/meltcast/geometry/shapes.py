@@ -361,12 +361,10 @@ def load_mesh(path: str | os.PathLike, *, repair: bool = True) -> trimesh.Trimes
     surface is closed (no open edges); the winding is consistent; it is one body; it encloses a
     positive volume.
 
-    Repairs (all with ``repair=True``; the list of what was done is stored in
-    ``mesh.metadata["repairs"]``):
+    Repairs (all with ``repair=True``; the list of what was done, one line each, is stored in
+    ``mesh.metadata["repairs"]``, empty for a mesh that needed none, so that callers can tell
+    the user what was changed: ``meltcast clump`` and ``meltcast pack`` print it):
 
-    - coincident vertices are welded (to 1e-9 of the bounding-box diagonal). This is done even
-      with ``repair=False``: STL stores every triangle with its own copies of its corners, so the
-      connectivity cannot be read without it;
     - degenerate faces (a repeated vertex, or zero area) and duplicate faces (same three vertices,
       either orientation) are removed; vertices no face uses are dropped;
     - inconsistent winding is made consistent (faces flipped by breadth-first traversal of the
@@ -374,6 +372,11 @@ def load_mesh(path: str | os.PathLike, *, repair: bool = True) -> trimesh.Trimes
     - holes bounded by three or four edges (a single missing triangle or quad: the holes
       ``trimesh.repair.fill_holes`` closes without fans) are filled. Larger holes are **not**
       filled: no patch can be guessed safely, so they are an error.
+
+    Coincident vertices are always welded (to 1e-9 of the bounding-box diagonal), even with
+    ``repair=False``: STL stores every triangle with its own copies of its corners, so the
+    connectivity cannot be read without it. That is reading, not repairing: the count goes to
+    ``mesh.metadata["welded_vertices"]``, not to the repairs.
 
     Not repaired (always an error): unreadable files, non-finite coordinates, non-manifold edges,
     holes larger than a quad, several disconnected bodies, zero enclosed volume. Self-intersections
@@ -436,8 +439,6 @@ def load_mesh(path: str | os.PathLike, *, repair: bool = True) -> trimesh.Trimes
 
     repairs: list[str] = []
     vertices, faces, n_merged = _merge_vertices(vertices, faces)
-    if n_merged:
-        repairs.append(f"welded {n_merged} duplicate vertices")
 
     degenerate = _degenerate_mask(vertices, faces)
     if degenerate.any():
@@ -485,6 +486,7 @@ def load_mesh(path: str | os.PathLike, *, repair: bool = True) -> trimesh.Trimes
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     mesh.metadata["source"] = str(path)
     mesh.metadata["repairs"] = repairs
+    mesh.metadata["welded_vertices"] = int(n_merged)
     return mesh
 
 

@@ -47,7 +47,6 @@ __all__ = ["GPSurrogate", "composition_features", "pooled_replicate_variance", "
 
 TRANSFORMS = ("barycentric", "ilr")
 PRIORS = ("cpm", "none")
-_SQ3 = math.sqrt(3.0)
 
 
 def composition_features(X, transform: str = "barycentric", eps: float = 1e-3) -> np.ndarray:
@@ -56,8 +55,9 @@ def composition_features(X, transform: str = "barycentric", eps: float = 1e-3) -
     if transform == "barycentric":
         if X.shape[1] != 3:
             return X[:, 1:].copy()
-        # vertices S-3 = (0, 0), S-2 = (1, 0), S-1 = (1/2, sqrt(3)/2)
-        return np.column_stack([X[:, 1] + 0.5 * X[:, 2], 0.5 * _SQ3 * X[:, 2]])
+        from meltcast.simplex import ternary_xy  # the one ternary transform (its orientation)
+
+        return ternary_xy(X)
     if transform == "ilr":
         Z = (X + eps) / (1.0 + X.shape[1] * eps)
         L = np.log(Z)

@@ -12,10 +12,20 @@ Figures
   the study's shear rate; each curve diverges at its Phi_m (dotted line);
 - ``viscosity_shear``: mu_r against the shear rate at the study's solids content;
 - ``history``: the optimisation history; ``verification``: predicted against DEM Phi_m;
-- ``castable``: the largest solids content castable under a viscosity limit ``mu_max``, per blend.
+- ``castable``: the largest solids content castable under a viscosity limit ``mu_max``, per blend
+  (bars from 0, so their heights compare).
 
-Opening a study never modifies its file: SQLite files are copied to a temporary folder and the
-copy is read (Optuna may create tables or migrate a schema on open).
+Conventions shared by every figure (plotly HTML, matplotlib PNG and the figures stored with a
+study for the dashboard):
+
+- **one ternary orientation**, that of :func:`meltcast.simplex.ternary_xy`: the first class
+  (S-3, coarse) at the bottom left, the second (S-2, medium) at the bottom right, the third
+  (S-1, fine) at the top; tick labels give each class's fraction along its grid lines;
+- **one colour per blend** (:func:`blend_colour`): the optimum is red, each of G-1..G-9 and each
+  ``--blend`` extra keeps its own colour in the ternary, the viscosity curves and the bars.
+
+Opening a study never modifies its file: SQLite files are opened read-only
+(:func:`meltcast.study.storage.open_study`), without a temporary copy.
 """
 
 from __future__ import annotations
@@ -27,10 +37,39 @@ from typing import Sequence
 
 import numpy as np
 
+from meltcast.paths import writable_dir, writable_file
 from meltcast.materials import HMX_CLASSES, Blend
+from meltcast.simplex import ternary_xy
 from meltcast.study.storage import artifact_dir
 
-__all__ = ["StudyView", "write_html", "write_pngs", "study_note"]
+__all__ = ["StudyView", "write_html", "write_pngs", "study_note", "note_html", "blend_colour",
+           "annotate_study", "figures"]
+
+# ---- output paths: checked before any work ---------------------------------------------------
+
+# ---- colours ----------------------------------------------------------------------------------
+
+#: Colour of the recommended blend in every figure.
+OPTIMUM_COLOUR = "#d62728"
+# G-1..G-9 in order: the tab10 palette without its red (kept for the optimum); extras (``--blend``)
+# take the dark tab20b shades, so no two named blends share a colour in one report.
+_REFERENCE_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
+                      "#bcbd22", "#17becf")
+_EXTRA_COLOURS = ("#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd", "#31a354")
+
+
+def blend_colour(name: str, extras: Sequence[str] = ()) -> str:
+    """The colour of a blend in every figure: ``"optimum"`` red, ``G-k`` (also ``"G-5 (today)"``)
+    the k-th reference colour, an extra blend its place in ``extras``; anything else grey."""
+    key = name.split(" (", 1)[0].strip()
+    if key == "optimum":
+        return OPTIMUM_COLOUR
+    refs = [b.name for b in Blend.references()]
+    if key in refs:
+        return _REFERENCE_COLOURS[refs.index(key) % len(_REFERENCE_COLOURS)]
+    if name in extras:
+        return _EXTRA_COLOURS[list(extras).index(name) % len(_EXTRA_COLOURS)]
+    return "#444444"
 
 def _num(v) -> float:
     """A stored number, or nan where it was undefined (stored as null)."""
@@ -81,6 +120,11 @@ class StudyView:
         self.y_dem = getattr(base, "y_train_", np.zeros(0))
         self.verification = a.get("verification", [])
         self.extra = [Blend.parse(b) for b in extra_blends]
+        self.extra_names = [b.name or b.label() for b in self.extra]
+
+    def colour(self, name: str) -> str:
+        """This blend's colour in every figure of the report (:func:`blend_colour`)."""
+        return blend_colour(name, self.extra_names)
 
     @property
     def solids(self) -> float:
@@ -98,7 +142,7 @@ class StudyView:
 
     def curve_blends(self) -> list[tuple[str, np.ndarray]]:
         out = [("optimum", self.best), ("G-5 (today)", Blend.parse("G-5").mass_fractions)]
-        out += [(b.name or b.label(), b.mass_fractions) for b in self.extra]
+        out += [(n, b.mass_fractions) for n, b in zip(self.extra_names, self.extra)]
         return out
 
     def phi(self, X):
@@ -146,7 +190,7 @@ class StudyView:
         from meltcast.rheology import max_castable_solids
 
         rows = [("optimum", self.best)] + [(b.name, b.mass_fractions) for b in Blend.references()]
-        rows += [(b.name or b.label(), b.mass_fractions) for b in self.extra]
+        rows += [(n, b.mass_fractions) for n, b in zip(self.extra_names, self.extra)]
         X = np.array([x for _, x in rows])
         m, _ = self.phi(X)
         w = max_castable_solids(m, mu_max, self.shear, model=self.settings.get("viscosity_model") or "paper",
@@ -156,14 +200,36 @@ class StudyView:
 
 # ---- plotly -----------------------------------------------------------------------------------
 
+# Plotly draws its ternary with the a axis at the top corner, b at the bottom left and c at the
+# bottom right; these are the blend columns that put the corners where ternary_xy puts them
+# (column 0 bottom left, 1 bottom right, 2 top), so the HTML, the PNGs and the dashboard agree.
+PLOTLY_ABC = (2, 0, 1)
+
+
 def _tern(X):
-    return dict(a=X[:, 0], b=X[:, 1], c=X[:, 2])
+    X = np.atleast_2d(X)
+    a, b, c = PLOTLY_ABC
+    return dict(a=X[:, a], b=X[:, b], c=X[:, c])
+
+
+def _class_titles() -> list[str]:
+    return [f"{c.name} ({c.role})" for c in HMX_CLASSES]
+
+
+def _hover() -> str:
+    """Hover text with the fractions in blend order (plotly's a, b, c mapped back)."""
+    names = [c.name for c in HMX_CLASSES]
+    letter = {col: "abc"[i] for i, col in enumerate(PLOTLY_ABC)}
+    return " ".join(f"{names[j]} %{{{letter[j]}:.1%}}" for j in range(3))
 
 
 def _ternary_layout(fig, title):
-    fig.update_layout(title=title, ternary=dict(sum=1, aaxis_title="S-3 (coarse)", baxis_title="S-2 (medium)",
-                                                caxis_title="S-1 (fine)"), height=560,
-                      legend=dict(orientation="h", y=-0.12))
+    t = _class_titles()
+    ax = dict(tickformat=".0%", dtick=0.2, showgrid=True, ticks="outside")
+    fig.update_layout(title=title, height=560, legend=dict(orientation="h", y=-0.12),
+                      ternary=dict(sum=1, aaxis=dict(title=dict(text=t[PLOTLY_ABC[0]]), **ax),
+                                   baxis=dict(title=dict(text=t[PLOTLY_ABC[1]]), **ax),
+                                   caxis=dict(title=dict(text=t[PLOTLY_ABC[2]]), **ax)))
 
 
 def fig_ternary(v: StudyView, what: str = "mean"):
@@ -176,19 +242,27 @@ def fig_ternary(v: StudyView, what: str = "mean"):
     fig.add_trace(go.Scatterternary(**_tern(G), mode="markers", name=f"surrogate {lab}",
                                     marker=dict(color=z, colorscale="Viridis" if what == "mean" else "Magma",
                                                 size=7, symbol="hexagon", colorbar=dict(title=lab)),
-                                    hovertemplate=f"S-3 %{{a:.2f}} S-2 %{{b:.2f}} S-1 %{{c:.2f}}<br>{lab} %{{marker.color:.4f}}"))
+                                    hovertemplate=_hover() + f"<br>{lab} %{{marker.color:.4f}}<extra></extra>"))
     if len(v.X_dem):
         fig.add_trace(go.Scatterternary(**_tern(v.X_dem), mode="markers", name="DEM runs",
                                         marker=dict(color="white", line=dict(color="black", width=1), size=6)))
     if len(v.X_trials):
         fig.add_trace(go.Scatterternary(**_tern(v.X_trials), mode="markers", name="trials",
-                                        marker=dict(color="rgba(255,255,255,0.5)", size=3)))
-    R = np.array([b.mass_fractions for b in Blend.references()])
+                                        marker=dict(color="rgba(255,255,255,0.6)", size=4,
+                                                    line=dict(color="rgba(90,90,90,0.7)", width=0.5))))
+    refs = Blend.references()
+    R = np.array([b.mass_fractions for b in refs])
     fig.add_trace(go.Scatterternary(**_tern(R), mode="markers+text", name="G-1..G-9",
-                                    text=[b.name for b in Blend.references()], textposition="top center",
-                                    marker=dict(color="orange", symbol="diamond", size=9)))
-    fig.add_trace(go.Scatterternary(**_tern(v.best[None, :]), mode="markers", name="optimum",
-                                    marker=dict(color="red", symbol="star", size=16, line=dict(color="black", width=1))))
+                                    text=[b.name for b in refs], textposition="top center",
+                                    marker=dict(color=[v.colour(b.name) for b in refs], symbol="diamond", size=10,
+                                                line=dict(color="black", width=1))))
+    for n, b in zip(v.extra_names, v.extra):
+        fig.add_trace(go.Scatterternary(**_tern(b.mass_fractions), mode="markers", name=n,
+                                        marker=dict(color=v.colour(n), symbol="square", size=10,
+                                                    line=dict(color="black", width=1))))
+    fig.add_trace(go.Scatterternary(**_tern(v.best), mode="markers", name="optimum",
+                                    marker=dict(color=v.colour("optimum"), symbol="star", size=16,
+                                                line=dict(color="black", width=1))))
     _ternary_layout(fig, f"{lab} over the simplex ({v.model.name})")
     return fig
 
@@ -197,10 +271,9 @@ def fig_viscosity_solids(v: StudyView):
     import plotly.graph_objects as go
 
     fig = go.Figure()
-    for i, (name, pm, wmax, w, mu) in enumerate(v.solids_curves()):
-        fig.add_trace(go.Scatter(x=w, y=mu, name=f"{name} (Phi_m {pm:.3f})",
-                                 line=dict(color=f"hsl({(i * 97) % 360},70%,45%)")))
-        fig.add_vline(x=wmax, line=dict(dash="dot", color=f"hsl({(i * 97) % 360},70%,45%)"))
+    for name, pm, wmax, w, mu in v.solids_curves():
+        fig.add_trace(go.Scatter(x=w, y=mu, name=f"{name} (Phi_m {pm:.3f})", line=dict(color=v.colour(name))))
+        fig.add_vline(x=wmax, line=dict(dash="dot", color=v.colour(name)))
     fig.add_vline(x=v.solids, line=dict(color="grey"), annotation_text="study solids")
     fig.update_layout(title=f"Relative viscosity at {v.shear:g} 1/s", xaxis_title="solids (mass fraction)",
                       yaxis_title="mu_r", yaxis_type="log", yaxis_range=[0, 6], height=450)
@@ -212,7 +285,7 @@ def fig_viscosity_shear(v: StudyView):
 
     fig = go.Figure()
     for name, g, mu in v.shear_curves():
-        fig.add_trace(go.Scatter(x=g, y=mu, name=name))
+        fig.add_trace(go.Scatter(x=g, y=mu, name=name, line=dict(color=v.colour(name))))
     fig.update_layout(title=f"Relative viscosity at {v.solids:g} solids (mass)", xaxis_title="shear rate (1/s)",
                       yaxis_title="mu_r", xaxis_type="log", yaxis_type="log", height=450)
     return fig
@@ -243,7 +316,7 @@ def fig_verification(v: StudyView):
              [":".join(f"{100 * r['blend'].get(n, 0):.1f}" for n in v.names) if r["blend"] else "not verified" for r in rows],
              [f"{r['predicted_phi_m']:.4f} ± {r['predicted_std']:.4f}" if r.get("predicted_phi_m") is not None else "" for r in rows],
              [f"{r['dem_phi_m']:.4f} ± {r['dem_std']:.4f}" if "dem_phi_m" in r else r.get("error", "") for r in rows]]
-    fig = go.Figure(go.Table(header=dict(values=["trial", "S-3:S-2:S-1 (wt%)", "predicted Phi_m", "DEM Phi_m"]),
+    fig = go.Figure(go.Table(header=dict(values=["trial", ":".join(v.names) + " (wt%)", "predicted Phi_m", "DEM Phi_m"]),
                              cells=dict(values=cells)))
     fig.update_layout(title="Verification by direct DEM (optimize --verify K)", height=300)
     return fig
@@ -253,10 +326,12 @@ def fig_castable(v: StudyView, mu_max: float):
     import plotly.graph_objects as go
 
     rows = v.max_castable(mu_max)
-    fig = go.Figure(go.Bar(x=[r[0] for r in rows], y=[r[2] for r in rows],
+    fig = go.Figure(go.Bar(x=[r[0] for r in rows], y=[r[2] for r in rows], marker_color=[v.colour(r[0]) for r in rows],
                            text=[f"{r[2]:.3f}" for r in rows], textposition="outside"))
+    # bars start at 0: a bar's height is its castable solids content, not a difference
+    top = max([r[2] for r in rows if math.isfinite(r[2])] + [0.0])
     fig.update_layout(title=f"Largest castable solids content, mu_r <= {mu_max:g} at {v.shear:g} 1/s",
-                      yaxis_title="solids (mass fraction)", yaxis_range=[min(r[2] for r in rows) - 0.05, 1], height=400)
+                      yaxis_title="solids (mass fraction)", yaxis_range=[0, min(1.0, top + 0.1)], height=400)
     return fig
 
 
@@ -266,11 +341,26 @@ def figures(v: StudyView, mu_max: float = 1000.0) -> dict:
             "history": fig_history(v), "verification": fig_verification(v), "castable": fig_castable(v, mu_max)}
 
 
-def study_note(v: StudyView) -> str:
-    """Markdown summary for the dashboard and the report."""
-    s, ms = v.settings, v.model_settings
+def _best_line(v: StudyView) -> str:
     bt = v.best_trial.user_attrs
-    lines = [f"# {v.study.study_name}", "",
+    x = bt["blend"]
+    std = f" ± {bt['phi_std']:.4f}" if "phi_std" in bt else ""
+    mu = bt.get("mu_r")
+    flow = f"mu_r = {mu:,.1f}" if mu is not None else "not flowable"
+    return (f"**Best blend** (trial {v.best_trial.number}) {':'.join(v.names)} = "
+            + " : ".join(f"{100 * x[n]:.1f}" for n in v.names)
+            + f" wt%, Phi_m = {bt['phi_m']:.4f}{std}, {flow}")
+
+
+def study_note(v: StudyView) -> str:
+    """Markdown summary for the dashboard and the report.
+
+    The best blend comes first, under the title: optuna-dashboard's "Best Trial" card shows the
+    sampler's parameters (``u1``, ``u2`` of :class:`meltcast.simplex.SimplexMap`), and the note is
+    the first thing on the study's page.
+    """
+    s, ms = v.settings, v.model_settings
+    lines = [f"# {v.study.study_name}", "", _best_line(v), "",
              f"**Objective** {s.get('objective')} at **{s.get('solids')}** solids (mass fraction) and "
              f"**{s.get('shear')} 1/s**; viscosity model `{s.get('viscosity_model')}`, "
              f"{s.get('convention')} convention; lower-bound weight kappa = {s.get('kappa', 0)}.", "",
@@ -285,19 +375,28 @@ def study_note(v: StudyView) -> str:
                      f"form `{ms['form']}`, LOO RMSE {_num(ms.get('loo_rmse', {}).get(ms['form'])):.4f}"
                      + (f" (GP on residuals, length scale {ms['gp']['length_scale']:g} in mass fraction)"
                         if "gp" in ms else ""))
-    x = bt["blend"]
-    std = f" ± {bt['phi_std']:.4f}" if "phi_std" in bt else ""
-    mu = bt.get("mu_r")
-    lines += ["", f"**Best blend** S-3:S-2:S-1 = {100 * x['S-3']:.1f} : {100 * x['S-2']:.1f} : {100 * x['S-1']:.1f} wt%, "
-              f"Phi_m = {bt['phi_m']:.4f}{std}, mu_r = {mu:,.1f}" if mu is not None else "not flowable", "",
-              f"{len(v.trials)} trials; seed {s.get('seed')}; meltcast {s.get('version')}."]
+    c = HMX_CLASSES
+    lines += ["", f"Ternary map: {c[0].name} ({c[0].role}) bottom left, {c[1].name} ({c[1].role}) bottom right, "
+              f"{c[2].name} ({c[2].role}) top; white circles the DEM runs, small dots the trials, diamonds "
+              "G-1..G-9, the red star the best blend."]
+    lines += ["", f"{len(v.trials)} trials (the sampler draws u1, u2 in [0, 1]; each trial's blend is "
+              f"its user attribute `blend`); seed {s.get('seed')}; meltcast {s.get('version')}."]
     if v.verification:
-        lines += ["", "**Verification by direct DEM**", "", "| trial | blend | predicted | DEM |", "|---|---|---|---|"]
+        lines += ["", "**Verification by direct DEM**", "", f"| trial | blend ({':'.join(v.names)}, wt%) | predicted | DEM |",
+                  "|---|---|---|---|"]
         for r in v.verification:
             b = ":".join(f"{100 * r['blend'][n]:.1f}" for n in v.names)
             dem = f"{r['dem_phi_m']:.4f} ± {r['dem_std']:.4f}" if "dem_phi_m" in r else r.get("error", "")
             lines.append(f"| {r['trial']} | {b} | {r['predicted_phi_m']:.4f} ± {r['predicted_std']:.4f} | {dem} |")
     return "\n".join(lines)
+
+
+def note_html(markdown: str) -> str:
+    """The study note (markdown) as HTML: CommonMark plus tables, raw HTML escaped (a study name
+    is the user's text, not markup)."""
+    from markdown_it import MarkdownIt
+
+    return MarkdownIt("commonmark", {"html": False}).enable("table").render(markdown)
 
 
 _ERROR_HOOK = """<script>window.__meltcastErrors=[];window.addEventListener('error',function(e){
@@ -314,84 +413,112 @@ def write_html(v: StudyView, path: str | Path, mu_max: float = 1000.0) -> Path:
     for i, (name, fig) in enumerate(figs.items()):
         parts.append(f'<section id="{name}">' + fig.to_html(full_html=False, include_plotlyjs=(i == 0),
                                                           div_id=f"fig-{name}") + "</section>")
-    note = html.escape(study_note(v))
+    note = note_html(study_note(v))
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>meltcast report: "
             f"{html.escape(v.study.study_name)}</title>{_ERROR_HOOK}<style>body{{font-family:sans-serif;"
-            f"max-width:1100px;margin:auto}} pre{{white-space:pre-wrap;background:#f6f6f6;padding:1em}}</style>"
-            f"</head><body data-js-errors=''><h1>meltcast study report</h1><pre>{note}</pre>"
-            + "".join(parts) + "</body></html>")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+            f"max-width:1100px;margin:auto}} .note{{background:#f6f6f6;padding:0.5em 1em}} "
+            f".note table{{border-collapse:collapse}} .note td,.note th{{border:1px solid #ccc;padding:2px 6px}}"
+            f"</style></head><body data-js-errors=''><p>meltcast study report</p>"
+            f"<div class='note' id='note'>{note}</div>" + "".join(parts) + "</body></html>")
+    path = writable_file(path, "report")
     path.write_text(page, encoding="utf-8")
     return path
 
 
 # ---- matplotlib -------------------------------------------------------------------------------
 
+# Grid lines, tick labels and corner label of each class share one dark colour, so a fraction is
+# read along the lines of its class's colour (these are not blend colours).
+_CLASS_COLOURS = ("#08306b", "#00441b", "#3f007d")
+_H = float(ternary_xy(np.eye(3))[2, 1])  # the triangle's height
+
+
 def _xy(X):
-    X = np.atleast_2d(X)
-    return X[:, 1] + 0.5 * X[:, 2], (math.sqrt(3) / 2) * X[:, 2]
+    """``(x, y)`` arrays of blends on the PNG ternary (:func:`meltcast.simplex.ternary_xy`)."""
+    P = ternary_xy(X)
+    return P[:, 0], P[:, 1]
 
 
 def _triangle(ax):
-    ax.plot([0, 1, 0.5, 0], [0, 0, math.sqrt(3) / 2, 0], color="k", lw=1)
-    for t in (0.2, 0.4, 0.6, 0.8):  # grid lines of constant fractions
-        for i in range(3):
+    """Ternary axes in the :func:`ternary_xy` orientation: edges, grid lines every 20 %, tick
+    labels and corner labels. Class ``i``'s ticks sit on the edge from its corner to the next
+    corner (counter-clockwise), where its fraction runs from 100 % at its corner to 0 %."""
+    corners = ternary_xy(np.eye(3))
+    centre = corners.mean(axis=0)
+    ax.plot(*np.vstack([corners, corners[:1]]).T, color="k", lw=1)
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        col = _CLASS_COLOURS[i]
+        edge = corners[j] - corners[i]
+        out = np.array([edge[1], -edge[0]])  # normal to the tick edge, pointing away from the centre
+        if np.dot(out, corners[i] - centre) < 0:
+            out = -out
+        out /= np.linalg.norm(out)
+        for t in (0.2, 0.4, 0.6, 0.8):
             P = np.zeros((2, 3))
             P[:, i] = t
-            j, k = (i + 1) % 3, (i + 2) % 3
             P[0, j], P[1, k] = 1 - t, 1 - t
             x, y = _xy(P)
-            ax.plot(x, y, color="grey", lw=0.4, alpha=0.5)
-    ax.text(0.0, -0.07, "S-3 (coarse)", ha="center", fontsize=8)
-    ax.text(1.0, -0.07, "S-2 (medium)", ha="center", fontsize=8)
-    ax.text(0.5, math.sqrt(3) / 2 + 0.03, "S-1 (fine)", ha="center", fontsize=8)
+            ax.plot(x, y, color=col, lw=0.5, alpha=0.45)
+            tx, ty = np.array([x[0], y[0]]) + 0.035 * out
+            ax.text(tx, ty, f"{100 * t:.0f}%", color=col, fontsize=7, ha="center", va="center")
+        c = HMX_CLASSES[i]
+        pos = corners[i] + 0.075 * (corners[i] - centre) / np.linalg.norm(corners[i] - centre)
+        ax.text(*pos, f"{c.name} ({c.role})", color=col, fontsize=8, ha="center", va="center", fontweight="bold")
+    ax.set_xlim(-0.14, 1.14)
+    ax.set_ylim(-0.12, _H + 0.1)
     ax.set_aspect("equal")
     ax.axis("off")
 
 
 def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list[Path]:
-    """The report's figures as PNG files (matplotlib, hand-drawn ternary axes)."""
+    """The report's figures as PNG files (matplotlib, hand-drawn ternary axes in the orientation
+    of :func:`meltcast.simplex.ternary_xy`, the same as the HTML's)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.tri import Triangulation
 
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder, _ = writable_dir(folder, "PNG folder")
     out = []
     G, m, s = v.grid(61)
     gx, gy = _xy(G)
     tri = Triangulation(gx, gy)
-    fig, axs = plt.subplots(1, 2, figsize=(12, 5))
+    refs = Blend.references()
+    fig, axs = plt.subplots(1, 2, figsize=(13, 5.6))
     for ax, z, lab, cmap in ((axs[0], m, "Phi_m (mean)", "viridis"), (axs[1], s, "std of Phi_m", "magma")):
         cs = ax.tricontourf(tri, z, levels=20, cmap=cmap)
-        fig.colorbar(cs, ax=ax, shrink=0.8, label=lab)
+        fig.colorbar(cs, ax=ax, shrink=0.75, label=lab)
         _triangle(ax)
         if len(v.X_dem):
             ax.scatter(*_xy(v.X_dem), s=12, facecolors="white", edgecolors="k", lw=0.6, label="DEM runs", zorder=3)
         if len(v.X_trials):
-            ax.scatter(*_xy(v.X_trials), s=2, c="w", alpha=0.5, label="trials", zorder=3)
-        R = np.array([b.mass_fractions for b in Blend.references()])
-        ax.scatter(*_xy(R), marker="D", s=22, c="orange", edgecolors="k", lw=0.5, label="G-1..G-9", zorder=4)
-        for b in Blend.references():
+            ax.scatter(*_xy(v.X_trials), s=4, c="w", edgecolors="0.4", lw=0.3, alpha=0.7, label="trials", zorder=3)
+        R = np.array([b.mass_fractions for b in refs])
+        ax.scatter(*_xy(R), marker="D", s=26, c=[v.colour(b.name) for b in refs], edgecolors="k", lw=0.5,
+                   label="G-1..G-9", zorder=4)
+        for b in refs:
             x, y = _xy(b.mass_fractions)
             ax.annotate(b.name, (x[0], y[0]), xytext=(3, 3), textcoords="offset points", fontsize=6)
-        ax.scatter(*_xy(v.best), marker="*", s=220, c="red", edgecolors="k", lw=0.8, label="optimum", zorder=5)
-        ax.set_title(f"{lab}, {v.model.name} model", fontsize=10, pad=22)
-    axs[0].legend(fontsize=7, loc="upper right")
+        for n, b in zip(v.extra_names, v.extra):
+            ax.scatter(*_xy(b.mass_fractions), marker="s", s=30, c=v.colour(n), edgecolors="k", lw=0.5, label=n,
+                       zorder=4)
+        ax.scatter(*_xy(v.best), marker="*", s=220, c=v.colour("optimum"), edgecolors="k", lw=0.8, label="optimum",
+                   zorder=5)
+        ax.set_title(f"{lab}, {v.model.name} model", fontsize=10)
+    axs[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(-0.02, 1.0))
     fig.tight_layout()
     out.append(folder / "ternary.png")
     fig.savefig(out[-1], dpi=120)
     plt.close(fig)
 
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
-    for i, (name, pm, wmax, w, mu) in enumerate(v.solids_curves()):
-        axs[0].semilogy(w, mu, color=f"C{i}", label=f"{name} (Phi_m {pm:.3f})")
-        axs[0].axvline(wmax, color=f"C{i}", ls=":")
-    for i, (name, g, mu) in enumerate(v.shear_curves()):
-        axs[1].loglog(g, mu, color=f"C{i}", label=name)
+    for name, pm, wmax, w, mu in v.solids_curves():
+        axs[0].semilogy(w, mu, color=v.colour(name), label=f"{name} (Phi_m {pm:.3f})")
+        axs[0].axvline(wmax, color=v.colour(name), ls=":")
+    for name, g, mu in v.shear_curves():
+        axs[1].loglog(g, mu, color=v.colour(name), label=name)
     axs[0].axvline(v.solids, color="grey", lw=0.8)
     axs[0].set_ylim(1, 1e6)
     axs[0].set_xlabel("solids (mass fraction)")
@@ -416,8 +543,11 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
     axs[0].set_ylabel("objective")
     axs[0].set_title("optimisation history", fontsize=10)
     rows = v.max_castable(mu_max)
-    axs[1].bar([r[0] for r in rows], [r[2] for r in rows], color=["C3"] + ["C0"] * (len(rows) - 1))
-    axs[1].set_ylim(min(r[2] for r in rows) - 0.05, max(r[2] for r in rows) + 0.02)
+    heights = [r[2] for r in rows]
+    bars = axs[1].bar([r[0] for r in rows], heights, color=[v.colour(r[0]) for r in rows])
+    axs[1].bar_label(bars, fmt="%.3f", fontsize=6)
+    # from 0: a bar's height is the castable solids content (a cut axis exaggerates differences)
+    axs[1].set_ylim(0, min(1.0, max([h for h in heights if math.isfinite(h)] + [0.0]) + 0.1))
     axs[1].set_ylabel("largest castable solids (mass fraction)")
     axs[1].set_title(f"castable under mu_r <= {mu_max:g} at {v.shear:g} 1/s", fontsize=10)
     axs[1].tick_params(axis="x", labelsize=7)
@@ -429,23 +559,36 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
 
 
 def annotate_study(study, storage_url: str, result: dict | None = None) -> None:
-    """Store the note and the custom figures in the study (what optuna-dashboard shows), and
-    the result JSON as an artifact."""
-    import json
+    """Store the note, the custom figures and the objective's name in the study (what
+    optuna-dashboard shows), and the result JSON as an artifact.
 
+    The only writer of this module: ``optimize`` calls it on the study it has just run. The
+    result JSON is written to a temporary folder that is removed once uploaded.
+    """
+    import json
+    import warnings
+
+    import optuna
     import optuna_dashboard
 
     v = StudyView(study)
     optuna_dashboard.save_note(study, study_note(v))
     for gid in ("ternary", "viscosity_solids"):
         fig = fig_ternary(v) if gid == "ternary" else fig_viscosity_solids(v)
+        if gid == "ternary":  # the dashboard's cards are ~450 px high: no legend (the note's key), small margins
+            fig.update_layout(height=450, showlegend=False, margin=dict(l=50, r=30, t=60, b=40))
         optuna_dashboard.save_plotly_graph_object(study, fig, graph_object_id=gid)
+    # the dashboard labels the objective with this name instead of "Objective 0"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        study.set_metric_names(["Phi_m lower bound" if v.settings.get("objective") == "packing" else "mu_r"])
     adir = artifact_dir(storage_url)
     if adir is not None and result is not None:
         from optuna.artifacts import FileSystemArtifactStore, upload_artifact
 
         adir.mkdir(parents=True, exist_ok=True)
-        f = Path(tempfile.mkdtemp(prefix="meltcast-")) / "result.json"
-        f.write_text(json.dumps(result, indent=2))
-        upload_artifact(artifact_store=FileSystemArtifactStore(str(adir)), file_path=str(f), study_or_trial=study,
-                        mimetype="application/json")
+        with tempfile.TemporaryDirectory(prefix="meltcast-") as tmp:
+            f = Path(tmp) / "result.json"
+            f.write_text(json.dumps(result, indent=2))
+            upload_artifact(artifact_store=FileSystemArtifactStore(str(adir)), file_path=str(f),
+                            study_or_trial=study, mimetype="application/json")

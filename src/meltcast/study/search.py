@@ -2,8 +2,9 @@
 
 ``optimize`` is a thin adapter between Optuna and our own arrays: each trial samples two numbers
 ``u1, u2`` in [0, 1], :class:`~meltcast.simplex.SimplexMap` turns them into a blend (uniformly
-over the feasible region), a Phi_m model predicts its maximum packing density, and
-:mod:`meltcast.rheology` its relative viscosity at the target solids content and shear rate.
+over the feasible region), a Phi_m model predicts its maximum packing fraction (the solid volume
+fraction at which the blend jams), and :mod:`meltcast.rheology` its relative viscosity mu_r (the
+suspension's viscosity over the melt's) at the target solids content and shear rate.
 
 Objectives
 ----------
@@ -15,30 +16,42 @@ Uncertainty. With a model that reports a predictive standard deviation (the DEM 
 ``gp``, the default), both objectives use the lower confidence bound
 ``Phi_m - kappa * std`` (``kappa = 1`` by default; 0 gives the plain mean): a blend is only as
 good as what the surrogate can vouch for, so the optimum is not drawn to where the surrogate
-extrapolates. Trials record the mean ``phi_m``, ``phi_std`` and the bound ``phi_lcb``.
+extrapolates. Trials record the mean ``phi_m``, ``phi_std`` and the bound ``phi_lcb``, and
+``mu_r`` **at the bound** (the objective's value). Results report, for the best and every
+reference blend, ``phi_m`` (mean), ``std`` (the model's std), ``phi_m_lcb``, ``mu_r`` (at the
+mean Phi_m, as ``meltcast predict`` gives it), ``mu_r_lcb`` (at the bound) and ``total_std``,
+the whole uncertainty a user should act on (:mod:`meltcast.study.uncertainty`: the model's std,
+the DEM fidelity error, the calibration's error, in quadrature).
 
 Verification. ``verify=K`` packs the K best distinct blends (at least 0.02 apart in every
-fraction) by direct DEM at the campaign fidelity (:mod:`meltcast.campaign`) through an executor
-(:mod:`meltcast.campaign.executor`), appends the runs to the dataset, and records each as a trial
-(``source = "verify"``, ``verifies`` = the trial number, ``dem_phi_m``, ``dem_std``), beside the
-study attribute ``verification``.
+fraction) by direct DEM (default at the campaign fidelity, :mod:`meltcast.campaign`) through an
+executor (:mod:`meltcast.campaign.executor`) and records each as a trial (``source = "verify"``,
+``verifies`` = the trial number, ``dem_phi_m``, ``dem_std``), beside the study attribute
+``verification``. The runs are appended to ``dataset`` where one is given (never the shipped
+dataset, which is read-only: :mod:`meltcast.campaign.dataset`).
 
 After the sampler's trials, the best point is polished by a bounded Nelder-Mead search on the
 same model (in ``u`` space) and recorded as one more trial (user attribute ``source = "polish"``;
 every trial also carries ``blend``, ``phi_m`` and ``mu_r``, null where the blend cannot flow),
 so every reported blend is a trial of the study.
 
-Studies are saved (default ``sqlite:///studies/<study>.db`` under the working directory) with
-their settings, seed and code version as study user attributes; re-running with the same study
-name resumes it and adds trials, and refuses if the settings differ.
+Storage. The Python API's default is an **in-memory** study: nothing is written unless
+``storage=`` names an Optuna URL. The command line passes ``sqlite:///studies/<study>.db`` under
+the working directory (:func:`meltcast.study.storage.default_storage`). A stored study keeps its
+settings, seed and code version as user attributes; re-running with the same study name resumes
+it and adds trials, and refuses if a setting of its identity differs
+(:func:`meltcast.study.settings.study_identity`). The default study name is built from that
+identity, so a new combination of settings gets a study of its own.
+
+The run is :func:`run_study` over an :class:`~meltcast.study.settings.OptimizeSettings`, in
+steps: build the model, scan feasibility, open (or resume) the study, run the trials, polish,
+evaluate the references, verify.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
@@ -47,33 +60,55 @@ from meltcast._version import code_version
 from meltcast.errors import InfeasibleSolidsError, MeltcastError, StudyError
 from meltcast.materials import DNAN, HMX_CLASSES, Blend
 from meltcast.models import PhiModel, get_model
-from meltcast.rheology import DEFAULT_MODEL, MODELS, _check_convention, max_feasible_solids, relative_viscosity
+from meltcast.rheology import max_feasible_solids, relative_viscosity
 from meltcast.simplex import SimplexMap
-from meltcast.study.storage import default_storage, open_storage
+from meltcast.study.settings import (DEFAULT_KAPPA, DEFAULT_TRIALS, IDENTITY_KEYS, OptimizeSettings,
+                                     default_study_name, study_identity)
+from meltcast.study.storage import default_storage, open_storage, sqlite_path
+from meltcast.study.uncertainty import region_note, total_uncertainty, uncertainty_covers
+from meltcast.validation import OBJECTIVES
 
-__all__ = ["optimize", "OptimizeResult", "OBJECTIVES", "default_study_name"]
+__all__ = ["optimize", "run_study", "OptimizeResult", "BlendPrediction", "OBJECTIVES", "default_study_name",
+           "predict_blends", "OptimizeSettings", "DEFAULT_TRIALS", "DEFAULT_KAPPA"]
 
-OBJECTIVES = ("viscosity", "packing")
-DEFAULT_TRIALS = 150
+
+def _none_if_inf(v):
+    return None if v is None or not math.isfinite(v) else float(v)
 
 
 @dataclass
 class BlendPrediction:
-    """Predicted Phi_m and mu_r of one blend (``mu_r`` is ``inf`` where it cannot flow)."""
+    """Predicted Phi_m and mu_r of one blend (``mu_r`` is ``inf`` where it cannot flow).
+
+    ``phi_m`` is the model's mean, ``std`` its predictive std, ``phi_lcb`` the lower bound
+    ``phi_m - kappa std``, ``mu_r`` the viscosity at the mean Phi_m and ``mu_r_lcb`` at the bound;
+    ``total_std`` the whole uncertainty (NaN: no estimate; :mod:`meltcast.study.uncertainty`).
+    """
 
     blend: Blend
     phi_m: float
     mu_r: float
     std: float = 0.0
+    phi_lcb: float | None = None
+    mu_r_lcb: float | None = None
+    total_std: float = math.nan
 
     def to_dict(self) -> dict:
-        return {"name": self.blend.name, "blend": self.blend.as_dict(), "phi_m": self.phi_m,
-                "std": self.std, "mu_r": None if not math.isfinite(self.mu_r) else self.mu_r}
+        lcb = self.phi_m if self.phi_lcb is None else self.phi_lcb
+        mu_lcb = self.mu_r if self.mu_r_lcb is None else self.mu_r_lcb
+        return {"name": self.blend.name, "blend": self.blend.as_dict(), "phi_m": self.phi_m, "std": self.std,
+                "phi_m_lcb": lcb, "total_std": _none_if_inf(self.total_std), "mu_r": _none_if_inf(self.mu_r),
+                "mu_r_lcb": _none_if_inf(mu_lcb)}
 
 
 @dataclass
 class OptimizeResult:
-    """What :func:`optimize` found, with everything needed to reproduce it."""
+    """What :func:`optimize` found, with everything needed to reproduce it.
+
+    ``storage`` is None for an in-memory study. ``max_phi_m_lcb`` is the highest objective Phi_m
+    the bounds allow (the lower bound; the mean where ``kappa`` is 0 or the model has no std).
+    ``uncertainty`` says what ``total_std`` covers; ``region_note`` is a line where the best blend
+    lies outside the model's validated region (else None)."""
 
     best: BlendPrediction
     solids: float
@@ -81,18 +116,20 @@ class OptimizeResult:
     objective: str
     model: str
     study: str
-    storage: str
+    storage: str | None
     n_trials: int
     seed: int
     convention: str
     viscosity_model: str
     bounds: dict
-    max_phi_m: float
+    max_phi_m_lcb: float
     references: list[BlendPrediction] = field(default_factory=list)
     model_settings: dict = field(default_factory=dict)
     version: str = ""
     kappa: float = 0.0
     verification: list = field(default_factory=list)
+    uncertainty: dict = field(default_factory=dict)
+    region_note: str | None = None
     #: the Optuna study itself (not serialised)
     optuna_study: object = field(default=None, repr=False, compare=False)
 
@@ -106,75 +143,78 @@ class OptimizeResult:
 
     @property
     def mu_r(self) -> float:
+        """mu_r at the mean Phi_m (``best.mu_r_lcb``: at the lower bound, the objective)."""
         return self.best.mu_r
 
     def to_dict(self) -> dict:
-        """JSON-ready dict (keys: blend, phi_m, mu_r, solids, shear, objective, model, study,
-        storage, n_trials, seed, ... and the reference blends)."""
+        """JSON-ready dict: the best blend's keys (``blend``, ``phi_m``, ``std``, ``phi_m_lcb``,
+        ``total_std``, ``mu_r`` at the mean, ``mu_r_lcb`` at the bound), the settings, the study,
+        ``max_phi_m_lcb``, ``uncertainty``, ``region_note``, the reference blends and
+        the verification."""
+        b = self.best.to_dict()
         return {
-            "blend": self.blend.as_dict(), "phi_m": self.phi_m, "std": self.best.std,
-            "kappa": self.kappa, "mu_r": None if not math.isfinite(self.mu_r) else self.mu_r,
+            "blend": b["blend"], "phi_m": b["phi_m"], "std": b["std"], "phi_m_lcb": b["phi_m_lcb"],
+            "total_std": b["total_std"], "mu_r": b["mu_r"], "mu_r_lcb": b["mu_r_lcb"], "kappa": self.kappa,
             "solids": self.solids, "shear": self.shear, "objective": self.objective,
             "model": self.model, "study": self.study, "storage": self.storage,
             "n_trials": self.n_trials, "seed": self.seed, "convention": self.convention,
             "viscosity_model": self.viscosity_model, "bounds": self.bounds,
-            "max_phi_m": self.max_phi_m, "model_settings": self.model_settings,
+            "max_phi_m_lcb": self.max_phi_m_lcb, "uncertainty": self.uncertainty,
+            "region_note": self.region_note, "model_settings": self.model_settings,
             "references": [r.to_dict() for r in self.references], "version": self.version,
             "verification": self.verification,
         }
 
 
-def _check_unit_interval(name: str, v: float, *, closed: bool = False) -> float:
-    try:
-        v = float(v)
-    except (TypeError, ValueError):
-        raise MeltcastError(f"{name} {v!r} is not a number") from None
-    ok = (0.0 <= v <= 1.0) if closed else (0.0 < v < 1.0)
-    if not (math.isfinite(v) and ok):
-        raise MeltcastError(f"{name} {v:g} must be a mass fraction in {'[0, 1]' if closed else '(0, 1)'}")
-    return v
+class _Evaluator:
+    """Phi_m (mean, std, objective bound) and mu_r of blends under one run's conditions."""
+
+    def __init__(self, model: PhiModel, solids: float | None, shear: float, kappa: float = 0.0,
+                 convention: str = "mass", viscosity_model: str | None = None):
+        from meltcast.rheology import DEFAULT_MODEL
+
+        self.model, self.solids, self.shear, self.kappa = model, solids, shear, kappa
+        self.convention, self.viscosity_model = convention, viscosity_model or DEFAULT_MODEL
+        self.rho_p = model.classes[0].density
+
+    def phi(self, X):
+        """``(mean, std, objective Phi_m)`` at blends ``X``."""
+        mean, sd = self.model.predict(X, return_std=True)
+        return mean, sd, mean - self.kappa * sd
+
+    def mu(self, phi_m):
+        """mu_r at the run's solids and shear for each Phi_m (inf where it cannot flow)."""
+        phi_m = np.asarray(phi_m, float)
+        if self.solids is None:
+            return np.full_like(phi_m, math.nan)
+        return relative_viscosity(np.full_like(phi_m, self.solids), phi_m, np.full_like(phi_m, self.shear),
+                                  model=self.viscosity_model, convention=self.convention, rho_p=self.rho_p,
+                                  rho_m=DNAN.density)
+
+    def predictions(self, blends) -> list[BlendPrediction]:
+        if not blends:
+            return []
+        u = total_uncertainty(self.model, np.array([b.mass_fractions for b in blends]))
+        lcb = u["mean"] - self.kappa * u["std"]
+        mu_mean, mu_lcb = self.mu(u["mean"]), self.mu(lcb)
+        return [BlendPrediction(b, float(m), float(mm), float(sd), float(lo), float(ml), float(t))
+                for b, m, mm, sd, lo, ml, t in zip(blends, u["mean"], mu_mean, u["std"], lcb, mu_lcb, u["total"])]
 
 
-def default_study_name(objective: str, solids: float, shear: float, model: str, bounds: Mapping) -> str:
-    """E.g. ``viscosity-s0.7-g10-cpm``; bounds append ``-S-1max0.3``-style tags."""
-    base = f"viscosity-s{solids:g}-g{shear:g}-{model}" if objective == "viscosity" else f"packing-{model}"
-    for name in sorted(bounds):
-        lo, hi = bounds[name]
-        if lo > 0:
-            base += f"-{name}min{lo:g}"
-        if hi < 1:
-            base += f"-{name}max{hi:g}"
-    return base
+def predict_blends(model: PhiModel, blends, *, solids: float | None = None, shear: float = 10.0,
+                   kappa: float = 0.0, convention: str = "mass", viscosity_model: str | None = None
+                   ) -> list[BlendPrediction]:
+    """Phi_m, its uncertainty and mu_r of ``blends`` exactly as ``optimize`` reports them (so
+    ``meltcast predict`` and the reference table agree): mu_r at the mean Phi_m and, with
+    ``kappa``, at the lower bound. ``solids=None``: no mu_r (NaN)."""
+    return _Evaluator(model, solids, shear, kappa, convention, viscosity_model).predictions(list(blends))
 
 
-_SETTING_KEYS = ("objective", "solids", "shear", "model", "convention", "viscosity_model", "bounds", "kappa")
-DEFAULT_KAPPA = 1.0
-
-
-def optimize(
-    solids: float = 0.7,
-    shear: float = 10.0,
-    *,
-    objective: str = "viscosity",
-    model: str | PhiModel = "gp",
-    trials: int | None = None,
-    seed: int = 0,
-    study: str | None = None,
-    storage: str | None = None,
-    bounds: Mapping[str, tuple[float, float]] | None = None,
-    convention: str = "mass",
-    viscosity_model: str = DEFAULT_MODEL,
-    quiet: bool = True,
-    polish: bool = True,
-    kappa: float = DEFAULT_KAPPA,
-    calibration: str | Path | None = None,
-    calibration_form: str = "auto",
-    verify: int = 0,
-    dataset: str | Path | None = None,
-    executor=None,
-    verify_fidelity="campaign",
-) -> OptimizeResult:
+def optimize(solids: float = 0.7, shear: float = 10.0, **settings) -> OptimizeResult:
     """Find the blend of S-3, S-2 and S-1 with the lowest viscosity (or highest Phi_m).
+
+    Builds an :class:`~meltcast.study.settings.OptimizeSettings` (validated once) and runs
+    :func:`run_study`. Nothing is written unless ``storage`` is given.
 
     Parameters
     ----------
@@ -191,9 +231,12 @@ def optimize(
     seed : int
         Seed of the sampler. On resume the sampler is seeded with ``seed + n_existing_trials`` so
         added trials do not repeat earlier ones; both are recorded.
-    study, storage : str, optional
-        Study name and Optuna storage URL (defaults: derived from the settings, and
-        ``sqlite:///studies/<study>.db`` under the working directory).
+    study : str, optional
+        Study name (default: derived from the study's identity, see
+        :func:`~meltcast.study.settings.default_study_name`).
+    storage : str, optional
+        Optuna storage URL. Default None: an in-memory study, nothing written (the command
+        line passes ``sqlite:///studies/<study>.db`` under the working directory).
     bounds : mapping, optional
         ``{"S-1": (0.0, 0.3), ...}``: allowed range of each class's mass fraction.
     convention : {"mass", "volume"}
@@ -201,7 +244,7 @@ def optimize(
     viscosity_model : str
         A model of :data:`meltcast.rheology.MODELS` (default: the study's fitted model).
     quiet : bool
-        No progress bar (one is drawn on stderr only if it is a terminal).
+        No progress bar (default True; one is drawn on stderr only if it is a terminal).
     polish : bool
         Polish the sampler's best point with Nelder-Mead and record it as a trial.
     kappa : float
@@ -214,9 +257,10 @@ def optimize(
         ``fines`` or ``gp``.
     verify : int
         Verify the best ``verify`` distinct blends by direct DEM (module docstring).
-    dataset : path, optional
-        Campaign dataset the verification runs are appended to (default
-        ``surrogate/hmx_campaign.csv`` under the working directory).
+    dataset : path or URL, optional
+        Campaign dataset the verification runs are appended to (never the shipped one). Default
+        None: the runs are recorded in the study and the result only (the command line
+        appends to ``studies/campaign.csv``).
     executor : optional
         Executor for the verification runs (default: local processes).
     verify_fidelity : str or Fidelity
@@ -225,181 +269,185 @@ def optimize(
     Raises
     ------
     MeltcastError
-        Bad solids, shear, objective, bounds, or storage.
+        Bad solids, shear, objective, bounds, storage, or a dataset that cannot be written.
     InfeasibleSolidsError
         If ``solids`` is at or beyond the highest Phi_m the bounds allow (viscosity objective).
     """
-    import optuna
+    return run_study(OptimizeSettings(solids=solids, shear=shear, **settings))
 
-    solids = _check_unit_interval("solids content", solids)
-    try:
-        shear = float(shear)
-    except (TypeError, ValueError):
-        raise MeltcastError(f"shear rate {shear!r} is not a number") from None
-    if not (math.isfinite(shear) and shear > 0):
-        raise MeltcastError(f"shear rate {shear:g} 1/s must be > 0")
-    if objective not in OBJECTIVES:
-        raise MeltcastError(f"unknown objective {objective!r}; expected 'viscosity' or 'packing'")
-    _check_convention(convention)
-    if viscosity_model.lower() not in MODELS:
-        raise MeltcastError(f"unknown viscosity model {viscosity_model!r}; expected one of {', '.join(MODELS)}")
-    if MODELS[viscosity_model.lower()].params and not MODELS[viscosity_model.lower()].defaults:
-        raise MeltcastError(f"viscosity model {viscosity_model!r} has no default constants; fit it first")
-    if trials is None:
-        trials = DEFAULT_TRIALS
-    if int(trials) != trials or trials < 0:
-        raise MeltcastError(f"trials {trials!r} must be a whole number >= 0")
-    trials = int(trials)
-    try:
-        kappa = float(kappa)
-    except (TypeError, ValueError):
-        raise MeltcastError(f"kappa {kappa!r} is not a number") from None
-    if not (math.isfinite(kappa) and kappa >= 0):
-        raise MeltcastError(f"kappa {kappa:g} must be >= 0")
-    if int(verify) != verify or verify < 0:
-        raise MeltcastError(f"verify {verify!r} must be a whole number >= 0")
-    phi_model = get_model(model) if isinstance(model, str) else model
-    if calibration is not None:
+
+def run_study(s: OptimizeSettings) -> OptimizeResult:
+    """Run one ``optimize`` (see :func:`optimize`) from validated settings."""
+    model = _build_model(s)
+    names = [c.name for c in model.classes]
+    smap = _simplex_map(s, names)
+    ev = _Evaluator(model, s.solids, s.shear, s.kappa, s.convention, s.viscosity_model)
+    max_phi = _feasibility_scan(ev, smap, s)
+    dataset = _verify_dataset(s)  # a dataset that cannot take the runs is refused before any trial
+    identity = study_identity(s, model, names)
+    st, name, where = _open_study(s, model, identity)
+    _run_trials(st, _Objective(ev, smap, s.objective, names), s, name)
+    best = _best_prediction(st, ev, names)
+    refs = ev.predictions(Blend.references()) if model.classes == HMX_CLASSES else []
+    verification = _verify(st, s, model, names, dataset) if s.verify else []
+    return OptimizeResult(
+        best=best, solids=s.solids, shear=s.shear, objective=s.objective, model=model.name,
+        study=name, storage=where, n_trials=len(st.trials), seed=s.seed,
+        convention=s.convention, viscosity_model=s.viscosity_model,
+        bounds=identity["bounds"], max_phi_m_lcb=max_phi, references=refs,
+        model_settings=model.describe(), version=code_version(), kappa=s.kappa,
+        verification=verification, uncertainty=_uncertainty_parts(model, best.blend.mass_fractions),
+        region_note=region_note(model, best.blend.mass_fractions), optuna_study=st,
+    )
+
+
+def _uncertainty_parts(model: PhiModel, x) -> dict:
+    """What ``total_std`` covers, and its parts at blend ``x`` (None where not known)."""
+    u = total_uncertainty(model, np.asarray(x, float)[None, :])
+    parts = {k: _none_if_inf(float(u[k][0])) for k in ("surrogate", "fidelity", "calibration", "total")}
+    return {"covers": uncertainty_covers(model), **{f"{k}_std": v for k, v in parts.items()}}
+
+
+def _build_model(s: OptimizeSettings) -> PhiModel:
+    model = get_model(s.model) if isinstance(s.model, str) else s.model
+    if s.calibration is not None:
         from meltcast.models.calibration import CalibratedModel
 
-        phi_model = CalibratedModel.from_csv(phi_model, calibration, calibration_form)
-    names = [c.name for c in phi_model.classes]
-    bounds = {k: (float(v[0]), float(v[1])) for k, v in (bounds or {}).items()}
-    for k in bounds:
+        model = CalibratedModel.from_csv(model, s.calibration, s.calibration_form)
+    return model
+
+
+def _simplex_map(s: OptimizeSettings, names: list[str]) -> SimplexMap:
+    for k in s.bounds:
         if k not in names:
             raise MeltcastError(f"bounds name unknown class {k!r}; expected one of {names}")
-    lo = [bounds.get(n, (0.0, 1.0))[0] for n in names]
-    hi = [bounds.get(n, (0.0, 1.0))[1] for n in names]
-    smap = SimplexMap(lo, hi, names)
-    rho_p = phi_model.classes[0].density
+    lo = [s.bounds.get(n, (0.0, 1.0))[0] for n in names]
+    hi = [s.bounds.get(n, (0.0, 1.0))[1] for n in names]
+    return SimplexMap(lo, hi, names)
 
-    def phi_of(X):
-        """(mean, std, objective Phi_m) at blends X."""
-        mean, sd = phi_model.predict(X, return_std=True)
-        return mean, sd, mean - kappa * sd
 
-    def mu_of(phi_m):
-        return relative_viscosity(np.full_like(phi_m, solids), phi_m, np.full_like(phi_m, shear),
-                                  model=viscosity_model, convention=convention, rho_p=rho_p,
-                                  rho_m=DNAN.density)
-
-    # Feasibility scan: the highest Phi_m the bounds allow (also a sanity net for the search).
-    grid = smap.grid(61)
-    grid_phi = phi_of(grid)[2]
-    i_best = int(np.argmax(grid_phi))
-    max_phi = float(grid_phi[i_best])
-    w_max = float(max_feasible_solids(max_phi, convention, rho_p, DNAN.density))
-    if objective == "viscosity" and solids >= w_max:
+def _feasibility_scan(ev: _Evaluator, smap: SimplexMap, s: OptimizeSettings) -> float:
+    """The highest objective Phi_m the bounds allow (also a sanity net for the search); refuse a
+    solids content no allowed blend can carry."""
+    max_phi = float(np.max(ev.phi(smap.grid(61))[2]))
+    w_max = float(max_feasible_solids(max_phi, s.convention, ev.rho_p, DNAN.density))
+    if s.objective == "viscosity" and s.solids >= w_max:
         raise InfeasibleSolidsError(
-            f"solids content {solids:g} is at or beyond the highest Phi_m achievable here "
-            f"({max_phi:.4f}, {phi_model.name} model{', lower bound' if kappa else ''}, {convention} convention): the largest "
-            f"feasible solids content is below {w_max:.4f}",
-            solids=solids, phi_m=max_phi, max_solids=w_max,
+            f"solids content {s.solids:g} is at or beyond the highest Phi_m achievable here "
+            f"({max_phi:.4f}, {ev.model.name} model{', lower bound' if s.kappa else ''}, {s.convention} convention): "
+            f"the largest feasible solids content is below {w_max:.4f}",
+            solids=s.solids, phi_m=max_phi, max_solids=w_max,
         )
+    return max_phi
 
-    model_name = phi_model.name
-    study_name = study or default_study_name(objective, solids, shear, model_name, bounds)
-    if storage is None:
-        storage = default_storage(study_name)
-        Path(storage[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
-    store = open_storage(storage)
-    settings = {"objective": objective, "solids": solids, "shear": shear, "model": model_name,
-                "convention": convention, "viscosity_model": viscosity_model.lower(),
-                "bounds": {n: [a, b] for n, a, b in zip(names, lo, hi)}, "kappa": kappa}
+
+def _verify_dataset(s: OptimizeSettings):
+    if not s.verify or s.dataset is None:
+        return None
+    from meltcast.campaign.dataset import open_dataset
+
+    ds = open_dataset(s.dataset, write=True)
+    ds.rows()  # a foreign or broken file fails here
+    return ds
+
+
+def _open_study(s: OptimizeSettings, model: PhiModel, identity: dict):
+    """Create or resume the study: ``(study, name, storage URL or None)``; refuses a resumed
+    study whose identity differs."""
+    import optuna
+
+    name = s.study or default_study_name(identity)
+    if s.storage is None:
+        store = optuna.storages.InMemoryStorage()
+    else:
+        path = sqlite_path(s.storage)
+        if path is not None and s.storage == default_storage(name):
+            path.parent.mkdir(parents=True, exist_ok=True)  # the documented default folder
+        store = open_storage(s.storage)
     # Optuna logs a traceback for the trial a Ctrl-C interrupts; meltcast reports that itself.
     optuna.logging.set_verbosity(optuna.logging.ERROR)
-    direction = "minimize" if objective == "viscosity" else "maximize"
+    direction = "minimize" if s.objective == "viscosity" else "maximize"
     try:
-        existing = optuna.load_study(study_name=study_name, storage=store)
+        existing = optuna.load_study(study_name=name, storage=store)
     except KeyError:
         existing = None
     except Exception as exc:
-        raise StudyError(f"cannot read study {study_name!r} in {storage!r}: {str(exc).splitlines()[0]}") from None
+        raise StudyError(f"cannot read study {name!r} in {s.storage!r}: {str(exc).splitlines()[0]}") from None
     if existing is not None:
         attrs = existing.user_attrs
-        for k in _SETTING_KEYS:
-            if k in attrs and attrs[k] != settings[k]:
-                raise StudyError(
-                    f"study {study_name!r} was created with {k} = {attrs[k]!r}, not {settings[k]!r}; "
-                    f"use another --study name"
-                )
+        for k in IDENTITY_KEYS:
+            if k in attrs and attrs[k] != identity[k]:
+                raise StudyError(f"study {name!r} was created with {k} = {attrs[k]!r}, not {identity[k]!r}; "
+                                 f"use another --study name (or none: the default is one per combination of settings)")
         if existing.direction.name.lower() != direction:
-            raise StudyError(f"study {study_name!r} is a {existing.direction.name.lower()} study; expected {direction}")
+            raise StudyError(f"study {name!r} is a {existing.direction.name.lower()} study; expected {direction}")
     n_before = len(existing.trials) if existing is not None else 0
-    sampler = optuna.samplers.TPESampler(seed=seed + n_before, multivariate=True, n_startup_trials=20)
-    st = optuna.create_study(study_name=study_name, storage=store, direction=direction,
-                             sampler=sampler, load_if_exists=True)
+    sampler = optuna.samplers.TPESampler(seed=s.seed + n_before, multivariate=True, n_startup_trials=20)
+    st = optuna.create_study(study_name=name, storage=store, direction=direction, sampler=sampler,
+                             load_if_exists=True)
     if existing is None:
-        for k, v in settings.items():
+        for k, v in identity.items():
             st.set_user_attr(k, v)
-        st.set_user_attr("seed", seed)
-        st.set_user_attr("model_settings", phi_model.describe())
+        st.set_user_attr("seed", s.seed)
+        st.set_user_attr("model_settings", model.describe())
         st.set_user_attr("version", code_version())
     runs = list(st.user_attrs.get("runs", []))
-    runs.append({"seed": seed, "sampler_seed": seed + n_before, "trials": trials, "version": code_version()})
+    runs.append({"seed": s.seed, "sampler_seed": s.seed + n_before, "trials": s.trials, "version": code_version()})
     st.set_user_attr("runs", runs)
+    return st, name, s.storage
 
-    def evaluate(u1: float, u2: float):
-        x = smap(u1, u2)
-        mean, sd, phi_obj = (float(v[0]) for v in phi_of(x[None, :]))
-        mu = float(mu_of(np.array([phi_obj]))[0])
+
+class _Objective:
+    """The trial function: ``u1, u2`` -> blend -> Phi_m and mu_r, recorded on the trial."""
+
+    def __init__(self, ev: _Evaluator, smap: SimplexMap, objective: str, names: list[str]):
+        self.ev, self.smap, self.objective, self.names = ev, smap, objective, names
+
+    def evaluate(self, u1: float, u2: float):
+        """``(blend, (mean, std, objective Phi_m), mu_r at the objective Phi_m)``."""
+        x = self.smap(u1, u2)
+        mean, sd, phi_obj = (float(v[0]) for v in self.ev.phi(x[None, :]))
+        mu = float(self.ev.mu(np.array([phi_obj]))[0])
         return x, (mean, sd, phi_obj), mu
 
-    def record(trial, x, phis, mu):
+    def value(self, phis, mu) -> float:
+        return mu if self.objective == "viscosity" else phis[2]
+
+    def __call__(self, trial) -> float:
+        u1 = trial.suggest_float("u1", 0.0, 1.0)
+        u2 = trial.suggest_float("u2", 0.0, 1.0)
+        x, phis, mu = self.evaluate(u1, u2)
         # Few attributes per trial: each set_user_attr is one storage round trip.
-        trial.set_user_attr("blend", {n: float(v) for n, v in zip(names, x)})
+        trial.set_user_attr("blend", {n: float(v) for n, v in zip(self.names, x)})
         trial.set_user_attr("phi_m", phis[0])
         if phis[1] > 0:
             trial.set_user_attr("phi_std", phis[1])
             trial.set_user_attr("phi_lcb", phis[2])
         trial.set_user_attr("mu_r", mu if math.isfinite(mu) else None)
+        return self.value(phis, mu)
 
-    def objective_fn(trial):
-        u1 = trial.suggest_float("u1", 0.0, 1.0)
-        u2 = trial.suggest_float("u2", 0.0, 1.0)
-        x, phis, mu = evaluate(u1, u2)
-        record(trial, x, phis, mu)
-        return mu if objective == "viscosity" else phis[2]
 
-    with progress.bar(trials + (1 if polish else 0), f"optimize {study_name}", quiet=quiet,
+def _run_trials(st, fn: _Objective, s: OptimizeSettings, name: str) -> None:
+    """The sampler's trials, then the polish trial; a first Ctrl-C stops after a saved trial."""
+    with progress.bar(s.trials + (1 if s.polish else 0), f"optimize {name}", quiet=s.quiet,
                       unit="trials") as pb, _GracefulInterrupt() as stop:
 
-        def after_trial(s, t):
+        def after_trial(study, t):
             pb.advance()
             if stop.requested:
-                s.stop()
+                study.stop()
 
-        st.optimize(objective_fn, n_trials=trials, callbacks=[after_trial], gc_after_trial=False, catch=())
+        st.optimize(fn, n_trials=s.trials, callbacks=[after_trial], gc_after_trial=False, catch=())
         if stop.requested:
             raise KeyboardInterrupt(f"interrupted after {len(st.trials)} trials")
-        if polish:
-            _polish(st, evaluate, objective, objective_fn)
+        if s.polish:
+            _polish(st, fn)
             pb.advance()
 
-    best = st.best_trial
-    x = np.array([best.user_attrs["blend"][n] for n in names])
-    best_pred = BlendPrediction(Blend(x / x.sum(), phi_model.classes), best.user_attrs["phi_m"],
-                                best.user_attrs["mu_r"] if best.user_attrs["mu_r"] is not None else math.inf,
-                                best.user_attrs.get("phi_std", 0.0))
-    refs = Blend.references() if phi_model.classes == HMX_CLASSES else []
-    ref_preds = []
-    if refs:
-        rmean, rsd, robj = phi_of(np.array([b.mass_fractions for b in refs]))
-        rmu = mu_of(robj)
-        ref_preds = [BlendPrediction(b, float(p), float(m), float(q)) for b, p, m, q in zip(refs, rmean, rmu, rsd)]
-    verification = []
-    if verify:
-        verification = _verify(st, int(verify), objective, names, phi_model, dataset, executor, quiet, seed,
-                               verify_fidelity)
-    result = OptimizeResult(
-        best=best_pred, solids=solids, shear=shear, objective=objective, model=model_name,
-        study=study_name, storage=storage, n_trials=len(st.trials), seed=seed,
-        convention=convention, viscosity_model=viscosity_model.lower(),
-        bounds=settings["bounds"], max_phi_m=max_phi, references=ref_preds,
-        model_settings=phi_model.describe(), version=code_version(), kappa=kappa,
-        verification=verification, optuna_study=st,
-    )
-    return result
+
+def _best_prediction(st, ev: _Evaluator, names) -> BlendPrediction:
+    x = np.array([st.best_trial.user_attrs["blend"][n] for n in names])
+    return ev.predictions([Blend(x / x.sum(), ev.model.classes)])[0]
 
 
 def _distinct_best(st, k: int, objective: str, names, min_sep: float = 0.02) -> list:
@@ -419,52 +467,53 @@ def _distinct_best(st, k: int, objective: str, names, min_sep: float = 0.02) -> 
     return out
 
 
-def _verify(st, k, objective, names, phi_model, dataset, executor, quiet, seed, fidelity) -> list[dict]:
-    """Direct DEM at the k best distinct blends: predicted against simulated Phi_m."""
+def _verify(st, s: OptimizeSettings, phi_model: PhiModel, names, ds) -> list[dict]:
+    """Direct DEM at the k best distinct blends: predicted against simulated Phi_m. Each run is
+    a trial of the study and, where ``ds`` is a dataset, a row appended to it."""
     import optuna
 
-    from meltcast.campaign import FIDELITIES, Fidelity, open_dataset, run_blend
+    from meltcast.campaign import run_blend
     from meltcast.campaign.executor import get_executor
 
-    if isinstance(fidelity, Fidelity):
-        fid = fidelity
-    elif fidelity in FIDELITIES:
-        fid = FIDELITIES[fidelity]
-    else:
-        raise MeltcastError(f"unknown fidelity {fidelity!r}; expected one of {', '.join(FIDELITIES)}")
-    ds = open_dataset(dataset if dataset is not None else Path("surrogate") / "hmx_campaign.csv")
-    ds.rows()  # refuse a foreign dataset before running anything
-    own = executor is None
-    ex = executor or get_executor(None, min(k, 2))
-    picks = _distinct_best(st, k, objective, names)
-    dem_seed = 1000 + seed
+    fid = s.fidelity
+    k = s.verify
+    own = s.executor is None
+    ex = s.executor or get_executor(None, min(k, 2))
+    picks = _distinct_best(st, k, s.objective, names)
+    dem_seed = 1000 + s.seed
     tasks = [(i, run_blend, (x.tolist(), fid, dem_seed, 1)) for i, (_, x) in enumerate(picks)]
     base = getattr(phi_model, "base", None)  # a calibrated model: the DEM compares with its base
+    pred_model = base if base is not None else phi_model
     out = []
-    with progress.bar(len(tasks), "verify by DEM", quiet=quiet, unit="runs") as pb:
-        for i, row, err in ex.run(tasks):
-            t, x = picks[i]
-            pred_model = base if base is not None else phi_model
-            pm, ps = (float(v[0]) for v in pred_model.predict(x[None, :], return_std=True))
-            rec = {"trial": t.number, "blend": {n: float(v) for n, v in zip(names, x)},
-                   "predicted_phi_m": pm, "predicted_std": ps, "model": pred_model.name}
-            if err is None:
-                ds.append(row)
-                noise = float(getattr(pred_model, "replicate_var_", 0.0)) ** 0.5
-                rec.update(dem_phi_m=float(row["phi_m"]), dem_std=noise, dem_phi_core=float(row["phi_core"]),
-                           dem_wall_s=float(row["wall_s"]), dem_seed=dem_seed, dem_fidelity=fid.name,
-                           z=(float(row["phi_m"]) - pm) / math.hypot(ps, noise) if math.hypot(ps, noise) > 0 else None)
-                if base is not None:
-                    rec["calibrated_predicted_phi_m"] = float(phi_model.predict(x[None, :])[0])
-            else:
-                rec["error"] = err
-            out.append(rec)
-            attrs = {"source": "verify", "verifies": t.number, **{k2: v for k2, v in rec.items() if k2 != "trial"}}
-            st.add_trial(optuna.trial.create_trial(params=t.params, distributions=t.distributions,
-                                                   value=t.value, user_attrs=attrs))
-            pb.advance()
-    if own:
-        ex.close()
+    try:
+        with progress.bar(len(tasks), "verify by DEM", quiet=s.quiet, unit="runs") as pb:
+            for i, row, err in ex.run(tasks):
+                t, x = picks[i]
+                pm, ps = (float(v[0]) for v in pred_model.predict(x[None, :], return_std=True))
+                rec = {"trial": t.number, "blend": {n: float(v) for n, v in zip(names, x)},
+                       "predicted_phi_m": pm, "predicted_std": ps, "model": pred_model.name}
+                if err is None:
+                    if ds is not None:
+                        ds.append(row)
+                    noise = float(getattr(pred_model, "replicate_var_", 0.0)) ** 0.5
+                    both = math.hypot(ps, noise)
+                    rec.update(dem_phi_m=float(row["phi_m"]), dem_std=noise, dem_phi_core=float(row["phi_core"]),
+                               dem_wall_s=float(row["wall_s"]), dem_seed=dem_seed, dem_fidelity=fid.name,
+                               z=(float(row["phi_m"]) - pm) / both if both > 0 else None,
+                               dataset=None if ds is None else ds.where)
+                    if base is not None:
+                        rec["calibrated_predicted_phi_m"] = float(phi_model.predict(x[None, :])[0])
+                else:
+                    rec["error"] = err
+                out.append(rec)
+                attrs = {"source": "verify", "verifies": t.number, **{k2: v for k2, v in rec.items() if k2 != "trial"}}
+                # the same value as the verified trial: a verification never improves the best
+                st.add_trial(optuna.trial.create_trial(params=t.params, distributions=t.distributions,
+                                                       value=t.value, user_attrs=attrs))
+                pb.advance()
+    finally:
+        if own:
+            ex.close()
     out.sort(key=lambda r: r["trial"])
     st.set_user_attr("verification", out)
     return out
@@ -502,16 +551,16 @@ class _GracefulInterrupt:
         return False
 
 
-def _polish(st, evaluate, objective, objective_fn) -> None:
+def _polish(st, fn: _Objective) -> None:
     """Nelder-Mead on the model from the best trial; record the result as a trial."""
     from scipy.optimize import minimize
 
-    sign = 1.0 if objective == "viscosity" else -1.0
+    sign = 1.0 if fn.objective == "viscosity" else -1.0
 
     def f(u):
         u = np.clip(u, 0.0, 1.0)
-        _, phis, mu = evaluate(u[0], u[1])
-        v = mu if objective == "viscosity" else phis[2]
+        _, phis, mu = fn.evaluate(u[0], u[1])
+        v = fn.value(phis, mu)
         return sign * v if math.isfinite(v) else 1e300
 
     try:
@@ -523,4 +572,4 @@ def _polish(st, evaluate, objective, objective_fn) -> None:
                    options={"xatol": 1e-7, "fatol": 1e-10, "maxiter": 400})
     u = np.clip(res.x, 0.0, 1.0)
     st.enqueue_trial({"u1": float(u[0]), "u2": float(u[1])}, user_attrs={"source": "polish"})
-    st.optimize(objective_fn, n_trials=1, catch=())
+    st.optimize(fn, n_trials=1, catch=())
