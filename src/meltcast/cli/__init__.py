@@ -34,6 +34,14 @@ def build_parser():
     return p
 
 
+def _ignore_further_interrupts() -> None:
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _guarded(fn, args) -> int:
     before = warnings.showwarning
 
@@ -57,6 +65,7 @@ def _run(fn, args) -> int:
         print(f"meltcast: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
+        _ignore_further_interrupts()  # a second Ctrl-C while we say goodbye must not traceback
         print("meltcast: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except SystemError as exc:  # Ctrl-C inside a compiled kernel (see errors.is_interrupt)
