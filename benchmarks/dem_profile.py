@@ -1,10 +1,11 @@
 """Where a DEM step spends its time (settled bed of the peers' mono scene, 1 thread).
 
-    python benchmarks/dem_profile.py [N]
+    python benchmarks/dem_profile.py [N] [--no-sort]
 
 Settles the scene, then times each kernel on the settled bed: the contact loop
 (``compute_forces``), the member-to-body reduction (``body_loads``), a neighbour-list build, and
-a whole ``run_steps`` step; the integrator and bookkeeping are the remainder.
+a whole ``run_steps`` step; the integrator and bookkeeping are the remainder. Bodies are sorted by
+position as ``pack`` and ``dem_throughput.py`` sort them (``--no-sort``: the generator's order).
 """
 
 from __future__ import annotations
@@ -38,20 +39,24 @@ def main():
     from meltcast.dem.engine import Container, Material, Simulation
 
     numba.set_num_threads(1)
-    N = int(sys.argv[1]) if len(sys.argv) > 1 else 2000
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    N = int(args[0]) if args else 2000
+    sort = "--no-sort" not in sys.argv
     d = 1e-3
     Vs = N * math.pi / 6 * d**3
     L = common.auto_L(Vs, d)
     H = Vs / (0.25 * L * L) + d
     pos, rad = common.make_spheres(N, 0, d, 1.0, L, H, 1)
-    sim = Simulation.from_spheres(pos, rad, Material(density=1910.0), Container("periodic", (L, L)))
+    sim = Simulation.from_spheres(pos, rad, Material(density=1910.0), Container("periodic", (L, L)),
+                                 spatial_sort=sort)
     sim.run(int(0.3 / sim.dt))  # settled
     start, nbr, hist, ref = sim._nl
     F = np.zeros((N, 3))
     T = np.zeros((N, 3))
     info = np.zeros(3)
+    work = K.force_work(start, nbr)
     t_forces = _best(lambda: K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.vel, sim.omega,
-                                              sim.mass, start, nbr, hist, sim.walls, sim.whist, sim.params, sim.t, F, T,
+                                              sim.mass, start, nbr, hist, work, sim.walls, sim.whist, sim.params, sim.t, F, T,
                                               info), 200)
     t_loads = _best(lambda: K.body_loads(F, T, sim.sarm, sim.sbody, sim.mass, sim.params, sim.force, sim.torque), 200)
     t_build = _best(lambda: K.build_neighbours(sim.spos, sim.srad, sim.sbody, sim.params, start, nbr, hist), 10)
@@ -61,7 +66,7 @@ def main():
     t_step = (time.perf_counter() - t0) / 2000
     per_build = (sim.steps - s0) / max(sim.rebuilds - r0, 1)
     n_contacts = int(np.count_nonzero(np.any(hist != 0, axis=1)))
-    print(f"N = {N}, list pairs = {nbr.size} ({nbr.size / N:.2f} per sphere), touching ~{n_contacts}")
+    print(f"N = {N}{'' if sort else ' (unsorted)'}, list pairs = {nbr.size} ({nbr.size / N:.2f} per sphere), touching ~{n_contacts}")
     print(f"whole step        {1e6 * t_step:8.1f} us  ({N / t_step:.3g} particle-steps/s)")
     print(f"contact loop      {1e6 * t_forces:8.1f} us  {100 * t_forces / t_step:5.1f} %")
     print(f"body reduction    {1e6 * t_loads:8.1f} us  {100 * t_loads / t_step:5.1f} %")

@@ -1,6 +1,6 @@
 """DEM throughput of meltcast beside LIGGGHTS and YADE on the peers' own settling scenes.
 
-    python benchmarks/dem_throughput.py [--scenes mono2000,mono10000] [--no-peers] [--yade-full]
+    python benchmarks/dem_throughput.py [--scenes mono2000,mono10000,bi10000,clump2000] [--no-peers] [--yade-full]
 
 For each scene the initial cloud comes from the peers' shared generator
 (``../shared/peers/common.py``: same seed, same positions as the LIGGGHTS and YADE runs), the
@@ -33,7 +33,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PEERS = Path(os.environ.get("PEERS_DIR", ROOT.parent / "shared" / "peers"))
 sys.path.insert(0, str(PEERS))
 
-SCENES = {"mono2000": dict(N=2000), "mono10000": dict(N=10000), "clump2000": dict(N=2000, clump="rod3")}
+#: The peers' scenes (``../shared/peers/README.md``); ``bi10000`` is their ``SCENE=bi N=10000 L=0.006``:
+#: size ratio 4, 20 % of the solid volume fines (588 coarse + 9412 fine spheres), 6 mm periodic box.
+SCENES = {"mono2000": dict(N=2000), "mono10000": dict(N=10000), "bi10000": dict(N=10000, bi=True, L=0.006),
+          "clump2000": dict(N=2000, clump="rod3")}
 
 
 def _union_inertia(offs, rads, n=400_000, seed=0):
@@ -54,23 +57,29 @@ def _union_inertia(offs, rads, n=400_000, seed=0):
     return vol, tuple(inertia)
 
 
-def meltcast_run(N, threads, seed=1, clump=None):
+def meltcast_run(N, threads, seed=1, clump=None, bi=False, L=None):
     import common  # the peers' generator and measurement
 
     import numba
 
     from meltcast.dem.engine import BodyShape, Container, Material, Simulation
-    from meltcast.dem.pack import measure
+    from meltcast.dem.measure import measure_packing
 
     numba.set_num_threads(threads)
     P = common.params()
     d, rho = P["d"], 1910.0
     mat = Material(density=rho, youngs_modulus=P["E"], poisson=P["nu"], restitution=P["e"], friction=P["mu"])
     if clump is None:
-        Vs = N * math.pi / 6 * d**3
-        L = common.auto_L(Vs, d)
+        if bi:  # the peers' split of N into coarse and fines (liggghts_settle.py)
+            fv, R = P["fines_vol"], P["ratio"]
+            Nc = int(round(N * (1 - fv) / ((1 - fv) + fv * R**3)))
+            Nf = N - Nc
+        else:
+            Nc, Nf, R = N, 0, 1.0
+        Vs = Nc * math.pi / 6 * d**3 + Nf * math.pi / 6 * (d / R) ** 3
+        L = L or common.auto_L(Vs, d)
         H = Vs / (P["phi_init"] * L * L) + d
-        pos, rad = common.make_spheres(N, 0, d, 1.0, L, H, seed)
+        pos, rad = common.make_spheres(Nc, Nf, d, R, L, H, seed)
 
         def build():
             return Simulation.from_spheres(pos, rad, mat, cont, dt_fraction=P["dt_frac"], spatial_sort=True)
@@ -98,16 +107,18 @@ def meltcast_run(N, threads, seed=1, clump=None):
             break
     phi_mc = common.core_phi(sim.spos, sim.srad, L, d)[0]
     # our exact measure counts spheres, not unions: only for sphere scenes
-    phi_exact = measure(sim.pos, sim.srad, cont)[0] if clump is None else None
+    phi_exact = measure_packing(sim.pos, sim.srad, cont).phi_core if clump is None else None
     ns = sim.srad.size
-    return {"peer": "meltcast", "scene": "clump" if clump else "mono", "threads": threads, "N": N,
+    return {"peer": "meltcast", "scene": "clump" if clump else ("bi" if bi else "mono"), "threads": threads, "N": N,
             "n_spheres": ns, "steps": sim.steps, "dt": sim.dt, "wall_s": sim.wall_s,
             "psteps_per_s": N * sim.steps / sim.wall_s, "ssteps_per_s": ns * sim.steps / sim.wall_s,
             "phi": phi_mc, "phi_exact": phi_exact, "rebuilds": sim.rebuilds}
 
 
-def peer_run(kind, N, extra=None, clump=None):
-    scene = dict(SCENE="clump", CLUMP=clump) if clump else dict(SCENE="mono")
+def peer_run(kind, N, extra=None, clump=None, bi=False, L=None):
+    scene = dict(SCENE="clump", CLUMP=clump) if clump else dict(SCENE="bi" if bi else "mono")
+    if L:
+        scene["L"] = str(L)
     env = dict(os.environ, N=str(N), MU="0.5", PEERS_DIR=str(PEERS), **scene, **(extra or {}))
     if kind == "liggghts":
         cmd = [sys.executable if shutil.which("python3") is None else "python3", str(PEERS / "liggghts_settle.py")]
@@ -118,7 +129,7 @@ def peer_run(kind, N, extra=None, clump=None):
     if p.returncode != 0 or not line:
         return {"peer": kind, "N": N, "error": (p.stderr or p.stdout)[-300:]}
     kv = dict(t.split("=", 1) for t in line[-1].split())
-    return {"peer": kind, "scene": "clump" if clump else "mono", "threads": 1, "N": N,
+    return {"peer": kind, "scene": "clump" if clump else ("bi" if bi else "mono"), "threads": 1, "N": N,
             "n_spheres": int(kv["n_spheres"]), "steps": int(kv["steps"]), "dt": float(kv["dt"]),
             "wall_s": float(kv["wall_s"]), "psteps_per_s": float(kv["psteps_per_s"]),
             "ssteps_per_s": float(kv["ssteps_per_s"]),
@@ -127,7 +138,7 @@ def peer_run(kind, N, extra=None, clump=None):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", default="mono2000,mono10000,clump2000")
+    ap.add_argument("--scenes", default="mono2000,mono10000,bi10000,clump2000")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--yade-full", action="store_true")
     a = ap.parse_args()
@@ -137,16 +148,17 @@ def main():
     names = a.scenes.split(",")
     rows = []
     for name in names:
-        N, clump = SCENES[name]["N"], SCENES[name].get("clump")
+        sc = SCENES[name]
+        N, kw = sc["N"], {k: sc[k] for k in ("clump", "bi", "L") if k in sc}
         for th in sorted({1, numba.config.NUMBA_NUM_THREADS}):
-            rows.append(dict(meltcast_run(N, th, clump=clump), name=name))
+            rows.append(dict(meltcast_run(N, th, **kw), name=name))
             print(rows[-1], flush=True)
         if not a.no_peers:
             if shutil.which("liggghts"):
-                rows.append(dict(peer_run("liggghts", N, clump=clump), name=name))
+                rows.append(dict(peer_run("liggghts", N, **kw), name=name))
                 print(rows[-1], flush=True)
             if shutil.which("yade") and (N <= 2000 or a.yade_full):
-                rows.append(dict(peer_run("yade", N, clump=clump), name=name))
+                rows.append(dict(peer_run("yade", N, **kw), name=name))
                 print(rows[-1], flush=True)
     # keep the rows of scenes not rerun this time
     old = json.loads(out.read_text()) if out.exists() else []
@@ -156,8 +168,8 @@ def main():
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))
     print("\n| scene | code | threads | spheres | steps | wall [s] | body-steps/s | sphere-steps/s "
-          "| phi core (peer MC) | ratio to meltcast 1 thread (sphere-steps) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "| phi core (peer MC) | ratio to meltcast 1 thread (sphere-steps) | per core vs LIGGGHTS | phi - LIGGGHTS |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "error" in r:
             print(f"| {r['name']} | {r['peer']} | - | - | - | - | failed | - | - | - |")
@@ -165,8 +177,13 @@ def main():
         ref = next(x for x in rows if x["peer"] == "meltcast" and x["name"] == r["name"] and x["threads"] == 1)
         ss = r.get("ssteps_per_s", r["psteps_per_s"])
         ss_ref = ref.get("ssteps_per_s", ref["psteps_per_s"])
+        lig = next((x for x in rows if x["peer"] == "liggghts" and x["name"] == r["name"] and "error" not in x), None)
+        vs = dphi = "-"
+        if lig is not None:
+            per_core = ss / r["threads"] / lig.get("ssteps_per_s", lig["psteps_per_s"])
+            vs, dphi = f"{per_core:.2f}", f"{r['phi'] - lig['phi']:+.4f}"
         print(f"| {r['name']} | {r['peer']} | {r['threads']} | {r.get('n_spheres', r['N'])} | {r['steps']} | "
-              f"{r['wall_s']:.1f} | {r['psteps_per_s']:.3g} | {ss:.3g} | {r['phi']:.4f} | {ss / ss_ref:.2f} |")
+              f"{r['wall_s']:.1f} | {r['psteps_per_s']:.3g} | {ss:.3g} | {r['phi']:.4f} | {ss / ss_ref:.2f} | {vs} | {dphi} |")
 
 
 if __name__ == "__main__":

@@ -110,6 +110,39 @@ def test_dashboard_api_serves_note_figures_and_artifacts(saved_study):
     assert saved["blend"] == res.to_dict()["blend"]
 
 
+def test_stored_figures_and_note_read_back_through_optuna_dashboard(saved_study, tmp_path):
+    import optuna
+    import plotly.io as pio
+    from optuna_dashboard._custom_plot_data import get_plotly_graph_objects
+    from optuna_dashboard._note import get_note_from_system_attrs
+
+    from meltcast.report import StudyView, study_note
+
+    db, res = saved_study
+    copy = tmp_path / "s.db"
+    shutil.copy2(db, copy)
+    url = f"sqlite:///{copy}"
+    st = optuna.load_study(study_name="s", storage=url)
+    attrs = st._storage.get_study_system_attrs(st._study_id)
+    figs = get_plotly_graph_objects(attrs)
+    assert set(figs) == {"ternary", "viscosity_solids"}
+    tern = pio.from_json(figs["ternary"])  # plotly itself validates what was stored without it
+    assert {t.name for t in tern.data} >= {"trials", "G-1..G-9", "optimum"} and tern.layout.showlegend is False
+    assert len(next(t for t in tern.data if t.name == "trials").a) == len(st.trials)
+    visc = pio.from_json(figs["viscosity_solids"])
+    assert [t.name.split(" (")[0] for t in visc.data] == ["optimum", "G-5"]
+    assert len(visc.layout.shapes) == 3  # each curve's Phi_m (dotted) and the study's solids
+    note = get_note_from_system_attrs(attrs, None)
+    assert note == {"version": 1, "body": study_note(StudyView(st))}
+    # annotating again after a longer note (edited in the dashboard): a new version, and none of
+    # the longer text's chunks left behind
+    for i in range(5):
+        st._storage.set_study_system_attr(st._study_id, f"dashboard:note_str:{i}", "x" * 2045)
+    annotate_study(st, url, None)
+    attrs = optuna.load_study(study_name="s", storage=url)._storage.get_study_system_attrs(st._study_id)
+    assert get_note_from_system_attrs(attrs, None) == {"version": 2, "body": note["body"]}
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

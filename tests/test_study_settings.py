@@ -79,6 +79,81 @@ def test_api_resume_refuses_a_changed_identity(tmp_path):
         optimize(0.7, 10.0, model="cpm", trials=3, polish=False, storage=url, study="x", convention="volume")
 
 
+def _odd_study(storage):
+    """A study with every kind of row the bulk writer encodes: a value of +inf, a failed trial,
+    intermediate values (NaN among them), trial and study system attributes."""
+    import optuna
+
+    st = optuna.create_study(study_name="odd", storage=storage)
+    st.set_user_attr("runs", [{"seed": 0}])
+    st._storage.set_study_system_attr(st._study_id, "dashboard:note_ver", 1)
+    dist = {"u1": optuna.distributions.FloatDistribution(0, 1), "k": optuna.distributions.IntDistribution(1, 9)}
+    for i, (v, state) in enumerate([(0.5, "COMPLETE"), (math.inf, "COMPLETE"), (None, "FAIL"), (-2.0, "COMPLETE")]):
+        st.add_trial(optuna.trial.create_trial(
+            params={"u1": 0.1 * i, "k": i + 1}, distributions=dist, value=v,
+            state=getattr(optuna.trial.TrialState, state), user_attrs={"blend": {"S-1": 0.1 * i}, "mu_r": None},
+            system_attrs={"s": i}, intermediate_values={0: 1.0, 1: math.nan} if i == 3 else None))
+    return st
+
+
+def _rows(storage):
+    """Everything a storage says about study "odd", apart from row ids."""
+    import optuna
+
+    st = optuna.load_study(study_name="odd", storage=storage)
+    system = st._storage.get_study_system_attrs(st._study_id)
+    return (st.user_attrs, system, [(t.number, t.state, t.values, t.params, t.distributions, t.user_attrs,
+                                     t.system_attrs, {k: (None if math.isnan(v) else v)
+                                                      for k, v in t.intermediate_values.items()},
+                                     t.datetime_start, t.datetime_complete) for t in st.trials])
+
+
+def test_buffered_study_writes_what_optunas_own_storage_writes(tmp_path, monkeypatch):
+    from meltcast.study import storage as S
+
+    urls = {k: f"sqlite:///{tmp_path / (k + '.db')}" for k in ("bulk", "public")}
+    for kind, url in urls.items():
+        if kind == "public":  # Optuna's own writes: the reference
+            monkeypatch.setattr(S, "_bulk_tables", lambda storage: None)
+        buf = S.StudyBuffer(url, "odd")
+        st = _odd_study(buf.memory)
+        assert buf.flush() == 4 and buf.flush() == 0  # nothing new: no write
+        st.set_user_attr("note", "later")  # a changed study attribute alone is written too
+        assert S.save_study(st) == 0 and _rows(url)[0]["note"] == "later"
+        assert _rows(url) == _rows(buf.memory)  # the file holds what the run held, times included
+    undated = {k: [t[:-2] for t in _rows(u)[2]] for k, u in urls.items()}
+    assert _rows(urls["bulk"])[:2] == _rows(urls["public"])[:2] and undated["bulk"] == undated["public"]
+    assert undated["bulk"][1][2] == [math.inf]
+
+
+def test_buffered_study_resumes_and_writes_only_what_is_new(tmp_path):
+    import optuna
+
+    from meltcast.study.storage import StudyBuffer
+
+    url = f"sqlite:///{tmp_path / 's.db'}"
+    buf = StudyBuffer(url, "odd")
+    _odd_study(buf.memory)
+    buf.flush()
+    again = StudyBuffer(url, "odd")  # a resumed run: the file's study, copied into memory
+    st = optuna.load_study(study_name="odd", storage=again.memory)
+    assert len(st.trials) == 4 and st.user_attrs["runs"] == [{"seed": 0}]
+    st.add_trial(optuna.trial.create_trial(params={}, distributions={}, value=1.0))
+    assert again.flush() == 1
+    assert [t.number for t in optuna.load_study(study_name="odd", storage=url).trials] == [0, 1, 2, 3, 4]
+
+
+def test_api_sqlite_study_is_complete_in_its_file(tmp_path):
+    import optuna
+
+    url = f"sqlite:///{tmp_path / 's.db'}"
+    res = optimize(0.7, 10.0, model="cpm", trials=6, storage=url, study="x")
+    st = optuna.load_study(study_name="x", storage=url)
+    assert len(st.trials) == res.n_trials == 7 and st.trials[-1].user_attrs["source"] == "polish"
+    assert all({"blend", "phi_m", "mu_r"} <= t.user_attrs.keys() for t in st.trials)
+    assert st.user_attrs["solids"] == 0.7 and len(st.user_attrs["runs"]) == 1 and "model_settings" in st.user_attrs
+
+
 def test_total_uncertainty_parts():
     x = np.array([[0.5, 0.3, 0.2]])
     gp = get_model("gp")

@@ -87,7 +87,7 @@ def test_forces_are_equal_and_opposite_and_torques_balance():
     F = np.zeros((n, 3))
     T = np.zeros((n, 3))
     K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.vel, sim.omega, sim.mass, start, nbr, hist,
-                     sim.walls, sim.whist, sim.params, sim.t, F, T, np.zeros(3))
+                     K.force_work(start, nbr), sim.walls, sim.whist, sim.params, sim.t, F, T, np.zeros(3))
     assert np.abs(F).max() > 0
     scale = np.abs(F).max()
     np.testing.assert_allclose(F.sum(axis=0), 0.0, atol=1e-12 * scale * n)

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 
 from meltcast import validation as V
 
 from meltcast.cli.common import _fraction
+
+#: Seconds >= 0 (0: a checkpoint between every two kernel runs of the protocol).
+_seconds = V.argtype(V.Interval(0, None), float, "a number of seconds")
 
 
 def _warn(lines) -> None:
@@ -18,20 +22,39 @@ def _warn(lines) -> None:
         print(f"meltcast: warning: {w}", file=sys.stderr)
 
 
+def _note_checkpoint(a, info: dict) -> None:
+    """One stderr line when a run continued from its checkpoint (none for a fresh run)."""
+    if a.quiet or not info or info.get("resumed_step") is None:
+        return
+    if info.get("was_done"):
+        what = "the run had finished: its result, from the checkpoint (delete the file to run again)"
+    else:
+        what = f"resumed at step {info['resumed_step']:,}"
+    print(f"meltcast: checkpoint {info['path']!r}: {what}", file=sys.stderr)
+
+
 def _run_pack(a) -> int:
     from meltcast.dem.pack import check_save_path, pack
 
     if a.save:
         check_save_path(a.save)  # refuse before a possibly long run, not after it
-    res = pack(mono_mm=a.mono, blend=a.blend, n_particles=a.n_particles, friction=a.friction,
-               restitution=a.restitution, rolling_friction=a.rolling_friction,
-               youngs_modulus=a.youngs_modulus, law=a.law, protocol=a.protocol,
-               container=a.container, container_diameter_mm=a.container_diameter,
-               lateral_mm=a.lateral, seed=a.seed, dt_scale=a.dt_scale, max_steps=a.max_steps,
-               span=a.span, d_min_um=a.d_min, shape=a.shape, clump_rho=a.rho, clump_theta=a.theta,
-               clump_max_spheres=a.max_spheres, threads=a.threads, quiet=a.quiet or a.json)
+    try:
+        res = pack(mono_mm=a.mono, blend=a.blend, n_particles=a.n_particles, friction=a.friction,
+                   restitution=a.restitution, rolling_friction=a.rolling_friction,
+                   youngs_modulus=a.youngs_modulus, law=a.law, protocol=a.protocol,
+                   container=a.container, container_diameter_mm=a.container_diameter,
+                   lateral_mm=a.lateral, seed=a.seed, dt_scale=a.dt_scale, max_steps=a.max_steps,
+                   span=a.span, d_min_um=a.d_min, shape=a.shape, clump_rho=a.rho, clump_theta=a.theta,
+                   clump_max_spheres=a.max_spheres, threads=a.threads, quiet=a.quiet or a.json,
+                   checkpoint=a.checkpoint, checkpoint_every=a.checkpoint_every)
+    except KeyboardInterrupt:
+        if a.checkpoint and not a.quiet and os.path.isfile(a.checkpoint):  # none before the first write
+            print(f"meltcast: checkpoint {a.checkpoint!r} holds the run so far; the same command resumes it",
+                  file=sys.stderr)
+        raise
     if a.save:
         res.save(a.save)
+    _note_checkpoint(a, res.checkpoint)
     _warn(res.warnings)
     if a.json:
         print(json.dumps(res.to_dict(), indent=2, default=float))
@@ -107,6 +130,16 @@ def register(sub) -> dict:
     pk.add_argument("--threads", type=int, default=None,
                     help="Numba threads (default 1: safe on a busy machine; results are the same for any count)")
     pk.add_argument("--save", default=None, metavar="FILE", help="write particles (.npz, .vtk or .xyz)")
+    pk.add_argument("--checkpoint", default=None, metavar="FILE",
+                    help="keep the run's whole state in FILE (.npz), written atomically every "
+                         "--checkpoint-every seconds, on Ctrl-C and at the end; the same command rerun "
+                         "resumes from it and gives the uninterrupted run's result bit for bit. Once the "
+                         "run has finished, rerunning prints its result from FILE without stepping "
+                         "(delete FILE to run afresh). A FILE of other settings (--threads aside) or "
+                         "other code is refused")
+    # 300 s is meltcast.dem.checkpoint.DEFAULT_EVERY_S (not imported: the parser stays free of numpy)
+    pk.add_argument("--checkpoint-every", type=_seconds, default=300.0, metavar="SECONDS",
+                    help="wall time between checkpoints, s (default 300)")
     pk.add_argument("--json", action="store_true")
     pk.add_argument("--quiet", action="store_true")
     pc = sub.add_parser("clump", help="build a clump template of overlapping spheres for a shape")

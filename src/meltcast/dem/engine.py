@@ -513,8 +513,8 @@ class Simulation:
         storque = np.zeros((ns, 3))
         with _DeferredInterrupt() as interrupt, interrupt.held():  # the first parallel launch
             K.compute_forces(self.spos, self.sarm, self.srad, self.sbody, self.vel, self.omega, self.mass,
-                             start, nbr, hist, self.walls, self.whist, self.params, self.t, sforce, storque,
-                             info)
+                             start, nbr, hist, K.force_work(start, nbr), self.walls, self.whist, self.params,
+                             self.t, sforce, storque, info)
         K.body_loads(sforce, storque, self.sarm, self.sbody, self.mass, self.params, self.force, self.torque)
 
     def scale_radii(self, factor: float) -> None:
@@ -568,6 +568,62 @@ class Simulation:
         """Move all walls vertically as ``A sin(2 pi f (t - t_now))`` from now on (``amplitude``
         m, ``frequency`` Hz); ``amplitude = 0`` stops them (at rest position after whole cycles)."""
         self.set_params(vib_amp=amplitude, vib_omega=2.0 * math.pi * frequency, vib_t0=self.t)
+
+    # -- checkpoints (meltcast.dem.checkpoint) ---------------------------------------------
+    def state_arrays(self) -> dict:
+        """The whole state :meth:`run` reads and writes, as named arrays (copies).
+
+        Every array attribute (so a buffer added later is carried too), the neighbour list
+        ``_nl.0`` ... ``_nl.3`` (CSR start, neighbours, spring history, reference positions of
+        the rebuild test), each kernel parameter as ``params.<name>`` and the numeric
+        attributes (clock ``t``, ``steps``, ``rebuilds``, ``wall_s``, ...) as 0-d arrays.
+        :meth:`load_state` puts them back into a simulation built the same way.
+        """
+        out = {}
+        for name, v in vars(self).items():
+            if isinstance(v, np.ndarray):
+                out[name] = v.copy()
+            elif isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
+                out[name] = np.asarray(v)
+        for i, a in enumerate(self._nl):
+            out[f"_nl.{i}"] = np.array(a)
+        for name, v in self.params._asdict().items():
+            out[f"params.{name}"] = np.asarray(float(v))
+        return out
+
+    def load_state(self, arrays: dict) -> None:
+        """Put back a :meth:`state_arrays` record; :meth:`run` then continues bit-for-bit.
+
+        Arrays of the same shape are copied into the existing ones (views the engine keeps of
+        them stay valid); others (the neighbour list) replace them.
+
+        Raises
+        ------
+        MeltcastError
+            When the record does not have exactly this simulation's names (another engine).
+        """
+        own = set(self.state_arrays())
+        if set(arrays) != own:
+            diff = sorted(own.symmetric_difference(arrays))
+            raise MeltcastError(f"checkpoint state does not match this engine (differs in {', '.join(diff[:4])})")
+        params = {}
+        nl = [None] * len(self._nl)
+        for name, a in arrays.items():
+            if name.startswith("params."):
+                params[name[len("params."):]] = float(a)
+            elif name.startswith("_nl."):
+                nl[int(name[len("_nl."):])] = np.ascontiguousarray(a)
+            else:
+                cur = getattr(self, name)
+                if isinstance(cur, np.ndarray):
+                    if cur.shape == a.shape and cur.dtype == a.dtype:
+                        cur[...] = a
+                    else:
+                        setattr(self, name, np.ascontiguousarray(a))
+                else:
+                    setattr(self, name, int(a) if isinstance(cur, (int, np.integer)) else float(a))
+        self._nl = tuple(nl)
+        self.params = kernel_params(**params)
 
     # -- stepping --------------------------------------------------------------------------
     def run(self, n_steps: int, chunk: int = 2000) -> None:

@@ -100,83 +100,6 @@ class Params(NamedTuple):
 # Wall rows: type (0 plane, 1 inner cylinder along z), point (3), normal (3), radius.
 W_PLANE, W_CYL = 0, 1
 
-N_CHUNKS = 2  # fixed, so results do not depend on the number of threads
-
-
-@njit(cache=True)
-def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, p, mu):
-    """One contact: force on sphere i from j (or a wall), updating the tangential spring.
-
-    ``d`` overlap (> 0), ``n`` unit normal from j to i, ``v`` velocity of i relative to j at
-    the contact point (:func:`point_velocity`), ``R``, ``m`` effective radius and mass,
-    ``hist[row]`` the spring, ``p`` the :class:`Params`, ``mu`` the sliding friction of this
-    pair (particles or wall). Returns ``(Fn, Ftx, Fty, Ftz)``: normal magnitude along n and the
-    tangential force (Coulomb-capped).
-    """
-    dt = p.dt
-    beta = p.beta
-    if p.law == LAW_HERTZ:
-        srd = math.sqrt(R * d)
-        sn = 2.0 * p.e_star * srd
-        st = 8.0 * p.g_star * srd
-        kn = (2.0 / 3.0) * sn
-        kt = st
-        gn = -1.8257418583505538 * beta * math.sqrt(sn * m)  # 2 sqrt(5/6)
-        gt = gn * math.sqrt(st / sn)
-    else:
-        kn = p.kn
-        kt = p.kt_ratio * kn
-        gn = -2.0 * beta * math.sqrt(m * kn)
-        gt = -2.0 * beta * math.sqrt(m * kt)
-    vn = vx * nx + vy * ny + vz * nz
-    # No clamp at zero: the dashpot may pull while the spheres separate, which is what makes the
-    # restitution of the linear law exactly e (a clamp raises it; Schwager & Poeschel, Phys.
-    # Rev. E 75 (2007) 051304). LIGGGHTS' default behaves the same way.
-    fn = kn * d - gn * vn
-    tx = vx - vn * nx
-    ty = vy - vn * ny
-    tz = vz - vn * nz
-    if mu <= 0.0:
-        hist[row, 0] = 0.0
-        hist[row, 1] = 0.0
-        hist[row, 2] = 0.0
-        return fn, 0.0, 0.0, 0.0
-    # keep the spring in the current tangent plane, with its length
-    hx, hy, hz = hist[row, 0], hist[row, 1], hist[row, 2]
-    hn = hx * nx + hy * ny + hz * nz
-    old2 = hx * hx + hy * hy + hz * hz
-    hx -= hn * nx
-    hy -= hn * ny
-    hz -= hn * nz
-    new2 = hx * hx + hy * hy + hz * hz
-    if new2 > 0.0:
-        s = math.sqrt(old2 / new2)
-        hx *= s
-        hy *= s
-        hz *= s
-    hx += tx * dt
-    hy += ty * dt
-    hz += tz * dt
-    fx = -kt * hx - gt * tx
-    fy = -kt * hy - gt * ty
-    fz = -kt * hz - gt * tz
-    ft = math.sqrt(fx * fx + fy * fy + fz * fz)
-    lim = mu * fn
-    if ft > lim:
-        if ft > 0.0:
-            s = lim / ft
-            fx *= s
-            fy *= s
-            fz *= s
-        if kt > 0.0:
-            hx = -(fx + gt * tx) / kt
-            hy = -(fy + gt * ty) / kt
-            hz = -(fz + gt * tz) / kt
-    hist[row, 0] = hx
-    hist[row, 1] = hy
-    hist[row, 2] = hz
-    return fn, fx, fy, fz
-
 
 @njit(cache=True, inline="always")
 def point_velocity(vel, omega, b, cx, cy, cz):
@@ -235,108 +158,253 @@ def sphere_positions(bpos, bquat, sbody, soff, spos, sarm):
         spos[s, 2] = bpos[b, 2] + az
 
 
-@njit(cache=True, parallel=True)
-def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, hist, walls, whist,
-                   p, t, sforce, storque, info):
-    """Contact forces on member spheres: pairs (parallel over fixed chunks) and walls.
+# Work arrays of the contact loop (:func:`force_work`): the reverse (transposed) pair list, the
+# per-pair reaction buffer and the per-sphere worst overlap. Pairs are split over threads by
+# their owner sphere and every pair is written by exactly one thread, then each sphere gathers
+# its reactions in a fixed order, so any thread count gives the same bits (no shared
+# accumulators, no fixed number of chunks).
+PAIR_SLOTS = 6  #: per pair: force on the owner (3), torque on the partner (3)
 
-    ``p`` the :class:`Params`, ``t`` the time (it moves vibrating walls). ``sforce``/``storque``
-    (ns, 3) are overwritten: force on each sphere and torque about the sphere's own centre. Both
-    loops apply the same scalar pieces: :func:`point_velocity`, :func:`contact_law`,
-    :func:`arm_torque` and :func:`rolling_torque`. Returns a status (bit set) with details in ``info``:
-    ``info[0]`` sphere index, ``info[1]`` overlap / smaller radius.
+#: LLVM fast-math flags of the contact loop: fused multiply-add, ``x / y`` as ``x * (1 / y)``
+#: and no signed zeros, about 7 % of the loop. Not ``nnan``/``ninf`` (the guards must see NaN
+#: and inf) nor ``reassoc`` (keeps every sum in the written order). Deterministic: one compiled
+#: loop, whatever the thread count.
+FAST_MATH = {"contract", "arcp", "nsz"}
+
+
+@njit(cache=True, inline="always")
+def law_coefficients(p):
+    """Constants of the contact law, hoisted out of the pair loop.
+
+    Both laws take one form, ``k_n = A s``, ``k_t = B s``, ``g_n = C sqrt(s m*)``,
+    ``g_t = c_t g_n``, with ``s = sqrt(R* d)`` for Hertz (``A = 4/3 E*``, ``B = 8 G*``,
+    ``C = -2 sqrt(5/6) beta sqrt(2 E*)``, ``c_t = sqrt(S_t / S_n) = 2 sqrt(G*/E*)``) and
+    ``s = 1`` for the linear law (``A = k_n``, ``B = kt_ratio k_n``, ``C = -2 beta sqrt(k_n)``,
+    ``c_t = sqrt(kt_ratio)``): the same equations as the module docstring, rearranged.
+    Returns ``(hertz, A, B, C, c_t)`` with ``hertz`` a bool.
     """
+    if p.law == LAW_HERTZ:
+        return (True, (4.0 / 3.0) * p.e_star, 8.0 * p.g_star,
+                -1.8257418583505538 * p.beta * math.sqrt(2.0 * p.e_star),  # 2 sqrt(5/6)
+                2.0 * math.sqrt(p.g_star / p.e_star) if p.e_star > 0.0 else 0.0)
+    return (False, p.kn, p.kt_ratio * p.kn, -2.0 * p.beta * math.sqrt(p.kn), math.sqrt(p.kt_ratio))
+
+
+@njit(cache=True, inline="always", fastmath=FAST_MATH)
+def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, dt, hertz, A, B, C, ct, mu):
+    """One contact: force on sphere i from j (or a wall), updating the tangential spring.
+
+    ``d`` overlap (> 0), ``n`` unit normal from j to i, ``v`` velocity of i relative to j at
+    the contact point (:func:`point_velocity`), ``R``, ``m`` effective radius and mass,
+    ``hist[row]`` the spring, ``dt`` the step, ``(hertz, A, B, C, ct)`` from
+    :func:`law_coefficients`, ``mu`` the sliding friction of this pair (particles or wall).
+    Returns ``(Fn, Ftx, Fty, Ftz)``: normal magnitude along n and the tangential force
+    (Coulomb-capped).
+    """
+    s = math.sqrt(R * d) if hertz else 1.0
+    kn = A * s
+    kt = B * s
+    gn = C * math.sqrt(s * m)
+    gt = ct * gn
+    vn = vx * nx + vy * ny + vz * nz
+    # No clamp at zero: the dashpot may pull while the spheres separate, which is what makes the
+    # restitution of the linear law exactly e (a clamp raises it; Schwager & Poeschel, Phys.
+    # Rev. E 75 (2007) 051304). LIGGGHTS' default behaves the same way.
+    fn = kn * d - gn * vn
+    if mu <= 0.0:
+        hist[row, 0] = 0.0
+        hist[row, 1] = 0.0
+        hist[row, 2] = 0.0
+        return fn, 0.0, 0.0, 0.0
+    tx = vx - vn * nx
+    ty = vy - vn * ny
+    tz = vz - vn * nz
+    # keep the spring in the current tangent plane, with its length
+    hx, hy, hz = hist[row, 0], hist[row, 1], hist[row, 2]
+    hn = hx * nx + hy * ny + hz * nz
+    old2 = hx * hx + hy * hy + hz * hz
+    hx -= hn * nx
+    hy -= hn * ny
+    hz -= hn * nz
+    new2 = hx * hx + hy * hy + hz * hz
+    if new2 > 0.0:
+        sc = math.sqrt(old2 / new2)
+        hx *= sc
+        hy *= sc
+        hz *= sc
+    hx += tx * dt
+    hy += ty * dt
+    hz += tz * dt
+    fx = -kt * hx - gt * tx
+    fy = -kt * hy - gt * ty
+    fz = -kt * hz - gt * tz
+    ft2 = fx * fx + fy * fy + fz * fz
+    lim = mu * fn
+    # Coulomb: compare squares first, the square root only for sliding contacts
+    if ft2 > lim * lim or lim < 0.0:
+        ft = math.sqrt(ft2)
+        if ft > lim:
+            if ft > 0.0:
+                sc = lim / ft
+                fx *= sc
+                fy *= sc
+                fz *= sc
+            if kt > 0.0:
+                ik = 1.0 / kt
+                hx = -(fx + gt * tx) * ik
+                hy = -(fy + gt * ty) * ik
+                hz = -(fz + gt * tz) * ik
+    hist[row, 0] = hx
+    hist[row, 1] = hy
+    hist[row, 2] = hz
+    return fn, fx, fy, fz
+
+
+@njit(cache=True)
+def force_work(start, nbr):
+    """Work arrays of :func:`compute_forces` for one neighbour list, built once per list build.
+
+    Returns ``(rstart (ns+1,) int64, rpair (n_pairs,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
+    touch (n_pairs,) uint8, sov (ns,) float)``: the transpose of the CSR list
+    (``rpair[rstart[j]:rstart[j+1]]`` are the pairs whose partner is sphere ``j``, in
+    increasing pair order), the per-pair reaction buffer, whether each pair touched at the last
+    call (a pair apart whose rows are already zero is not written again), and the per-sphere
+    worst overlap. O(n_pairs) (a counting sort).
+    """
+    ns = start.size - 1
+    npairs = nbr.size
+    rstart = np.zeros(ns + 1, np.int64)
+    for q in range(npairs):
+        rstart[nbr[q] + 1] += 1
+    for j in range(ns):
+        rstart[j + 1] += rstart[j]
+    fill = rstart[:-1].copy()
+    rpair = np.empty(npairs, np.int64)
+    for q in range(npairs):  # q ascending: each sphere's reverse pairs come out in pair order
+        j = nbr[q]
+        rpair[fill[j]] = q
+        fill[j] += 1
+    # touch = 1 everywhere: the first call clears the rows of every pair not in contact
+    return rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns)
+
+
+@njit(cache=True, parallel=True, fastmath=FAST_MATH)
+def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, hist, work, walls, whist,
+                   p, t, sforce, storque, info):
+    """Contact forces on member spheres: pairs and walls, in parallel over spheres.
+
+    ``work`` the tuple :func:`force_work` made for this ``(start, nbr)``; ``p`` the
+    :class:`Params`, ``t`` the time (it moves vibrating walls). ``sforce``/``storque`` (ns, 3)
+    are overwritten: force on each sphere and torque about the sphere's own centre. Both loops
+    apply the same scalar pieces: :func:`point_velocity`, :func:`contact_law`,
+    :func:`arm_torque` and :func:`rolling_torque`. Returns a status (bit set) with details in
+    ``info``: ``info[0]`` sphere index, ``info[1]`` overlap / smaller radius.
+
+    Two passes, each parallel over spheres and each writing only its own rows: (1) every pair
+    under its owner sphere ``i`` (the list stores each pair once, under either sphere): the
+    force and torque on ``i`` summed in registers, the reaction on the partner ``j`` stored in
+    the pair's row of ``pbuf``; (2) every sphere adds the reactions of the pairs it is partner
+    of (the reverse list, in pair order) and its wall contacts. The summation order of every
+    sphere is fixed by the list alone, so the result does not depend on the thread count.
+    """
+    rstart, rpair, pbuf, touch, sov = work
     ns = srad.size
     L0, L1, L2 = p.lx, p.ly, p.lz
     p0, p1, p2 = p.per_x, p.per_y, p.per_z
     mu = p.mu
     muroll = p.mu_roll
-    maxov = p.max_overlap
-    buf_f = np.zeros((N_CHUNKS, ns, 3))
-    buf_t = np.zeros((N_CHUNKS, ns, 3))
-    worst = np.zeros(N_CHUNKS)
-    worst_i = np.full(N_CHUNKS, -1, np.int64)
-    bad = np.zeros(N_CHUNKS, np.int64)
-    chunk = (ns + N_CHUNKS - 1) // N_CHUNKS
-    for ch in prange(N_CHUNKS):
-        F = buf_f[ch]
-        T = buf_t[ch]
-        for i in range(ch * chunk, min(ns, (ch + 1) * chunk)):
-            ri = srad[i]
-            bi = sbody[i]
-            for q in range(start[i], start[i + 1]):
-                j = nbr[q]
-                rj = srad[j]
-                dx = _min_image(spos[i, 0] - spos[j, 0], L0, p0)
-                dy = _min_image(spos[i, 1] - spos[j, 1], L1, p1)
-                dz = _min_image(spos[i, 2] - spos[j, 2], L2, p2)
-                r2 = dx * dx + dy * dy + dz * dz
-                rs = ri + rj
-                if r2 >= rs * rs:
+    dt = p.dt
+    hertz, cA, cB, cC, ct = law_coefficients(p)
+    for i in prange(ns):
+        ri = srad[i]
+        bi = sbody[i]
+        xi, yi, zi = spos[i, 0], spos[i, 1], spos[i, 2]
+        aix, aiy, aiz = sarm[i, 0], sarm[i, 1], sarm[i, 2]
+        mi = bmass[bi]
+        fxi = fyi = fzi = 0.0
+        txi = tyi = tzi = 0.0
+        worst = 0.0
+        for q in range(start[i], start[i + 1]):
+            j = nbr[q]
+            rj = srad[j]
+            dx = _min_image(xi - spos[j, 0], L0, p0)
+            dy = _min_image(yi - spos[j, 1], L1, p1)
+            dz = _min_image(zi - spos[j, 2], L2, p2)
+            r2 = dx * dx + dy * dy + dz * dz
+            rs = ri + rj
+            if not (r2 < rs * rs):
+                # apart (about half the list): no square root, and no store unless the pair
+                # touched at the last call (stores, not arithmetic, dominate this branch)
+                if touch[q] != 0:
+                    touch[q] = 0
                     hist[q, 0] = 0.0
                     hist[q, 1] = 0.0
                     hist[q, 2] = 0.0
-                    continue
-                dist = math.sqrt(r2)
-                if dist <= 0.0:
-                    bad[ch] = 1
-                    worst_i[ch] = i
-                    continue
-                d = rs - dist
-                nx, ny, nz = dx / dist, dy / dist, dz / dist
-                ratio = d / rj  # rj <= ri by construction
-                if ratio > worst[ch]:
-                    worst[ch] = ratio
-                    worst_i[ch] = i
-                bj = sbody[j]
-                # contact point arms from each body's centre of mass
-                ai = ri - 0.5 * d
-                aj = rj - 0.5 * d
-                cix = sarm[i, 0] - ai * nx
-                ciy = sarm[i, 1] - ai * ny
-                ciz = sarm[i, 2] - ai * nz
-                cjx = sarm[j, 0] + aj * nx
-                cjy = sarm[j, 1] + aj * ny
-                cjz = sarm[j, 2] + aj * nz
-                uix, uiy, uiz = point_velocity(bvel, bomega, bi, cix, ciy, ciz)
-                ujx, ujy, ujz = point_velocity(bvel, bomega, bj, cjx, cjy, cjz)
-                R = ri * rj / rs
-                mi = bmass[bi]
-                mj = bmass[bj]
-                m = mi * mj / (mi + mj)
-                fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix - ujx, uiy - ujy, uiz - ujz, R, m,
-                                                hist, q, p, mu)
-                fx = fn * nx + ftx
-                fy = fn * ny + fty
-                fz = fn * nz + ftz
-                F[i, 0] += fx
-                F[i, 1] += fy
-                F[i, 2] += fz
-                F[j, 0] -= fx
-                F[j, 1] -= fy
-                F[j, 2] -= fz
-                # torque about each sphere's centre (arm_i = -ai n, arm_j = +aj n): only the
-                # tangential force has a moment about a member's own centre
-                mx, my, mz = arm_torque(ai, nx, ny, nz, ftx, fty, ftz)
-                T[i, 0] += mx
-                T[i, 1] += my
-                T[i, 2] += mz
-                mx, my, mz = arm_torque(aj, nx, ny, nz, ftx, fty, ftz)
-                T[j, 0] += mx
-                T[j, 1] += my
-                T[j, 2] += mz
-                if muroll > 0.0:
-                    mx, my, mz = rolling_torque(bomega[bi, 0] - bomega[bj, 0], bomega[bi, 1] - bomega[bj, 1],
-                                                bomega[bi, 2] - bomega[bj, 2], R, fn, muroll)
-                    T[i, 0] += mx
-                    T[i, 1] += my
-                    T[i, 2] += mz
-                    T[j, 0] -= mx
-                    T[j, 1] -= my
-                    T[j, 2] -= mz
-    # walls (each sphere touches few; serial and cheap)
-    F = buf_f[0]
-    T = buf_t[0]
+                    for k in range(PAIR_SLOTS):
+                        pbuf[q, k] = 0.0
+                continue
+            if touch[q] == 0:
+                touch[q] = 1
+            dist = math.sqrt(r2)
+            if dist <= 0.0:  # coincident centres: no normal; flagged below
+                worst = math.inf
+                for k in range(PAIR_SLOTS):
+                    pbuf[q, k] = 0.0
+                continue
+            d = rs - dist
+            inv = 1.0 / dist
+            nx, ny, nz = dx * inv, dy * inv, dz * inv
+            rmin = min(ri, rj)
+            if d > worst * rmin:  # a new worst overlap (rare): only then divide
+                worst = d / rmin
+            bj = sbody[j]
+            # contact point arms from each body's centre of mass
+            ai = ri - 0.5 * d
+            aj = rj - 0.5 * d
+            uix, uiy, uiz = point_velocity(bvel, bomega, bi, aix - ai * nx, aiy - ai * ny, aiz - ai * nz)
+            ujx, ujy, ujz = point_velocity(bvel, bomega, bj, sarm[j, 0] + aj * nx, sarm[j, 1] + aj * ny,
+                                           sarm[j, 2] + aj * nz)
+            R = ri * rj / rs
+            mj = bmass[bj]
+            m = mi * mj / (mi + mj)
+            fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix - ujx, uiy - ujy, uiz - ujz, R, m, hist, q,
+                                            dt, hertz, cA, cB, cC, ct, mu)
+            fx = fn * nx + ftx
+            fy = fn * ny + fty
+            fz = fn * nz + ftz
+            fxi += fx
+            fyi += fy
+            fzi += fz
+            # torque about each sphere's centre (arm_i = -ai n, arm_j = +aj n): only the
+            # tangential force has a moment about a member's own centre
+            mx, my, mz = arm_torque(ai, nx, ny, nz, ftx, fty, ftz)
+            txi += mx
+            tyi += my
+            tzi += mz
+            jx, jy, jz = arm_torque(aj, nx, ny, nz, ftx, fty, ftz)
+            if muroll > 0.0:
+                mx, my, mz = rolling_torque(bomega[bi, 0] - bomega[bj, 0], bomega[bi, 1] - bomega[bj, 1],
+                                            bomega[bi, 2] - bomega[bj, 2], R, fn, muroll)
+                txi += mx
+                tyi += my
+                tzi += mz
+                jx -= mx
+                jy -= my
+                jz -= mz
+            pbuf[q, 0] = fx
+            pbuf[q, 1] = fy
+            pbuf[q, 2] = fz
+            pbuf[q, 3] = jx
+            pbuf[q, 4] = jy
+            pbuf[q, 5] = jz
+        sforce[i, 0] = fxi
+        sforce[i, 1] = fyi
+        sforce[i, 2] = fzi
+        storque[i, 0] = txi
+        storque[i, 1] = tyi
+        storque[i, 2] = tzi
+        sov[i] = worst
+    # pass 2: reactions from the reverse list, then walls (each sphere touches few)
     nw = walls.shape[0]
     amp = p.vib_amp
     om = p.vib_omega
@@ -344,9 +412,20 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
     wz = amp * math.sin(ph)
     wvz = amp * om * math.cos(ph)
     muw = p.mu_wall
-    for i in range(ns):
+    for i in prange(ns):
+        fxi, fyi, fzi = sforce[i, 0], sforce[i, 1], sforce[i, 2]
+        txi, tyi, tzi = storque[i, 0], storque[i, 1], storque[i, 2]
+        for k in range(rstart[i], rstart[i + 1]):
+            q = rpair[k]
+            fxi -= pbuf[q, 0]
+            fyi -= pbuf[q, 1]
+            fzi -= pbuf[q, 2]
+            txi += pbuf[q, 3]
+            tyi += pbuf[q, 4]
+            tzi += pbuf[q, 5]
         ri = srad[i]
         bi = sbody[i]
+        worst = sov[i]
         for w in range(nw):
             if walls[w, 0] == W_PLANE:
                 nx, ny, nz = walls[w, 4], walls[w, 5], walls[w, 6]
@@ -372,9 +451,8 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
                 whist[row, 2] = 0.0
                 continue
             ratio = d / ri
-            if ratio > worst[0]:
-                worst[0] = ratio
-                worst_i[0] = i
+            if ratio > worst:
+                worst = ratio
             a = ri - 0.5 * d
             cx = sarm[i, 0] - a * nx
             cy = sarm[i, 1] - a * ny
@@ -382,46 +460,50 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
             # the wall: a body of infinite mass that translates along z at wvz and does not spin
             uix, uiy, uiz = point_velocity(bvel, bomega, bi, cx, cy, cz)
             fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix, uiy, uiz - wvz, R, bmass[bi], whist, row,
-                                            p, muw)
+                                            dt, hertz, cA, cB, cC, ct, muw)
             fx = fn * nx + ftx
             fy = fn * ny + fty
             fz = fn * nz + ftz
-            F[i, 0] += fx
-            F[i, 1] += fy
-            F[i, 2] += fz
-            # n x (Fn n) is zero but for round-off; the wall loop has always taken the moment of
-            # the whole force, and keeps doing so to keep its results bit for bit
+            fxi += fx
+            fyi += fy
+            fzi += fz
+            # n x (Fn n) is zero but for round-off; the wall loop takes the moment of the whole
+            # force, as it always has
             mx, my, mz = arm_torque(a, nx, ny, nz, fx, fy, fz)
-            T[i, 0] += mx
-            T[i, 1] += my
-            T[i, 2] += mz
+            txi += mx
+            tyi += my
+            tzi += mz
             if muroll > 0.0:
                 mx, my, mz = rolling_torque(bomega[bi, 0], bomega[bi, 1], bomega[bi, 2], R, fn, muroll)
-                T[i, 0] += mx
-                T[i, 1] += my
-                T[i, 2] += mz
-    # reduce the chunk buffers in a fixed order (reproducible whatever the thread count)
-    for i in prange(ns):
-        for a in range(3):
-            f = 0.0
-            tq = 0.0
-            for ch in range(N_CHUNKS):
-                f += buf_f[ch, i, a]
-                tq += buf_t[ch, i, a]
-            sforce[i, a] = f
-            storque[i, a] = tq
+                txi += mx
+                tyi += my
+                tzi += mz
+        sforce[i, 0] = fxi
+        sforce[i, 1] = fyi
+        sforce[i, 2] = fzi
+        storque[i, 0] = txi
+        storque[i, 1] = tyi
+        storque[i, 2] = tzi
+        sov[i] = worst
+    # the worst overlap, scanned in sphere order (the first sphere wins a tie: reproducible)
     status = ST_OK
     wmax = 0.0
-    for ch in range(N_CHUNKS):
-        if bad[ch] != 0:
-            status |= ST_NONFINITE
-            info[0] = worst_i[ch]
-        if worst[ch] > wmax:
-            wmax = worst[ch]
-            if wmax > maxov:
-                info[0] = worst_i[ch]
+    imax = -1
+    for i in range(ns):
+        if sov[i] > wmax:
+            wmax = sov[i]
+            imax = i
+    if wmax == math.inf:  # coincident centres
+        status |= ST_NONFINITE
+        info[0] = imax
+        wmax = 0.0
+        for i in range(ns):
+            if sov[i] > wmax and sov[i] < math.inf:
+                wmax = sov[i]
+    elif wmax > p.max_overlap:
+        info[0] = imax
     info[1] = wmax
-    if wmax > maxov:
+    if wmax > p.max_overlap:
         status |= ST_OVERLAP
     return status
 
@@ -546,6 +628,7 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
     step = 0
     inv_m = 1.0 / bmass
     inv_i = 1.0 / binertia[:, 0]
+    work = force_work(start, nbr)
     for step in range(n_steps):
         # kick (half) and drift
         for b in range(nb):
@@ -580,13 +663,14 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
                 dmax2 = d2
         if math.sqrt(dmax2) > 0.5 * skin:
             start, nbr, hist = build_neighbours(spos, srad, sbody, p, start, nbr, hist)
+            work = force_work(start, nbr)
             for s in range(ns):
                 ref[s, 0] = spos[s, 0]
                 ref[s, 1] = spos[s, 1]
                 ref[s, 2] = spos[s, 2]
             rebuilds += 1
         t += dt
-        st = compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, hist, walls,
+        st = compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, hist, work, walls,
                             whist, p, t, sforce, storque, info)
         body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque)
         # kick (half), damping, checks

@@ -3,13 +3,23 @@
 Pure ``@njit(cache=True)`` functions over flat arrays in SI units, called by
 :mod:`meltcast.dem.kernels` (inside the time loop, when some sphere has moved more than half the
 skin) and by :mod:`meltcast.dem.engine` (the first build). The list is CSR by sphere: ``start``
-``(ns + 1,) int64``, ``nbr`` ``(n_pairs,) int64`` (every pair once, under one of its two
-spheres, neighbours of a sphere in increasing index order), and the tangential-spring history
-``hist`` ``(n_pairs, 3) float64``, carried over from the previous list for pairs present in both.
+``(ns + 1,) int64``, ``nbr`` ``(n_pairs,) int64`` (every pair once, under the larger of its two
+spheres, ties under the lower index; neighbours of a sphere in increasing index order), and the
+tangential-spring history ``hist`` ``(n_pairs, 3) float64``, carried over from the previous list
+for pairs present in both. The force loop relies on the owner being the larger sphere (its
+overlap guard divides by the partner's radius).
 
-Neighbours: a Verlet list with skin. To stay O(N) for wide size distributions the build uses one
-cell grid sized by the *smallest* spheres and lets each sphere look only for neighbours no larger
-than itself, within ``2 r_i + skin``: fines search a few cells, the few coarse spheres search more.
+Neighbours: a Verlet list with skin, found on a multi-level cell grid (Ogarko & Luding, Comput.
+Phys. Commun. 183 (2012) 931) so that the build stays O(N) at any size ratio. Spheres are binned
+into levels by radius (level ``k`` holds radii in ``[r_min 2^k, r_min 2^(k+1))``, empty levels
+dropped); each level has its own grid with cells at least ``2 r_max(level) + skin`` wide. A
+sphere searches its own level and every coarser one, each in the few cells that overlap the box
+of half-width ``r_i + r_max(level) + skin`` around it (2-3 cells per axis), so a pair between
+levels is found once, by its smaller sphere, and a coarse sphere never scans the fine grid. A
+pair found from the fine side is then filed under the coarse sphere (its owner), so the list is
+the same as a plain search would give. The candidates of a cell are read from copies of the
+positions, radii and bodies in cell order (contiguous in memory). The whole build is serial and
+visits spheres in index order: the list does not depend on the number of threads.
 """
 
 from __future__ import annotations
@@ -18,6 +28,10 @@ import math
 
 import numpy as np
 from numba import njit
+
+#: Radius ratio between the levels of the grid (2: Ogarko & Luding's choice, as in
+#: :func:`meltcast.dem.insert.insert_random`).
+LEVEL_RATIO = 2.0
 
 
 @njit(cache=True, inline="always")
@@ -35,113 +49,116 @@ def _min_image(dx, L, per):
     return dx
 
 
+@njit(cache=True, inline="always")
+def _cell_range(x, reach, lo, hc, n, per):
+    """First and last cell (unwrapped along periodic axes) of one axis that overlap
+    ``[x - reach, x + reach]``; ``first > last`` when none does."""
+    a0 = int(math.floor((x - reach - lo) / hc))
+    a1 = int(math.floor((x + reach - lo) / hc))
+    if per != 0.0:
+        if a1 - a0 + 1 >= n:  # the box covers the whole period: each cell once
+            return 0, n - 1
+        return a0, a1
+    return max(a0, 0), min(a1, n - 1)
 
-@njit(cache=True)
-def _neighbour_pass(fill, spos, srad, sbody, skin, L, per, lo, ncell, hcell, cidx, cstart, order,
-                    counts, start, nbr):
-    """One sweep of the list build: count pairs per sphere, or (``fill``) write them."""
-    ns = srad.size
-    lo_c = np.empty(3, np.int64)
-    hi_c = np.empty(3, np.int64)
-    kk = np.empty(3, np.int64)
-    for i in range(ns):
-        ri = srad[i]
-        reach = 2.0 * ri + skin
-        bi = sbody[i]
-        for a in range(3):
-            k = int(math.ceil(reach / hcell[a]))
-            kk[a] = k
-            if per[a] != 0.0 and 2 * k + 1 >= ncell[a]:
-                lo_c[a] = 0
-                hi_c[a] = ncell[a] - 1
-            elif per[a] != 0.0:
-                lo_c[a] = cidx[i, a] - k
-                hi_c[a] = cidx[i, a] + k
-            else:
-                lo_c[a] = max(0, cidx[i, a] - k)
-                hi_c[a] = min(ncell[a] - 1, cidx[i, a] + k)
-        n_found = 0
-        w = start[i]
-        for cx in range(lo_c[0], hi_c[0] + 1):
-            ccx = cx % ncell[0]
-            for cy in range(lo_c[1], hi_c[1] + 1):
-                ccy = cy % ncell[1]
-                for cz in range(lo_c[2], hi_c[2] + 1):
-                    ccz = cz % ncell[2]
-                    c = (ccx * ncell[1] + ccy) * ncell[2] + ccz
-                    for q in range(cstart[c], cstart[c + 1]):
-                        j = order[q]
-                        rj = srad[j]
-                        if rj > ri or (rj == ri and j <= i) or sbody[j] == bi:
-                            continue
-                        dx = _min_image(spos[i, 0] - spos[j, 0], L[0], per[0])
-                        dy = _min_image(spos[i, 1] - spos[j, 1], L[1], per[1])
-                        dz = _min_image(spos[i, 2] - spos[j, 2], L[2], per[2])
-                        cut = ri + rj + skin
-                        if dx * dx + dy * dy + dz * dz < cut * cut:
-                            if fill:
-                                nbr[w] = j
-                                w += 1
-                            else:
-                                n_found += 1
-        if not fill:
-            counts[i] = n_found
+
+@njit(cache=True, inline="always")
+def _wrap(c, n):
+    """Cell index ``c`` (at most one period out of range) brought into ``[0, n)``; cheaper than
+    an integer modulo in the innermost loop."""
+    if c < 0:
+        return c + n
+    if c >= n:
+        return c - n
+    return c
 
 
 @njit(cache=True)
-def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
-    """Verlet list (CSR by sphere) of pairs closer than ``r_i + r_j + skin``.
-
-    Each pair is stored once, under the larger sphere (ties: the lower index), and pairs inside
-    one body are skipped. Tangential springs of pairs present in the old list are carried over.
-    Returns ``(start (ns+1,), nbr (np,), hist (np, 3))``.
-    """
+def _grid(spos, srad, sbody, skin, L, per):
+    """Levels and their cell grids: per-sphere level and wrapped coordinates, per-level largest
+    radius, cell counts and widths, the grids' common origin, and every sphere's cell (CSR
+    ``cstart`` over all levels' cells, spheres of a cell in increasing index order)."""
     ns = srad.size
-    skin = p.skin
     rmin = srad.min()
-    L = np.array([p.lx, p.ly, p.lz])
-    per = np.array([p.per_x, p.per_y, p.per_z])
-    h = 2.0 * rmin + skin
-    lo = np.empty(3)
-    ncell = np.empty(3, np.int64)
-    hcell = np.empty(3)
+    # level of each sphere, compacted to the levels present (finest = 0)
+    raw = np.empty(ns, np.int64)
+    top = 0
+    inv_log = 1.0 / math.log(LEVEL_RATIO)
+    for s in range(ns):
+        k = int(math.floor(math.log(srad[s] / rmin) * inv_log))
+        k = min(max(k, 0), 62)
+        raw[s] = k
+        top = max(top, k)
+    remap = np.full(top + 1, -1, np.int64)
+    for s in range(ns):
+        remap[raw[s]] = 0
+    n_lev = 0
+    for k in range(top + 1):
+        if remap[k] == 0:
+            remap[k] = n_lev
+            n_lev += 1
+    lev = np.empty(ns, np.int64)
+    rlev = np.zeros(n_lev)
+    cnt = np.zeros(n_lev, np.int64)
+    for s in range(ns):
+        l = remap[raw[s]]
+        lev[s] = l
+        cnt[l] += 1
+        if srad[s] > rlev[l]:
+            rlev[l] = srad[s]
+    # coordinates in the cell frame (periodic axes wrapped into [0, L))
+    xw = np.empty((ns, 3))
+    lo = np.zeros(3)
+    hi = np.zeros(3)
     for a in range(3):
         if per[a] != 0.0:
-            n = max(1, int(L[a] // h))
-            ncell[a] = n
-            hcell[a] = L[a] / n
-            lo[a] = 0.0
+            for s in range(ns):
+                x = spos[s, a]
+                xw[s, a] = x - L[a] * math.floor(x / L[a])
+            hi[a] = L[a]
         else:
-            mn = spos[:, a].min()
-            mx = spos[:, a].max()
-            lo[a] = mn - 1e-9
-            n = max(1, int((mx - mn) // h) + 1)
-            ncell[a] = n
-            hcell[a] = h
-    total = ncell[0] * ncell[1] * ncell[2]
-    while total > 16_000_000:  # a huge domain of tiny spheres: coarser cells, same result
-        for a in range(3):
-            hcell[a] *= 1.5
-            if per[a] != 0.0:
-                ncell[a] = max(1, int(L[a] // hcell[a]))
-                hcell[a] = L[a] / ncell[a]
-            else:
-                ncell[a] = max(1, int((spos[:, a].max() - lo[a]) // hcell[a]) + 1)
-        total = ncell[0] * ncell[1] * ncell[2]
-    cidx = np.empty((ns, 3), np.int64)
+            mn = spos[0, a]
+            mx = spos[0, a]
+            for s in range(ns):
+                x = spos[s, a]
+                xw[s, a] = x
+                mn = min(mn, x)
+                mx = max(mx, x)
+            lo[a] = mn - 1e-9 * max(1.0, abs(mn))
+            hi[a] = mx
+    ncell = np.empty((n_lev, 3), np.int64)
+    hcell = np.empty((n_lev, 3))
+    coff = np.zeros(n_lev + 1, np.int64)
+    for l in range(n_lev):
+        h = 2.0 * rlev[l] + skin
+        # a level of few spheres in a large domain gets coarser cells: memory O(N), same list
+        cap = 4 * cnt[l] + 64
+        while True:
+            tot = 1
+            for a in range(3):
+                if per[a] != 0.0:
+                    n = max(1, int(L[a] // h))
+                    hcell[l, a] = L[a] / n
+                else:
+                    n = max(1, int((hi[a] - lo[a]) // h) + 1)
+                    hcell[l, a] = h
+                ncell[l, a] = n
+                tot *= n
+            if tot <= cap:
+                break
+            h *= 1.1
+        coff[l + 1] = coff[l] + tot
+    # counting sort of the spheres by (level, cell); stable, so a cell lists them by index
     flat = np.empty(ns, np.int64)
     for s in range(ns):
+        l = lev[s]
+        c = 0
         for a in range(3):
-            x = spos[s, a]
-            if per[a] != 0.0:
-                x = x - L[a] * math.floor(x / L[a])
-            c = int((x - lo[a]) / hcell[a])
-            if c < 0:
-                c = 0
-            if c >= ncell[a]:
-                c = ncell[a] - 1
-            cidx[s, a] = c
-        flat[s] = (cidx[s, 0] * ncell[1] + cidx[s, 1]) * ncell[2] + cidx[s, 2]
+            k = int((xw[s, a] - lo[a]) / hcell[l, a])
+            k = min(max(k, 0), ncell[l, a] - 1)
+            c = c * ncell[l, a] + k
+        flat[s] = coff[l] + c
+    total = coff[n_lev]
     cstart = np.zeros(total + 1, np.int64)
     for s in range(ns):
         cstart[flat[s] + 1] += 1
@@ -152,16 +169,139 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     for s in range(ns):
         order[fill[flat[s]]] = s
         fill[flat[s]] += 1
-    counts = np.zeros(ns, np.int64)
+    # the spheres' data in cell order: a cell's candidates are contiguous in memory
+    cpos = np.empty((ns, 3))
+    crad = np.empty(ns)
+    cbody = np.empty(ns, np.int64)
+    for q in range(ns):
+        s = order[q]
+        cpos[q, 0] = spos[s, 0]
+        cpos[q, 1] = spos[s, 1]
+        cpos[q, 2] = spos[s, 2]
+        crad[q] = srad[s]
+        cbody[q] = sbody[s]
+    return lev, xw, lo, rlev, ncell, hcell, coff, cstart, order, cpos, crad, cbody
+
+
+@njit(cache=True)
+def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart, order,
+            cpos, crad, cbody, cap):
+    """The search sweep: every pair once as ``(owner, partner)``, in a buffer of ``cap`` rows
+    grown by doubling. Spheres are visited in index order, so the buffer is the same on every
+    run. Returns ``(owner, partner, n_pairs)``."""
+    ns = srad.size
+    n_lev = rlev.size
+    lo_c = np.empty(3, np.int64)
+    hi_c = np.empty(3, np.int64)
+    own = np.empty(cap, np.int64)
+    prt = np.empty(cap, np.int64)
+    n = 0
+    for i in range(ns):
+        ri = srad[i]
+        bi = sbody[i]
+        li = lev[i]
+        xi0, xi1, xi2 = spos[i, 0], spos[i, 1], spos[i, 2]
+        for m in range(li, n_lev):
+            # half-width of the search box: the largest partner on level m; the factor keeps a
+            # pair exactly at the cut-off inside despite rounding of the cell coordinates
+            reach = (ri + rlev[m] + skin) * (1.0 + 1e-9)
+            for a in range(3):
+                lo_c[a], hi_c[a] = _cell_range(xw[i, a], reach, lo[a], hcell[m, a], ncell[m, a], per[a])
+            n1 = ncell[m, 1]
+            n2 = ncell[m, 2]
+            base = coff[m]
+            same = m == li
+            n0 = ncell[m, 0]
+            for cx in range(lo_c[0], hi_c[0] + 1):
+                ccx = _wrap(cx, n0)
+                for cy in range(lo_c[1], hi_c[1] + 1):
+                    row = base + (ccx * n1 + _wrap(cy, n1)) * n2
+                    for cz in range(lo_c[2], hi_c[2] + 1):
+                        c = row + _wrap(cz, n2)
+                        for q in range(cstart[c], cstart[c + 1]):
+                            j = order[q]
+                            rj = crad[q]
+                            # on its own level a sphere files the pairs it owns (partner smaller,
+                            # or equal and of higher index); every coarser partner owns the pair
+                            if same and (rj > ri or (rj == ri and j <= i)):
+                                continue
+                            if cbody[q] == bi:
+                                continue
+                            dx = _min_image(xi0 - cpos[q, 0], L[0], per[0])
+                            dy = _min_image(xi1 - cpos[q, 1], L[1], per[1])
+                            dz = _min_image(xi2 - cpos[q, 2], L[2], per[2])
+                            cut = ri + rj + skin
+                            if dx * dx + dy * dy + dz * dz < cut * cut:
+                                if n == own.size:
+                                    own2 = np.empty(2 * n, np.int64)
+                                    prt2 = np.empty(2 * n, np.int64)
+                                    own2[:n] = own
+                                    prt2[:n] = prt
+                                    own = own2
+                                    prt = prt2
+                                if same:
+                                    own[n] = i
+                                    prt[n] = j
+                                else:
+                                    own[n] = j
+                                    prt[n] = i
+                                n += 1
+    return own, prt, n
+
+
+@njit(cache=True)
+def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
+    """Verlet list (CSR by sphere) of pairs closer than ``r_i + r_j + skin``.
+
+    Parameters
+    ----------
+    spos : (ns, 3) float
+        Sphere centres, m (periodic axes need not be wrapped).
+    srad : (ns,) float
+        Radii, m.
+    sbody : (ns,) int64
+        Body of each sphere; spheres of one body never pair.
+    p : Params
+        Reads ``skin``, ``lx, ly, lz`` and ``per_x, per_y, per_z`` (minimum image on periodic
+        axes).
+    old_start, old_nbr, old_hist : CSR arrays
+        The previous list; springs of pairs present in both are carried over (pass a
+        ``start`` of another length than ``ns + 1`` for none).
+
+    Returns
+    -------
+    start : (ns + 1,) int64
+    nbr : (n_pairs,) int64
+        Each pair once, under the larger sphere (ties: the lower index), rows in increasing
+        index order.
+    hist : (n_pairs, 3) float
+        Tangential springs, m.
+
+    Method: the multi-level grid of the module docstring; one search sweep collects the pairs
+    as (owner, partner) (its buffer sized from the old list), a counting sort by owner makes the
+    CSR, then each row is sorted and merged with the old row.
+    """
+    ns = srad.size
+    if ns == 0:
+        return np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
+    skin = p.skin
+    L = np.array([p.lx, p.ly, p.lz])
+    per = np.array([p.per_x, p.per_y, p.per_z])
+    lev, xw, lo, rlev, ncell, hcell, coff, cstart, order, cpos, crad, cbody = _grid(spos, srad, sbody, skin, L, per)
+    own, prt, n = _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart,
+                          order, cpos, crad, cbody, old_nbr.size + old_nbr.size // 4 + ns + 16)
+    # CSR by owner (counting sort: stable, so a row keeps the order pairs were found in)
     start = np.zeros(ns + 1, np.int64)
-    dummy = np.empty(0, np.int64)
-    _neighbour_pass(False, spos, srad, sbody, skin, L, per, lo, ncell, hcell, cidx, cstart, order,
-                    counts, start, dummy)
+    for k in range(n):
+        start[own[k] + 1] += 1
     for s in range(ns):
-        start[s + 1] = start[s] + counts[s]
-    nbr = np.empty(start[ns], np.int64)
-    _neighbour_pass(True, spos, srad, sbody, skin, L, per, lo, ncell, hcell, cidx, cstart, order,
-                    counts, start, nbr)
+        start[s + 1] += start[s]
+    wpos = start[:-1].copy()
+    nbr = np.empty(n, np.int64)
+    for k in range(n):
+        o = own[k]
+        nbr[wpos[o]] = prt[k]
+        wpos[o] += 1
     hist = np.zeros((nbr.size, 3))
     carry = old_start.size == ns + 1
     for i in range(ns):

@@ -41,6 +41,18 @@ of the highest sphere top. In a fully periodic cube both equal the total solid f
 with no core region (thinner than twice the margin) has ``phi_core`` NaN and says so in
 :attr:`PackResult.warnings` (JSON: ``phi_core`` null beside a ``warnings`` list).
 
+Checkpoints
+-----------
+``checkpoint=FILE`` (``meltcast pack --checkpoint FILE``) makes a long run survive a kill: the
+whole state (the engine's arrays, contact and wall history, neighbour list, clock, and the
+protocol's stage as a :class:`Protocol` keeps it) is written atomically every
+``checkpoint_every`` seconds of wall time, when a Ctrl-C ends the run, and at the end (marked
+done). The same call with the same settings resumes from it and gives the result an
+uninterrupted run gives, bit for bit (``wall_s`` counts the time of every part). Once a run has
+finished, the same call again returns its result from the checkpoint's final state without
+stepping (delete the file to run afresh). A checkpoint of other settings or other code is
+refused in one line; only ``threads`` may change. See :mod:`meltcast.dem.checkpoint`.
+
 Threads
 -------
 A run uses one Numba thread unless ``threads`` asks for more, and gives the caller's thread
@@ -65,15 +77,19 @@ from meltcast._version import code_version
 from meltcast.errors import MeltcastError
 from meltcast.materials import HMX_CLASSES, Blend
 from meltcast.paths import writable_file
+from meltcast.dem.checkpoint import DEFAULT_EVERY_S
 from meltcast.dem.engine import G_EARTH, Container, Material, Simulation, UnstableSimulationError
 from meltcast.dem.measure import PackingMeasurement, measure_packing
 
 __all__ = ["pack", "run_pack", "PackResult", "SceneSettings", "ContactSettings", "RunSettings",
-           "PROTOCOLS", "CONTAINERS", "check_save_path", "clump_template", "measure_packing"]
+           "Protocol", "PROTOCOLS", "CONTAINERS", "check_save_path", "clump_template", "measure_packing"]
 
 PROTOCOLS = V.PROTOCOLS
 CONTAINERS = V.CONTAINERS
 SAVE_FORMATS = (".npz", ".vtk", ".xyz")
+
+#: Default wall time between two checkpoints of a run, s (see "Checkpoints").
+DEFAULT_CHECKPOINT_EVERY_S = DEFAULT_EVERY_S
 
 #: The scene-level measurement under its former name here (kept for callers and benchmarks).
 measure = measure_packing
@@ -335,6 +351,10 @@ class PackResult:
     history: list = field(default_factory=list, repr=False)
     version: str = ""
     warnings: list = field(default_factory=list)
+    #: With a checkpoint: its ``path``, ``resumed_step`` (None: a fresh run), ``was_done`` (the
+    #: run had finished before) and ``written`` (checkpoints this call wrote). Not part of the
+    #: result (:meth:`to_dict`): a resumed run's result equals an uninterrupted one's.
+    checkpoint: dict = field(default_factory=dict, repr=False)
 
     def to_dict(self, with_particles: bool = False) -> dict:
         """JSON-ready dict; values that are not finite (``phi_core`` without a core) are None."""
@@ -551,22 +571,32 @@ def build_simulation(bodies: Bodies, pos, radii, contact: ContactSettings, run: 
 # --------------------------------------------------------------------------------------------
 # Step 4: simulate
 # --------------------------------------------------------------------------------------------
-def simulate(sim: Simulation, run: RunSettings, *, quiet: bool = True) -> tuple[list, int]:
-    """Run the protocol on ``sim``; returns (history, number of taps)."""
-    history: list = []
-    n_taps = 0
+def simulate(sim: Simulation, run: RunSettings, *, quiet: bool = True, protocol: "Protocol | None" = None,
+             checkpoint=None, rng_state: dict | None = None) -> tuple[list, int]:
+    """Run the protocol on ``sim``; returns (history, number of taps).
+
+    ``protocol`` is a :class:`Protocol` to continue (from a checkpoint; default: a fresh one).
+    With a :class:`~meltcast.dem.checkpoint.Checkpointer` the state is written whenever its
+    interval has passed (between two kernel runs of the protocol), when a Ctrl-C ends the run
+    (then re-raised), and at the end with ``done`` set; ``rng_state`` goes into the file.
+    """
+    proto = protocol if protocol is not None else Protocol(sim, run)
+
+    def save(done):
+        checkpoint.write(sim, stage=proto.state, history=proto.history, rng_state=rng_state, done=done)
+
     with progress.bar(None, f"{run.protocol} {sim.n_particles} particles", quiet=quiet, unit="steps") as pb:
-        if run.protocol == "compress":
-            _compress(sim, pb, jam_overlap=run.jam_overlap, max_steps=run.max_steps, history=history)
-        else:
-            _pour(sim, pb, ke_ratio=run.ke_ratio, t_min=run.t_min, t_max=run.t_max, max_steps=run.max_steps,
-                  history=history)
-            if run.protocol == "tap":
-                n_taps = _tap(sim, pb, sim.container, intensity=run.tap_intensity, frequency=run.tap_frequency,
-                              tol=run.tap_tol, window=run.tap_window, max_taps=run.max_taps,
-                              ke_ratio=run.ke_ratio, max_steps=run.max_steps, history=history,
-                              margin=run.core_margin)
-    return history, n_taps
+        try:
+            while not proto.step(pb):
+                if checkpoint is not None and checkpoint.due():
+                    save(False)
+        except KeyboardInterrupt:
+            if checkpoint is not None and proto.consistent:
+                save(False)  # the steps done so far are kept; the same command continues them
+            raise
+    if checkpoint is not None and not (checkpoint.loaded or {}).get("done"):
+        save(True)
+    return proto.history, int(proto.state["n_taps"])
 
 
 # --------------------------------------------------------------------------------------------
@@ -580,22 +610,56 @@ def current_threads() -> int:
 
 
 def run_pack(scene: SceneSettings, contact: ContactSettings | None = None, run: RunSettings | None = None,
-             *, quiet: bool = True) -> PackResult:
-    """Run one DEM packing from its settings and measure it (see the module docstring)."""
+             *, quiet: bool = True, checkpoint=None,
+             checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S) -> PackResult:
+    """Run one DEM packing from its settings and measure it (see the module docstring).
+
+    Parameters
+    ----------
+    checkpoint : str or os.PathLike, optional
+        Checkpoint file (see the module docstring's "Checkpoints"): written every
+        ``checkpoint_every`` seconds of wall time (0: between every two kernel runs of the
+        protocol), on Ctrl-C and at the end; if it exists, the run resumes from it, and a
+        finished run's checkpoint gives its result again without stepping. Checked before
+        any work: a damaged file, one from other code or other settings is refused (one line).
+    checkpoint_every : float
+        Seconds, >= 0 (default 300).
+    """
     import numba
 
     contact = contact if contact is not None else ContactSettings()
     run = run if run is not None else RunSettings()
     scene, contact, run = settings_from_keywords(scene, contact, run)  # the combined checks
+    ckpt = None
+    if checkpoint is not None:
+        from meltcast.dem.checkpoint import Checkpointer, settings_identity
+
+        ckpt = Checkpointer(checkpoint, checkpoint_every, settings_identity(scene, contact, run))
     before = numba.get_num_threads()
     numba.set_num_threads(run.threads or 1)
     try:
-        return _run(scene, contact, run, quiet)
+        return _run(scene, contact, run, quiet, ckpt)
     finally:
         numba.set_num_threads(before)  # the caller's thread count, whatever happened
 
 
-def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet: bool) -> PackResult:
+def _resume(sim: Simulation, run: RunSettings, ckpt, rng_state: dict) -> "Protocol | None":
+    """The protocol to continue from ``ckpt``'s state, loaded into ``sim`` (None: a fresh run)."""
+    if ckpt is None or ckpt.loaded is None:
+        return None
+    h = ckpt.loaded
+    # The scene is rebuilt from the seed; the random stream's end state and the body order say
+    # it is the checkpoint's scene (other code would have been refused already: this is the
+    # last line of defence before positions are overwritten).
+    order = ckpt.arrays.get("order")
+    if h["rng"] != rng_state or order is None or not np.array_equal(order, sim.order):
+        raise MeltcastError(f"checkpoint {str(ckpt.path)!r}: the scene rebuilt from its settings is not the "
+                            "checkpoint's (random stream or particle order differ); delete it to run afresh")
+    sim.load_state(ckpt.arrays)
+    return Protocol(sim, run, state=h["stage"], history=h["history"])
+
+
+def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet: bool, ckpt=None) -> PackResult:
     rng = np.random.default_rng(run.seed)  # one stream, drawn in this order: sizes, insertion, orientations
     diam, cls_idx, draw_info = draw_sizes(scene, rng)
     bodies = build_bodies(scene, diam, cls_idx)
@@ -605,7 +669,14 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
     radii = 0.5 * diam
     sim = build_simulation(bodies, pos, radii, contact, run, cont, rng)
     cls_idx = cls_idx[sim.order]
-    history, n_taps = simulate(sim, run, quiet=quiet)
+    # no random number is drawn after this point: the checkpoint records where the stream ended
+    rng_state = json.loads(json.dumps(rng.bit_generator.state))
+    proto = _resume(sim, run, ckpt, rng_state)
+    ck_info = {} if ckpt is None else {"path": str(ckpt.path), "resumed_step": None if proto is None else sim.steps,
+                                       "was_done": bool(proto is not None and proto.done)}
+    history, n_taps = simulate(sim, run, quiet=quiet, protocol=proto, checkpoint=ckpt, rng_state=rng_state)
+    if ckpt is not None:
+        ck_info["written"] = ckpt.written
     pos_out = sim.pos.copy()
     rad_out = _body_radii(sim)
     if bodies.shapes is not None:
@@ -635,11 +706,12 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
         psteps_per_s=radii.size * sim.steps / wall if wall > 0 else float("nan"),
         protocol=run.protocol, seed=run.seed, settings=settings, positions=pos_out, radii=rad_out,
         class_index=cls_idx, z_surf=m.z_surf, n_taps=n_taps, history=history, version=code_version(),
-        warnings=warnings)
+        warnings=warnings, checkpoint=ck_info)
 
 
 def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None = None,
-         run: RunSettings | None = None, quiet: bool = True, **kw) -> PackResult:
+         run: RunSettings | None = None, quiet: bool = True, checkpoint=None,
+         checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, **kw) -> PackResult:
     """Run one DEM packing and measure it: a keyword front end to :func:`run_pack`.
 
     Every keyword is a field of :class:`SceneSettings` (``mono_mm``, ``blend``,
@@ -654,6 +726,7 @@ def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None 
     override the fields of settings objects given as ``scene``, ``contact`` or ``run``.
 
     ``threads`` defaults to one Numba thread; the caller's thread count is restored afterwards.
+    ``checkpoint`` and ``checkpoint_every``: see :func:`run_pack`.
 
     Examples
     --------
@@ -661,7 +734,7 @@ def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None 
     >>> r.phi_core, r.warnings  # doctest: +SKIP
     """
     scene, contact, run = settings_from_keywords(scene, contact, run, **kw)
-    return run_pack(scene, contact, run, quiet=quiet)
+    return run_pack(scene, contact, run, quiet=quiet, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
 
 
 # --------------------------------------------------------------------------------------------
@@ -676,86 +749,207 @@ def _check_energy(sim: Simulation, e0: float, scale: float) -> None:
             step=sim.steps, dt=sim.dt, stable_dt=sim.dt_stable, value=(e - e0) / scale)
 
 
-def _pour(sim: Simulation, pb, *, ke_ratio, t_min, t_max, max_steps, history):
-    check = max(1, int(round(0.01 / sim.dt)))
-    scale_ke = sim.energy_scale()
-    e0 = sim.kinetic_energy() + sim.potential_energy()
-    r_eq = _body_radii(sim)
-    releasable = max(e0 - float(np.sum(sim.mass * sim.gravity * r_eq)), 1e-300)
-    t_end = sim.time + t_max
-    t_begin = sim.time
-    while True:
-        n = min(check, max_steps - sim.steps)
-        if n <= 0:
-            break
-        sim.run(n)
-        pb.advance(n)
-        _check_energy(sim, e0, releasable)
-        ratio = sim.kinetic_energy() / scale_ke
-        history.append({"t": sim.time, "ke_ratio": ratio})
-        if (ratio < ke_ratio and sim.time - t_begin >= t_min) or sim.time >= t_end:
-            break
-
-
 def _body_radii(sim) -> np.ndarray:
     """Volume-equivalent radius of each body's true shape (the radius, for spheres)."""
     return np.cbrt(3.0 * sim.mass / (4.0 * math.pi * sim.material.density))
 
 
-def _tap(sim, pb, cont, *, intensity, frequency, tol, window, max_taps, ke_ratio, max_steps, history, margin):
-    omega = 2 * math.pi * frequency
-    amp = intensity * sim.gravity / omega**2
-    cycle = max(1, int(round(1.0 / frequency / sim.dt)))
-    rad = _body_radii(sim)
-    phis = [measure_packing(sim.pos, rad, cont, margin=margin).phi_core]
-    n = 0
-    for n in range(1, max_taps + 1):
-        sim.set_vibration(amp, frequency)  # one whole cycle: the walls end at rest position
-        sim.run(cycle)
-        sim.set_vibration(0.0, frequency)
-        pb.advance(cycle)
-        _pour(sim, pb, ke_ratio=ke_ratio, t_min=0.01, t_max=0.5, max_steps=max_steps, history=[])
-        phis.append(measure_packing(sim.pos, rad, cont, margin=margin).phi_core)
-        history.append({"tap": n, "phi_core": phis[-1]})
-        if len(phis) > window and max(phis[-window - 1:]) - min(phis[-window - 1:]) < tol:
-            break
-        if sim.steps >= max_steps:
-            break
-    return n
+class Protocol:
+    """A run's protocol (pour, tap or compress) as a resumable state machine.
 
+    Each :meth:`step` makes one kernel run of the protocol (a rest check's worth of ``pour``
+    steps, one tap cycle, one relaxation chunk of ``compress``) and the bookkeeping around it.
+    All the protocol knows between two steps is in :attr:`state`, a JSON-ready dict (its
+    stage, counters, stop-rule record and the step count its current kernel run ends at), and
+    :attr:`history`; with the :class:`Simulation`'s arrays that is the whole run, which is what
+    a checkpoint stores (:mod:`meltcast.dem.checkpoint`) and a resumed run continues from.
 
-def _compress(sim, pb, *, jam_overlap, max_steps, history):
-    """Inflate and relax until jammed (a quasi-static compression).
+    A kernel run is planned first (its end step ``state["target"]`` and any change to the
+    simulation, such as the walls' vibration or an inflation, made at once) and judged after
+    it ends; a run cut short by a Ctrl-C finishes its remaining steps when resumed, and how a
+    run's steps are split does not change the result. :attr:`consistent` is False only while
+    the bookkeeping is half done (then no checkpoint may be written).
 
-    Each cycle inflates all radii by a factor (at fixed centres) and relaxes the packing under
-    strong viscous damping until its kinetic energy has died away. The overlap that remains per
-    particle is zero while the packing can still rearrange and finite once a contact network
-    carries load. The inflation step is halved whenever a residual overlap appears, and the run
-    stops when the residual exceeds ``jam_overlap`` with a step below 1e-3 of phi (so the
-    result is within ~1e-3 relative of the jamming density). Energy-minimisation route of O'Hern et al.,
-    Phys. Rev. E 68 (2003) 011306, carried out with damped dynamics.
+    Stages: ``pour`` (``state["pour"]``: the rest criterion's reference energies and clock),
+    ``tap`` (tap number, phase ``shake`` or ``settle``, phi_core after each tap, the settle's
+    own pour record), ``compress`` (inflation step, relaxation chunk) and ``done``.
     """
-    sim.set_params(damp=1.0 / (50.0 * sim.dt))
-    dphi = 0.02  # relative inflation of phi per cycle
-    chunk = 200
-    while sim.steps < max_steps:
-        sim.scale_radii((1.0 + dphi) ** (1.0 / 3.0))
-        for _ in range(50):  # relax: until the kinetic energy is negligible, at most 10k steps
-            sim.run(chunk)
-            pb.advance(chunk)
-            if sim.kinetic_energy() < 1e-12 * _elastic_scale(sim):
-                break
+
+    def __init__(self, sim: Simulation, run: RunSettings, state: dict | None = None,
+                 history: list | None = None):
+        self.sim, self.run = sim, run
+        self.history = [] if history is None else history
+        self.consistent = True
+        if state is None:
+            self.state = {"stage": None, "target": None, "n_taps": 0}
+            if run.protocol == "compress":
+                self._compress_begin()
+            else:
+                self.state.update(stage="pour", pour=self._pour_begin(run.t_min, run.t_max, keep=True))
+        else:
+            self.state = state
+
+    @property
+    def done(self) -> bool:
+        return self.state["stage"] == "done"
+
+    def step(self, pb) -> bool:
+        """One kernel run of the protocol (or a stage change without one); True when done."""
+        s, sim = self.state, self.sim
+        if self.done:
+            return True
+        if s["target"] is None:
+            self.consistent = False
+            planned = getattr(self, f"_{s['stage']}_plan")()
+            self.consistent = True
+            if not planned:
+                return self.done
+        n = s["target"] - sim.steps
+        if n > 0:
+            sim.run(n)
+            pb.advance(n)
+        self.consistent = False
+        s["target"] = None
+        getattr(self, f"_{s['stage']}_finish")()
+        self.consistent = True
+        return self.done
+
+    def _measure_core(self) -> float:
+        return float(measure_packing(self.sim.pos, _body_radii(self.sim), self.sim.container,
+                                     margin=self.run.core_margin).phi_core)
+
+    # -- pour: settle under gravity until at rest ------------------------------------------
+    def _pour_begin(self, t_min, t_max, keep) -> dict:
+        sim = self.sim
+        e0 = sim.kinetic_energy() + sim.potential_energy()
+        releasable = max(e0 - float(np.sum(sim.mass * sim.gravity * _body_radii(sim))), 1e-300)
+        return {"check": max(1, int(round(0.01 / sim.dt))), "scale_ke": sim.energy_scale(), "e0": e0,
+                "releasable": releasable, "t_begin": sim.time, "t_end": sim.time + t_max, "t_min": t_min,
+                "keep": keep}
+
+    def _pour_step_plan(self, p) -> bool:
+        n = min(p["check"], self.run.max_steps - self.sim.steps)
+        if n <= 0:
+            return False
+        self.state["target"] = self.sim.steps + n
+        return True
+
+    def _pour_step_finish(self, p) -> bool:
+        """Whether the pour ended (at rest after ``t_min``, or at ``t_max``)."""
+        sim = self.sim
+        _check_energy(sim, p["e0"], p["releasable"])
+        ratio = sim.kinetic_energy() / p["scale_ke"]
+        if p["keep"]:
+            self.history.append({"t": sim.time, "ke_ratio": ratio})
+        return (ratio < self.run.ke_ratio and sim.time - p["t_begin"] >= p["t_min"]) or sim.time >= p["t_end"]
+
+    def _pour_plan(self) -> bool:
+        if self._pour_step_plan(self.state["pour"]):
+            return True
+        self._pour_end()
+        return False
+
+    def _pour_finish(self) -> None:
+        if self._pour_step_finish(self.state["pour"]):
+            self._pour_end()
+
+    def _pour_end(self) -> None:
+        s = self.state
+        del s["pour"]
+        if self.run.protocol != "tap":
+            s["stage"] = "done"
+            return
+        s.update(stage="tap", tap=1, phase="shake", phis=[self._measure_core()])
+
+    # -- tap: one vibration cycle of the walls, then settle; until phi_core stops changing -
+    def _tap_plan(self) -> bool:
+        s, run, sim = self.state, self.run, self.sim
+        if s["phase"] == "shake":
+            omega = 2 * math.pi * run.tap_frequency
+            amp = run.tap_intensity * sim.gravity / omega**2
+            sim.set_vibration(amp, run.tap_frequency)  # one whole cycle: the walls end at rest position
+            s["target"] = sim.steps + max(1, int(round(1.0 / run.tap_frequency / sim.dt)))
+            return True
+        if self._pour_step_plan(s["pour"]):
+            return True
+        self._tap_settled()
+        return False
+
+    def _tap_finish(self) -> None:
+        s = self.state
+        if s["phase"] == "shake":
+            self.sim.set_vibration(0.0, self.run.tap_frequency)
+            s.update(phase="settle", pour=self._pour_begin(0.01, 0.5, keep=False))
+        elif self._pour_step_finish(s["pour"]):
+            self._tap_settled()
+
+    def _tap_settled(self) -> None:
+        s, run = self.state, self.run
+        del s["pour"]
+        phis = s["phis"]
+        phis.append(self._measure_core())
+        n = s["tap"]
+        self.history.append({"tap": n, "phi_core": phis[-1]})
+        w = run.tap_window
+        settled = len(phis) > w and max(phis[-w - 1:]) - min(phis[-w - 1:]) < run.tap_tol
+        if settled or self.sim.steps >= run.max_steps or n >= run.max_taps:
+            s.update(stage="done", n_taps=n)
+            for k in ("tap", "phase", "phis"):
+                del s[k]
+        else:
+            s.update(tap=n + 1, phase="shake")
+
+    # -- compress: inflate and relax until jammed ------------------------------------------
+    # Each cycle inflates all radii by a factor (at fixed centres) and relaxes the packing under
+    # strong viscous damping until its kinetic energy has died away. The overlap that remains per
+    # particle is zero while the packing can still rearrange and finite once a contact network
+    # carries load. The inflation step is halved whenever a residual overlap appears, and the run
+    # stops when the residual exceeds ``jam_overlap`` with a step below 1e-3 of phi (so the result
+    # is within ~1e-3 relative of the jamming density). Energy-minimisation route of O'Hern et
+    # al., Phys. Rev. E 68 (2003) 011306, carried out with damped dynamics.
+    _CHUNK = 200  # steps per relaxation run
+    _RELAX_RUNS = 50  # at most this many per cycle (10k steps)
+
+    def _compress_begin(self) -> None:
+        self.sim.set_params(damp=1.0 / (50.0 * self.sim.dt))
+        self.state.update(stage="compress", dphi=0.02, relax=None)  # dphi: relative inflation of phi per cycle
+
+    def _compress_plan(self) -> bool:
+        s, sim = self.state, self.sim
+        if s["relax"] is None:  # a new cycle
+            if sim.steps >= self.run.max_steps:
+                self._compress_end()
+                return False
+            sim.scale_radii((1.0 + s["dphi"]) ** (1.0 / 3.0))
+            s["relax"] = 0
+        s["target"] = sim.steps + self._CHUNK
+        return True
+
+    def _compress_finish(self) -> None:
+        s, sim, jam = self.state, self.sim, self.run.jam_overlap
+        s["relax"] += 1
+        if sim.kinetic_energy() >= 1e-12 * _elastic_scale(sim) and s["relax"] < self._RELAX_RUNS:
+            return  # still relaxing
+        s["relax"] = None
         ov = _mean_overlap(sim)
-        history.append({"step": sim.steps, "phi": _phi_cube(sim), "overlap_per_particle": ov, "dphi": dphi})
-        if ov > jam_overlap:
+        dphi = s["dphi"]
+        self.history.append({"step": sim.steps, "phi": _phi_cube(sim), "overlap_per_particle": ov, "dphi": dphi})
+        if ov > jam:
             if dphi < 1e-3:
-                break
+                self._compress_end()
+                return
             # jammed past the point: deflate back, then approach in smaller steps
             sim.scale_radii((1.0 + dphi) ** (-1.0 / 3.0))
-            dphi *= 0.5
-        elif ov > 0.01 * jam_overlap and dphi > 1e-3:
-            dphi *= 0.5  # a load-bearing network is forming: slow down
-    sim.set_params(damp=0.0)
+            s["dphi"] = dphi * 0.5
+        elif ov > 0.01 * jam and dphi > 1e-3:
+            s["dphi"] = dphi * 0.5  # a load-bearing network is forming: slow down
+
+    def _compress_end(self) -> None:
+        self.sim.set_params(damp=0.0)
+        s = self.state
+        s["stage"] = "done"
+        for k in ("dphi", "relax"):
+            del s[k]
 
 
 def _elastic_scale(sim) -> float:

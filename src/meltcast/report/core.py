@@ -40,10 +40,10 @@ import numpy as np
 from meltcast.paths import writable_dir, writable_file
 from meltcast.materials import HMX_CLASSES, Blend
 from meltcast.simplex import ternary_xy
-from meltcast.study.storage import artifact_dir
+from meltcast.study.storage import artifact_dir, save_study
 
 __all__ = ["StudyView", "write_html", "write_pngs", "study_note", "note_html", "blend_colour",
-           "annotate_study", "figures"]
+           "annotate_study", "figures", "ternary_spec", "viscosity_solids_spec"]
 
 # ---- output paths: checked before any work ---------------------------------------------------
 
@@ -223,61 +223,92 @@ def _hover() -> str:
     return " ".join(f"{names[j]} %{{{letter[j]}:.1%}}" for j in range(3))
 
 
-def _ternary_layout(fig, title):
+def _lists(X, decimals: int = 5) -> list:
+    """An array as JSON-ready nested lists, rounded: 1e-5 of a mass fraction or of Phi_m is far
+    below what a figure shows, and the stored figure is a third of the size."""
+    return np.round(np.asarray(X, float), decimals).tolist()
+
+
+def _ternary_layout(title) -> dict:
     t = _class_titles()
     ax = dict(tickformat=".0%", dtick=0.2, showgrid=True, ticks="outside")
-    fig.update_layout(title=title, height=560, legend=dict(orientation="h", y=-0.12),
-                      ternary=dict(sum=1, aaxis=dict(title=dict(text=t[PLOTLY_ABC[0]]), **ax),
-                                   baxis=dict(title=dict(text=t[PLOTLY_ABC[1]]), **ax),
-                                   caxis=dict(title=dict(text=t[PLOTLY_ABC[2]]), **ax)))
+    return dict(title=dict(text=title), height=560, legend=dict(orientation="h", y=-0.12),
+                ternary=dict(sum=1, aaxis=dict(title=dict(text=t[PLOTLY_ABC[0]]), **ax),
+                             baxis=dict(title=dict(text=t[PLOTLY_ABC[1]]), **ax),
+                             caxis=dict(title=dict(text=t[PLOTLY_ABC[2]]), **ax)))
+
+
+def _ternary_trace(X, **kw) -> dict:
+    return dict(type="scatterternary", **{k: _lists(c) for k, c in _tern(X).items()}, **kw)
+
+
+def ternary_spec(v: StudyView, what: str = "mean") -> dict:
+    """The ternary map as plotly's figure structure (plain dicts and lists, ``{"data": [...],
+    "layout": {...}}``): what :func:`fig_ternary` wraps and :func:`annotate_study` stores as JSON
+    without building plotly objects (their validation costs more than the whole figure)."""
+    G, m, s = v.grid()
+    z = m if what == "mean" else s
+    lab = "Phi_m" if what == "mean" else "std of Phi_m"
+    data = [_ternary_trace(G, mode="markers", name=f"surrogate {lab}",
+                           marker=dict(color=_lists(z), colorscale="Viridis" if what == "mean" else "Magma",
+                                       size=7, symbol="hexagon", colorbar=dict(title=dict(text=lab))),
+                           hovertemplate=_hover() + f"<br>{lab} %{{marker.color:.4f}}<extra></extra>")]
+    if len(v.X_dem):
+        data.append(_ternary_trace(v.X_dem, mode="markers", name="DEM runs",
+                                   marker=dict(color="white", line=dict(color="black", width=1), size=6)))
+    if len(v.X_trials):
+        data.append(_ternary_trace(v.X_trials, mode="markers", name="trials",
+                                   marker=dict(color="rgba(255,255,255,0.6)", size=4,
+                                               line=dict(color="rgba(90,90,90,0.7)", width=0.5))))
+    refs = Blend.references()
+    R = np.array([b.mass_fractions for b in refs])
+    data.append(_ternary_trace(R, mode="markers+text", name="G-1..G-9", text=[b.name for b in refs],
+                               textposition="top center",
+                               marker=dict(color=[v.colour(b.name) for b in refs], symbol="diamond", size=10,
+                                           line=dict(color="black", width=1))))
+    for n, b in zip(v.extra_names, v.extra):
+        data.append(_ternary_trace(b.mass_fractions, mode="markers", name=n,
+                                   marker=dict(color=v.colour(n), symbol="square", size=10,
+                                               line=dict(color="black", width=1))))
+    data.append(_ternary_trace(v.best, mode="markers", name="optimum",
+                               marker=dict(color=v.colour("optimum"), symbol="star", size=16,
+                                           line=dict(color="black", width=1))))
+    return {"data": data, "layout": _ternary_layout(f"{lab} over the simplex ({v.model.name})")}
 
 
 def fig_ternary(v: StudyView, what: str = "mean"):
     import plotly.graph_objects as go
 
-    G, m, s = v.grid()
-    z = m if what == "mean" else s
-    lab = "Phi_m" if what == "mean" else "std of Phi_m"
-    fig = go.Figure()
-    fig.add_trace(go.Scatterternary(**_tern(G), mode="markers", name=f"surrogate {lab}",
-                                    marker=dict(color=z, colorscale="Viridis" if what == "mean" else "Magma",
-                                                size=7, symbol="hexagon", colorbar=dict(title=lab)),
-                                    hovertemplate=_hover() + f"<br>{lab} %{{marker.color:.4f}}<extra></extra>"))
-    if len(v.X_dem):
-        fig.add_trace(go.Scatterternary(**_tern(v.X_dem), mode="markers", name="DEM runs",
-                                        marker=dict(color="white", line=dict(color="black", width=1), size=6)))
-    if len(v.X_trials):
-        fig.add_trace(go.Scatterternary(**_tern(v.X_trials), mode="markers", name="trials",
-                                        marker=dict(color="rgba(255,255,255,0.6)", size=4,
-                                                    line=dict(color="rgba(90,90,90,0.7)", width=0.5))))
-    refs = Blend.references()
-    R = np.array([b.mass_fractions for b in refs])
-    fig.add_trace(go.Scatterternary(**_tern(R), mode="markers+text", name="G-1..G-9",
-                                    text=[b.name for b in refs], textposition="top center",
-                                    marker=dict(color=[v.colour(b.name) for b in refs], symbol="diamond", size=10,
-                                                line=dict(color="black", width=1))))
-    for n, b in zip(v.extra_names, v.extra):
-        fig.add_trace(go.Scatterternary(**_tern(b.mass_fractions), mode="markers", name=n,
-                                        marker=dict(color=v.colour(n), symbol="square", size=10,
-                                                    line=dict(color="black", width=1))))
-    fig.add_trace(go.Scatterternary(**_tern(v.best), mode="markers", name="optimum",
-                                    marker=dict(color=v.colour("optimum"), symbol="star", size=16,
-                                                line=dict(color="black", width=1))))
-    _ternary_layout(fig, f"{lab} over the simplex ({v.model.name})")
-    return fig
+    return go.Figure(ternary_spec(v, what))
+
+
+def _vline(x: float, **line) -> dict:
+    """A vertical line across the plot at ``x`` (what plotly's ``add_vline`` adds)."""
+    return dict(type="line", xref="x", yref="paper", x0=x, x1=x, y0=0, y1=1, line=line)
+
+
+def viscosity_solids_spec(v: StudyView) -> dict:
+    """mu_r against the solids content as plotly's figure structure (see :func:`ternary_spec`)."""
+    data, shapes = [], []
+    for name, pm, wmax, w, mu in v.solids_curves():
+        # an infinite mu_r is no point (JSON has no inf); plotly leaves a gap at null
+        y = [None if not math.isfinite(x) else x for x in _lists(mu, 6)]
+        data.append(dict(type="scatter", x=_lists(w), y=y, name=f"{name} (Phi_m {pm:.3f})",
+                         line=dict(color=v.colour(name))))
+        shapes.append(_vline(wmax, dash="dot", color=v.colour(name)))
+    shapes.append(_vline(v.solids, color="grey"))
+    layout = dict(title=dict(text=f"Relative viscosity at {v.shear:g} 1/s"),
+                  xaxis=dict(title=dict(text="solids (mass fraction)")),
+                  yaxis=dict(title=dict(text="mu_r"), type="log", range=[0, 6]), height=450, shapes=shapes,
+                  annotations=[dict(x=v.solids, y=1, xref="x", yref="paper", text="study solids", showarrow=False,
+                                    xanchor="left", yanchor="top")])
+    return {"data": data, "layout": layout}
 
 
 def fig_viscosity_solids(v: StudyView):
     import plotly.graph_objects as go
 
-    fig = go.Figure()
-    for name, pm, wmax, w, mu in v.solids_curves():
-        fig.add_trace(go.Scatter(x=w, y=mu, name=f"{name} (Phi_m {pm:.3f})", line=dict(color=v.colour(name))))
-        fig.add_vline(x=wmax, line=dict(dash="dot", color=v.colour(name)))
-    fig.add_vline(x=v.solids, line=dict(color="grey"), annotation_text="study solids")
-    fig.update_layout(title=f"Relative viscosity at {v.shear:g} 1/s", xaxis_title="solids (mass fraction)",
-                      yaxis_title="mu_r", yaxis_type="log", yaxis_range=[0, 6], height=450)
-    return fig
+    return go.Figure(viscosity_solids_spec(v))
 
 
 def fig_viscosity_shear(v: StudyView):
@@ -558,26 +589,53 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
     return out
 
 
+# optuna-dashboard's storage format for a study's note and custom figures (its _note.py and
+# _custom_plot_data.py, v0.15 to 0.21): study system attributes holding the text in chunks of at
+# most 2045 characters. Written here rather than through optuna_dashboard.save_note /
+# save_plotly_graph_object because importing optuna_dashboard loads its whole web app (and
+# scikit-learn's ensembles: 0.3 s to 2.5 s); tests/test_report.py reads what this writes back
+# through optuna-dashboard itself.
+_DASHBOARD_CHUNK = 2045
+_NOTE_VERSION, _NOTE_PREFIX, _PLOT_PREFIX = "dashboard:note_ver", "dashboard:note_str:", "dashboard:plot_data:"
+
+
+def _store_chunks(study, prefix: str, text: str, attrs: dict) -> None:
+    """``text`` as the system attributes ``prefix0, prefix1, ...``; chunks a longer earlier text
+    left are emptied (optuna-dashboard reads as many chunks as there are keys)."""
+    n = max(1, math.ceil(len(text) / _DASHBOARD_CHUNK))
+    for i in range(n):
+        study._storage.set_study_system_attr(study._study_id, f"{prefix}{i}",
+                                             text[i * _DASHBOARD_CHUNK:(i + 1) * _DASHBOARD_CHUNK])
+    i = n
+    while f"{prefix}{i}" in attrs:
+        study._storage.set_study_system_attr(study._study_id, f"{prefix}{i}", "")
+        i += 1
+
+
 def annotate_study(study, storage_url: str, result: dict | None = None) -> None:
     """Store the note, the custom figures and the objective's name in the study (what
     optuna-dashboard shows), and the result JSON as an artifact.
 
     The only writer of this module: ``optimize`` calls it on the study it has just run. The
-    result JSON is written to a temporary folder that is removed once uploaded.
+    figures are stored as plotly JSON built from plain dicts (:func:`ternary_spec`,
+    :func:`viscosity_solids_spec`), in optuna-dashboard's format. The result JSON is written to a
+    temporary folder that is removed once uploaded. A study run on an in-memory copy of an SQLite
+    file (:class:`meltcast.study.storage.StudyBuffer`) is written to the file once, at the end.
     """
     import json
     import warnings
 
     import optuna
-    import optuna_dashboard
 
     v = StudyView(study)
-    optuna_dashboard.save_note(study, study_note(v))
-    for gid in ("ternary", "viscosity_solids"):
-        fig = fig_ternary(v) if gid == "ternary" else fig_viscosity_solids(v)
-        if gid == "ternary":  # the dashboard's cards are ~450 px high: no legend (the note's key), small margins
-            fig.update_layout(height=450, showlegend=False, margin=dict(l=50, r=30, t=60, b=40))
-        optuna_dashboard.save_plotly_graph_object(study, fig, graph_object_id=gid)
+    attrs = study._storage.get_study_system_attrs(study._study_id)  # what optuna-dashboard reads too
+    study._storage.set_study_system_attr(study._study_id, _NOTE_VERSION, int(attrs.get(_NOTE_VERSION, 0)) + 1)
+    _store_chunks(study, _NOTE_PREFIX, study_note(v), attrs)
+    tern = ternary_spec(v)
+    # the dashboard's cards are ~450 px high: no legend (the note's key), small margins
+    tern["layout"].update(height=450, showlegend=False, margin=dict(l=50, r=30, t=60, b=40))
+    for gid, spec in (("ternary", tern), ("viscosity_solids", viscosity_solids_spec(v))):
+        _store_chunks(study, f"{_PLOT_PREFIX}{gid}:", json.dumps(spec, separators=(",", ":")), attrs)
     # the dashboard labels the objective with this name instead of "Objective 0"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -592,3 +650,4 @@ def annotate_study(study, storage_url: str, result: dict | None = None) -> None:
             f.write_text(json.dumps(result, indent=2))
             upload_artifact(artifact_store=FileSystemArtifactStore(str(adir)), file_path=str(f),
                             study_or_trial=study, mimetype="application/json")
+    save_study(study)  # an SQLite study run in memory: all of the above in one write

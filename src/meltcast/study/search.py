@@ -41,7 +41,11 @@ the working directory (:func:`meltcast.study.storage.default_storage`). A stored
 settings, seed and code version as user attributes; re-running with the same study name resumes
 it and adds trials, and refuses if a setting of its identity differs
 (:func:`meltcast.study.settings.study_identity`). The default study name is built from that
-identity, so a new combination of settings gets a study of its own.
+identity, so a new combination of settings gets a study of its own. An SQLite study runs on an
+in-memory copy (:class:`meltcast.study.storage.StudyBuffer`) written to the file in one
+transaction at most every second, at the end and on Ctrl-C (Optuna's own storage commits ~16
+times per trial); any other storage (PostgreSQL, a journal file: shared by cooperating processes)
+is written trial by trial, as Optuna does.
 
 The run is :func:`run_study` over an :class:`~meltcast.study.settings.OptimizeSettings`, in
 steps: build the model, scan feasibility, open (or resume) the study, run the trials, polish,
@@ -64,7 +68,7 @@ from meltcast.rheology import max_feasible_solids, relative_viscosity
 from meltcast.simplex import SimplexMap
 from meltcast.study.settings import (DEFAULT_KAPPA, DEFAULT_TRIALS, IDENTITY_KEYS, OptimizeSettings,
                                      default_study_name, study_identity)
-from meltcast.study.storage import default_storage, open_storage, sqlite_path
+from meltcast.study.storage import FLUSH_INTERVAL_S, StudyBuffer, default_storage, open_storage, sqlite_path
 from meltcast.study.uncertainty import region_note, total_uncertainty, uncertainty_covers
 from meltcast.validation import OBJECTIVES
 
@@ -130,7 +134,9 @@ class OptimizeResult:
     verification: list = field(default_factory=list)
     uncertainty: dict = field(default_factory=dict)
     region_note: str | None = None
-    #: the Optuna study itself (not serialised)
+    #: the Optuna study itself (not serialised). For an SQLite storage it is the in-memory copy
+    #: the run used, already written to the file; write later changes with
+    #: :func:`meltcast.study.storage.save_study` (``report.annotate_study`` does).
     optuna_study: object = field(default=None, repr=False, compare=False)
 
     @property
@@ -285,11 +291,15 @@ def run_study(s: OptimizeSettings) -> OptimizeResult:
     max_phi = _feasibility_scan(ev, smap, s)
     dataset = _verify_dataset(s)  # a dataset that cannot take the runs is refused before any trial
     identity = study_identity(s, model, names)
-    st, name, where = _open_study(s, model, identity)
-    _run_trials(st, _Objective(ev, smap, s.objective, names), s, name)
-    best = _best_prediction(st, ev, names)
-    refs = ev.predictions(Blend.references()) if model.classes == HMX_CLASSES else []
-    verification = _verify(st, s, model, names, dataset) if s.verify else []
+    st, name, where, buf = _open_study(s, model, identity)
+    save = buf.flush if buf is not None else (lambda min_interval=None: 0)
+    try:  # whatever stops the run (Ctrl-C included), the finished trials reach the file
+        _run_trials(st, _Objective(ev, smap, s.objective, names), s, name, save)
+        best = _best_prediction(st, ev, names)
+        refs = ev.predictions(Blend.references()) if model.classes == HMX_CLASSES else []
+        verification = _verify(st, s, model, names, dataset, save) if s.verify else []
+    finally:
+        save()
     return OptimizeResult(
         best=best, solids=s.solids, shear=s.shear, objective=s.objective, model=model.name,
         study=name, storage=where, n_trials=len(st.trials), seed=s.seed,
@@ -352,20 +362,27 @@ def _verify_dataset(s: OptimizeSettings):
 
 
 def _open_study(s: OptimizeSettings, model: PhiModel, identity: dict):
-    """Create or resume the study: ``(study, name, storage URL or None)``; refuses a resumed
-    study whose identity differs."""
+    """Create or resume the study: ``(study, name, storage URL or None, StudyBuffer or None)``;
+    refuses a resumed study whose identity differs. An SQLite study is run on an in-memory copy
+    (the buffer), any other storage directly."""
     import optuna
 
     name = s.study or default_study_name(identity)
+    # Optuna logs a traceback for the trial a Ctrl-C interrupts (meltcast reports that itself),
+    # and a line for each study it creates (the in-memory copy's too)
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
+    buf = None
     if s.storage is None:
         store = optuna.storages.InMemoryStorage()
     else:
         path = sqlite_path(s.storage)
         if path is not None and s.storage == default_storage(name):
             path.parent.mkdir(parents=True, exist_ok=True)  # the documented default folder
-        store = open_storage(s.storage)
-    # Optuna logs a traceback for the trial a Ctrl-C interrupts; meltcast reports that itself.
-    optuna.logging.set_verbosity(optuna.logging.ERROR)
+        if path is not None:
+            buf = StudyBuffer(s.storage, name)
+            store = buf.memory
+        else:
+            store = open_storage(s.storage)
     direction = "minimize" if s.objective == "viscosity" else "maximize"
     try:
         existing = optuna.load_study(study_name=name, storage=store)
@@ -394,7 +411,7 @@ def _open_study(s: OptimizeSettings, model: PhiModel, identity: dict):
     runs = list(st.user_attrs.get("runs", []))
     runs.append({"seed": s.seed, "sampler_seed": s.seed + n_before, "trials": s.trials, "version": code_version()})
     st.set_user_attr("runs", runs)
-    return st, name, s.storage
+    return st, name, s.storage, buf
 
 
 class _Objective:
@@ -417,7 +434,7 @@ class _Objective:
         u1 = trial.suggest_float("u1", 0.0, 1.0)
         u2 = trial.suggest_float("u2", 0.0, 1.0)
         x, phis, mu = self.evaluate(u1, u2)
-        # Few attributes per trial: each set_user_attr is one storage round trip.
+        # Few attributes per trial: on a direct (non-SQLite) storage each is one round trip.
         trial.set_user_attr("blend", {n: float(v) for n, v in zip(self.names, x)})
         trial.set_user_attr("phi_m", phis[0])
         if phis[1] > 0:
@@ -427,13 +444,16 @@ class _Objective:
         return self.value(phis, mu)
 
 
-def _run_trials(st, fn: _Objective, s: OptimizeSettings, name: str) -> None:
-    """The sampler's trials, then the polish trial; a first Ctrl-C stops after a saved trial."""
+def _run_trials(st, fn: _Objective, s: OptimizeSettings, name: str, save) -> None:
+    """The sampler's trials, then the polish trial; a first Ctrl-C stops after a finished trial.
+    ``save(min_interval)`` writes the finished trials of a buffered study (at most every
+    :data:`~meltcast.study.storage.FLUSH_INTERVAL_S`); the caller saves the rest."""
     with progress.bar(s.trials + (1 if s.polish else 0), f"optimize {name}", quiet=s.quiet,
                       unit="trials") as pb, _GracefulInterrupt() as stop:
 
         def after_trial(study, t):
             pb.advance()
+            save(min_interval=FLUSH_INTERVAL_S)
             if stop.requested:
                 study.stop()
 
@@ -467,9 +487,10 @@ def _distinct_best(st, k: int, objective: str, names, min_sep: float = 0.02) -> 
     return out
 
 
-def _verify(st, s: OptimizeSettings, phi_model: PhiModel, names, ds) -> list[dict]:
+def _verify(st, s: OptimizeSettings, phi_model: PhiModel, names, ds, save) -> list[dict]:
     """Direct DEM at the k best distinct blends: predicted against simulated Phi_m. Each run is
-    a trial of the study and, where ``ds`` is a dataset, a row appended to it."""
+    a trial of the study (saved as it finishes: a run takes minutes) and, where ``ds`` is a
+    dataset, a row appended to it."""
     import optuna
 
     from meltcast.campaign import run_blend
@@ -510,6 +531,7 @@ def _verify(st, s: OptimizeSettings, phi_model: PhiModel, names, ds) -> list[dic
                 # the same value as the verified trial: a verification never improves the best
                 st.add_trial(optuna.trial.create_trial(params=t.params, distributions=t.distributions,
                                                        value=t.value, user_attrs=attrs))
+                save()
                 pb.advance()
     finally:
         if own:

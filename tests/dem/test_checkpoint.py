@@ -1,0 +1,247 @@
+"""Checkpoints of packing runs: a run killed mid-way and resumed gives the uninterrupted result
+exactly; checkpoints of other settings, other code or damaged files are refused in one line."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import meltcast.dem.checkpoint as C
+from meltcast.cli import main
+from meltcast.dem.engine import Simulation
+from meltcast.dem.pack import pack
+from meltcast.errors import MeltcastError
+
+POUR = dict(mono_mm=1.0, n_particles=300, lateral_mm=6.0, seed=2)
+TAP = dict(mono_mm=1.0, n_particles=200, lateral_mm=5.0, seed=2, protocol="tap", max_taps=3, core_margin=1.0)
+COMPRESS = dict(mono_mm=1.0, n_particles=150, protocol="compress", friction=0.0, seed=1, max_steps=20000)
+CLUMPS = dict(mono_mm=1.0, n_particles=60, shape="ellipsoid:1.25:1:0.8", clump_max_spheres=4, lateral_mm=4.0,
+              seed=1, core_margin=1.0, max_steps=4000)
+SHORT = dict(mono_mm=1.0, n_particles=100, lateral_mm=5.0, seed=1, max_steps=300)
+
+
+class _Killed(BaseException):
+    """Stands for SIGKILL: nothing catches it, no checkpoint is written on the way out."""
+
+
+def _result(r) -> dict:
+    d = r.to_dict(with_particles=True)
+    d.pop("wall_s"), d.pop("psteps_per_s")  # the only things a resume may change
+    d["class_index"] = r.class_index.tolist()
+    return d
+
+
+def _kill_after_write(monkeypatch, when):
+    """Make Checkpointer.write raise _Killed right after the first write whose header state
+    satisfies ``when(stage, sim)``; returns the list of stages written."""
+    orig = C.Checkpointer.write
+    stages = []
+
+    def write(self, sim, *, stage, **kw):
+        orig(self, sim, stage=stage, **kw)
+        stages.append(json.loads(json.dumps(stage)))
+        if when(stage, sim):
+            raise _Killed
+
+    monkeypatch.setattr(C.Checkpointer, "write", write)
+    return stages
+
+
+@pytest.fixture(scope="module")
+def plain():
+    """Uninterrupted runs without a checkpoint, by name."""
+    return {}
+
+
+def _plain(plain, name, kw):
+    if name not in plain:
+        plain[name] = _result(pack(**kw))
+    return plain[name]
+
+
+@pytest.mark.parametrize("name, kw, when", [
+    ("pour", POUR, lambda st, sim: sim.steps > 5000),
+    ("tap", TAP, lambda st, sim: st["stage"] == "tap" and st["tap"] == 2 and st["phase"] == "settle"),
+    ("compress", COMPRESS, lambda st, sim: st["stage"] == "compress" and st["relax"] is not None
+     and sim.steps > 6000),
+    ("clumps", CLUMPS, lambda st, sim: sim.steps > 2000),
+])
+def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path, monkeypatch, plain, name, kw, when):
+    ref = _plain(plain, name, kw)
+    ck = tmp_path / "run.ckpt"
+    with monkeypatch.context() as m:
+        stages = _kill_after_write(m, when)
+        with pytest.raises(_Killed):
+            pack(checkpoint=ck, checkpoint_every=0, **kw)
+    header, _ = C.read_checkpoint(ck)
+    assert not header["done"] and header["stage"] == stages[-1] and header["stage"]["stage"] != "done"
+    assert 0 < header["steps"] < ref["n_steps"]  # killed mid-way
+    r = pack(checkpoint=ck, checkpoint_every=0, **kw)
+    assert r.checkpoint["resumed_step"] == header["steps"] and not r.checkpoint["was_done"]
+    assert _result(r) == ref
+    assert C.read_checkpoint(ck)[0]["done"]
+    assert not (tmp_path / "run.ckpt.partial").exists()
+
+
+def test_ctrl_c_inside_a_kernel_run_saves_and_resumes(tmp_path, monkeypatch, plain):
+    """A Ctrl-C ends a kernel run part-way; the checkpoint written then holds the remaining
+    steps of that run, and the resumed run finishes them first."""
+    ref = _plain(plain, "tap", TAP)
+    ck = tmp_path / "run.ckpt"
+    orig = Simulation.run
+    calls = []
+
+    def run(self, n, *a, **k):
+        calls.append(n)
+        if len(calls) == 40 and n > 1:  # in the tap stage, part-way through a kernel run
+            orig(self, n // 2, *a, **k)
+            raise KeyboardInterrupt
+        return orig(self, n, *a, **k)
+
+    with monkeypatch.context() as m:
+        m.setattr(Simulation, "run", run)
+        with pytest.raises(KeyboardInterrupt):
+            pack(checkpoint=ck, checkpoint_every=1e9, **TAP)  # no timed checkpoint: only the Ctrl-C one
+    header, _ = C.read_checkpoint(ck)
+    assert not header["done"] and header["stage"]["target"] > header["steps"]
+    r = pack(checkpoint=ck, checkpoint_every=1e9, **TAP)
+    assert _result(r) == ref
+
+
+def test_kill_with_sigkill_and_rerun_the_same_command(tmp_path, monkeypatch, capsys, plain):
+    """The CLI end to end: a real SIGKILL once the first checkpoint exists, then the same command."""
+    ref = _plain(plain, "tap", TAP)
+    args = ["pack", "--mono", "1", "--n-particles", "200", "--lateral", "5", "--seed", "2", "--protocol", "tap",
+            "--checkpoint", "ck.npz", "--checkpoint-every", "0", "--json", "--quiet"]
+    monkeypatch.chdir(tmp_path)
+    # --max-taps and --core-margin are not CLI options: patch the defaults the same way in both processes
+    code = ("import sys, dataclasses; import meltcast.dem.pack as P; "
+            "from meltcast.cli import main; "
+            "orig = P.pack; P.pack = lambda **kw: orig(max_taps=3, core_margin=1.0, **kw); "
+            "sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "ck.npz").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL  # killed, not finished
+    header, _ = C.read_checkpoint(tmp_path / "ck.npz")
+    assert not header["done"]
+    import meltcast.dem.pack as P
+
+    orig = P.pack
+    monkeypatch.setattr(P, "pack", lambda **kw: orig(max_taps=3, core_margin=1.0, **kw))
+    capsys.readouterr()
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    want = {k: v for k, v in ref.items() if k not in ("positions", "radii", "class_index")}
+    assert {k: v for k, v in out.items() if k not in ("wall_s", "psteps_per_s")} == want
+
+
+def test_a_finished_run_gives_its_result_again_without_stepping(in_tmp, monkeypatch, capsys):
+    args = ["pack", "--mono", "1", "--n-particles", "100", "--lateral", "5", "--seed", "1", "--max-steps", "300",
+            "--checkpoint", "ck.npz", "--json"]
+    assert main(args) == 0
+    first = capsys.readouterr()
+    assert "checkpoint" not in first.err  # a fresh run says nothing about it
+    assert C.read_checkpoint("ck.npz")[0]["done"]
+
+    def no_run(*a, **k):
+        raise AssertionError("a finished run stepped again")
+
+    monkeypatch.setattr(Simulation, "run", no_run)
+    # other --threads are allowed: results do not depend on them
+    assert main(args + ["--threads", "1"]) == 0
+    again = capsys.readouterr()
+    note = [line for line in again.err.splitlines() if "checkpoint" in line]
+    assert len(note) == 1 and "the run had finished" in note[0]
+    a, b = json.loads(first.out), json.loads(again.out)
+    assert a == b  # wall_s too: the stored run's
+
+
+def test_other_settings_are_refused_naming_the_setting(in_tmp, capsys):
+    pack(checkpoint="ck.npz", **SHORT)
+    with pytest.raises(MeltcastError, match=r"written with friction = 0\.5, this run has friction = 0\.3"):
+        pack(checkpoint="ck.npz", **{**SHORT, "friction": 0.3})
+    rc = main(["pack", "--mono", "1", "--n-particles", "100", "--lateral", "5", "--seed", "7",
+               "--max-steps", "300", "--checkpoint", "ck.npz"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "written with seed = 1, this run has seed = 7" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_other_code_is_refused(in_tmp, monkeypatch):
+    pack(checkpoint="ck.npz", **SHORT)
+    monkeypatch.setattr(C, "code_identity", lambda: {"version": "9.9", "dem_sha256": "0" * 16})
+    with pytest.raises(MeltcastError, match=r"written by meltcast .* this is 9\.9 .*not be bit-identical"):
+        pack(checkpoint="ck.npz", **SHORT)
+
+
+def _truncated(path):
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def _foreign(path):
+    with path.open("wb") as fh:
+        np.savez(fh, positions=np.zeros((3, 3)))
+
+
+def _other_format(path):
+    with path.open("wb") as fh:
+        np.savez(fh, header=np.array(json.dumps({"format": "something-else"})))
+
+
+@pytest.mark.parametrize("spoil, words", [
+    (lambda p: p.write_bytes(b"not a zip file at all"), "is not a meltcast pack checkpoint"),
+    (_truncated, "is not a meltcast pack checkpoint"),
+    (_foreign, "(no header)"),
+    (_other_format, "(unknown format)"),
+])
+def test_damaged_or_foreign_files_are_refused_in_one_line(in_tmp, capsys, spoil, words):
+    from pathlib import Path
+
+    pack(checkpoint="ck.npz", **SHORT)
+    spoil(Path("ck.npz"))
+    with pytest.raises(MeltcastError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        pack(checkpoint="ck.npz", **SHORT)
+    rc = main(["pack", "--mono", "1", "--n-particles", "100", "--lateral", "5", "--seed", "1",
+               "--max-steps", "300", "--checkpoint", "ck.npz"])
+    err = capsys.readouterr().err
+    assert rc == 2 and words in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_failed_write_leaves_the_previous_checkpoint(in_tmp, monkeypatch):
+    """Atomic writes: an error while writing (a full disk) keeps the last good checkpoint."""
+    pack(checkpoint="ck.npz", **SHORT)
+    before = open("ck.npz", "rb").read()
+
+    def full_disk(fh, **kw):
+        fh.write(b"PK partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(C.np, "savez", full_disk)
+    with pytest.raises(MeltcastError, match="cannot write checkpoint 'ck.npz': No space left on device"):
+        C.write_checkpoint("ck.npz", {"format": C.FORMAT}, {})
+    assert open("ck.npz", "rb").read() == before
+    C.read_checkpoint("ck.npz")  # still a good checkpoint
+
+
+def test_checkpoint_path_is_checked_before_work(in_tmp, capsys, monkeypatch):
+    import meltcast.dem.pack as P
+
+    monkeypatch.setattr(P, "_run", lambda *a, **k: (_ for _ in ()).throw(AssertionError("the run started")))
+    rc = main(["pack", "--mono", "1", "--checkpoint", "missing/ck.npz"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "the folder 'missing' does not exist" in err
+    with pytest.raises(MeltcastError, match="checkpoint interval -1 must be"):
+        pack(checkpoint="ck.npz", checkpoint_every=-1, **SHORT)

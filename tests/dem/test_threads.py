@@ -1,0 +1,113 @@
+"""The contact loop's parallel scheme: any thread count gives the same bits, and the list may
+store a pair under either of its spheres."""
+
+import hashlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from meltcast.dem import kernels as K
+from meltcast.dem.engine import Container, Material, Simulation
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def frictional_bed(steps=3000):
+    """300 polydisperse spheres (radii 0.3-0.5 mm) poured onto a floor, mu = 0.5, rolling
+    friction 0.05: a bed with many sliding and sticking contacts after ``steps`` steps."""
+    rng = np.random.default_rng(12)
+    n = 300
+    L = 0.006
+    rad = rng.uniform(0.3e-3, 0.5e-3, n)
+    pos = np.column_stack([rng.random(n) * L, rng.random(n) * L, 0.5e-3 + rng.random(n) * 0.006])
+    sim = Simulation.from_spheres(pos, rad, Material(friction=0.5, rolling_friction=0.05),
+                                  Container("periodic", (L, L)), spatial_sort=True, max_overlap=10.0,
+                                  dt_scale=2.0)
+    sim.vel[:] = rng.normal(size=(n, 3)) * 0.05
+    sim.run(steps)
+    return sim
+
+
+def digest(sim) -> str:
+    h = hashlib.sha256()
+    for a in (sim.pos, sim.vel, sim.omega, sim._nl[2], sim.whist):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_one_two_and_three_threads_give_bit_identical_beds():
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = frictional_bed()
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        two = frictional_bed()
+    finally:
+        numba.set_num_threads(before)
+    start, nbr, hist, _ = one._nl
+    touching = int(np.count_nonzero(np.any(hist != 0, axis=1)))
+    assert touching > one.n_particles  # a bed: more than one spring per sphere
+    assert np.abs(one.omega).max() > 0
+    np.testing.assert_array_equal(one.pos, two.pos)
+    np.testing.assert_array_equal(one.omega, two.omega)
+    np.testing.assert_array_equal(hist, two._nl[2])
+    # three threads (more than this machine may have cores): a fresh process, since Numba's
+    # thread count is fixed when its pool starts
+    env = {**os.environ, "NUMBA_NUM_THREADS": "3"}
+    code = ("import numba; numba.set_num_threads(3); from tests.dem.test_threads import frictional_bed, digest; "
+            "print(numba.get_num_threads(), digest(frictional_bed()))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out == ["3", digest(one)]
+
+
+def _flip_owners(start, nbr, hist):
+    """The same pairs with each one stored under its other sphere (spring seen from there)."""
+    ns = start.size - 1
+    owner = np.repeat(np.arange(ns), np.diff(start))
+    new_owner, partner = nbr, owner
+    order = np.lexsort((partner, new_owner))
+    counts = np.bincount(new_owner, minlength=ns)
+    start2 = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return start2, partner[order].astype(np.int64), -hist[order]
+
+
+def test_forces_do_not_depend_on_which_sphere_owns_a_pair():
+    rng = np.random.default_rng(3)
+    n = 80
+    pos = rng.random((n, 3)) * 0.004
+    rad = rng.uniform(0.25e-3, 0.5e-3, n)
+    sim = Simulation.from_spheres(pos, rad, Material(friction=0.4, rolling_friction=0.1),
+                                  Container("periodic", (0.012, 0.012)), gravity=0.0, max_overlap=10.0)
+    sim.vel[:] = rng.normal(size=(n, 3)) * 0.1
+    sim.omega[:] = rng.normal(size=(n, 3)) * 50
+    start, nbr, hist, _ = sim._nl
+    hist[:] = rng.normal(size=hist.shape) * 1e-7  # springs, some past the Coulomb limit
+    out = []
+    for s, nb, h in ((start, nbr, hist.copy()), _flip_owners(start, nbr, hist.copy())):
+        F = np.zeros((n, 3))
+        T = np.zeros((n, 3))
+        info = np.zeros(3)
+        st = K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.vel, sim.omega, sim.mass, s, nb, h,
+                              K.force_work(s, nb), sim.walls, sim.whist.copy(), sim.params, sim.t, F, T, info)
+        out.append((F, T, info.copy(), st))
+    (F1, T1, i1, s1), (F2, T2, i2, s2) = out
+    assert np.abs(F1).max() > 0 and np.abs(T1).max() > 0
+    scale_f = np.abs(F1).max()
+    scale_t = np.abs(T1).max()
+    np.testing.assert_allclose(F2, F1, rtol=0, atol=1e-12 * scale_f)
+    np.testing.assert_allclose(T2, T1, rtol=0, atol=1e-12 * scale_t)
+    assert s1 == s2 and i1[1] == i2[1]  # the worst overlap is the same whoever owns the pair
+
+
+def test_force_work_is_the_transpose_of_the_list():
+    start = np.array([0, 2, 3, 3, 4], np.int64)  # 0: 1, 3; 1: 2; 2: -; 3: 2
+    nbr = np.array([1, 3, 2, 2], np.int64)
+    rstart, rpair, pbuf, touch, sov = K.force_work(start, nbr)
+    assert rstart.tolist() == [0, 0, 1, 3, 4]
+    assert rpair.tolist() == [0, 2, 3, 1]  # partner 1: pair 0; partner 2: pairs 2, 3; partner 3: pair 1
+    assert pbuf.shape == (4, K.PAIR_SLOTS) and touch.all() and sov.shape == (4,)
