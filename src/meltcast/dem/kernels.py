@@ -48,7 +48,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, set_parallel_chunksize
 
 from meltcast.dem.neighbours import _min_image, build_neighbours
 
@@ -170,6 +170,13 @@ PAIR_SLOTS = 6  #: per pair: force on the owner (3), torque on the partner (3)
 #: and inf) nor ``reassoc`` (keeps every sum in the written order). Deterministic: one compiled
 #: loop, whatever the thread count.
 FAST_MATH = {"contract", "arcp", "nsz"}
+
+#: Dynamic scheduling of the parallel loops: spheres go to threads in chunks of
+#: ``max(PAR_CHUNK_MIN, ns // PAR_CHUNKS)``, claimed as threads come free, so a thread the OS has
+#: put aside (another process on its core) holds up one chunk, not half the loop. Which thread
+#: takes which chunk never changes a result (every row is written by one thread).
+PAR_CHUNKS = 64
+PAR_CHUNK_MIN = 32
 
 
 @njit(cache=True, inline="always")
@@ -315,6 +322,7 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
     muroll = p.mu_roll
     dt = p.dt
     hertz, cA, cB, cC, ct = law_coefficients(p)
+    prev_chunk = set_parallel_chunksize(max(PAR_CHUNK_MIN, ns // PAR_CHUNKS))
     for i in prange(ns):
         ri = srad[i]
         bi = sbody[i]
@@ -485,6 +493,7 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
         storque[i, 1] = tyi
         storque[i, 2] = tzi
         sov[i] = worst
+    set_parallel_chunksize(prev_chunk)
     # the worst overlap, scanned in sphere order (the first sphere wins a tie: reproducible)
     status = ST_OK
     wmax = 0.0
