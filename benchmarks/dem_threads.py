@@ -74,6 +74,7 @@ def _simulation(pos, rad, L, sort):
 
 def settle(N, path):
     """Worker: settle the scene on 2 threads and save the bed (internal order) to ``path``."""
+    import meltcast.dem  # noqa: F401  (first: it picks the threading layer before numba starts one)
     import numba
     import numpy as np
 
@@ -86,6 +87,7 @@ def settle(N, path):
 
 def measure(path, seconds, repeats):
     """Worker: particle-steps/s on 1 and 2 threads from the saved bed; prints one JSON line."""
+    import meltcast.dem  # noqa: F401  (first: set_num_threads below starts the threading layer)
     import numba
     import numpy as np
 

@@ -16,18 +16,20 @@ from meltcast.dem.engine import Container, Material, Simulation
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def frictional_bed(steps=3000):
-    """300 polydisperse spheres (radii 0.3-0.5 mm) poured onto a floor, mu = 0.5, rolling
+def frictional_bed(steps=6000):
+    """324 polydisperse spheres (radii 0.3-0.5 mm) thrown onto a floor, mu = 0.5, rolling
     friction 0.05: a bed with many sliding and sticking contacts after ``steps`` steps."""
     rng = np.random.default_rng(12)
-    n = 300
     L = 0.006
+    g = (np.arange(6) + 0.5) * 1.0e-3  # a 6 x 6 x 9 lattice of 1.0 mm cells, jittered
+    pos = np.array([(x, y, z) for z in np.arange(9) * 1.0e-3 + 0.55e-3 for y in g for x in g])
+    n = pos.shape[0]
+    pos[:, :2] += rng.uniform(-0.04e-3, 0.04e-3, (n, 2))
     rad = rng.uniform(0.3e-3, 0.5e-3, n)
-    pos = np.column_stack([rng.random(n) * L, rng.random(n) * L, 0.5e-3 + rng.random(n) * 0.006])
     sim = Simulation.from_spheres(pos, rad, Material(friction=0.5, rolling_friction=0.05),
-                                  Container("periodic", (L, L)), spatial_sort=True, max_overlap=10.0,
-                                  dt_scale=2.0)
-    sim.vel[:] = rng.normal(size=(n, 3)) * 0.05
+                                  Container("periodic", (L, L)), spatial_sort=True)
+    sim.vel[:] = rng.normal(size=(n, 3)) * 0.2
+    sim.vel[:, 2] -= 0.4
     sim.run(steps)
     return sim
 

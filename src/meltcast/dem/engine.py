@@ -133,6 +133,19 @@ class _DeferredInterrupt:
             self._old(*hit)
 
 
+@contextlib.contextmanager
+def _parallel_chunks(ns: int):
+    """Dynamic scheduling of the kernels' parallel loops over ``ns`` spheres while inside
+    (:data:`~meltcast.dem.kernels.PAR_CHUNKS`); the caller's chunk size comes back after."""
+    import numba
+
+    prev = numba.set_parallel_chunksize(max(K.PAR_CHUNK_MIN, ns // K.PAR_CHUNKS))
+    try:
+        yield
+    finally:
+        numba.set_parallel_chunksize(prev)
+
+
 class UnstableSimulationError(MeltcastError):
     """The simulation went unstable: a non-finite value, an excessive overlap, or energy growth.
 
@@ -638,7 +651,7 @@ class Simulation:
         info = np.zeros(3)
         done = 0
         t0 = time.perf_counter()
-        with _DeferredInterrupt() as interrupt:
+        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size):
             while done < n_steps:
                 k = min(chunk, n_steps - done, self._steps_per_call)
                 tc = time.perf_counter()

@@ -1,4 +1,4 @@
-"""Numba kernels of the DEM engine: neighbour lists, the contact loop and the integrator.
+"""Numba kernels of the DEM engine: the contact loop, the member-to-body reduction and the integrator.
 
 Everything here is a pure ``@njit(cache=True)`` function over flat float64/int64 arrays in SI
 units and one :class:`Params` tuple of named settings. Nothing imports the API layer, nothing
@@ -36,10 +36,16 @@ model of Ai et al., Powder Technol. 206 (2011) 269).
 
 Integrator: velocity Verlet (kick-drift-kick) on body translation and rotation.
 
-Neighbours: a Verlet list with skin, rebuilt only when some sphere has moved more than half the
-skin since the last build. To stay O(N) for wide size distributions the build uses one cell grid
-sized by the *smallest* spheres and lets each sphere look only for neighbours no larger than
-itself, within ``2 r_i + skin``: fines search a few cells, the few coarse spheres search more.
+Neighbours: a Verlet list with skin (:mod:`meltcast.dem.neighbours`), rebuilt only when some
+sphere has moved more than half the skin since the last build; each pair is stored once, under
+either of its spheres.
+
+Threads: :func:`compute_forces` is parallel over spheres with no shared accumulator: each pair is
+evaluated by the thread of its owner sphere, which keeps its own force in registers and writes
+the partner's reaction to the pair's row of a per-pair buffer; then every sphere gathers the
+reactions of the pairs it is partner of through the transposed list (:func:`force_work`, built
+once per list) and its walls, in a fixed order. Results are bit-identical for any thread count
+and any scheduling (the engine schedules the loops dynamically, in chunks).
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange, set_parallel_chunksize
+from numba import njit, prange
 
 from meltcast.dem.neighbours import _min_image, build_neighbours
 
@@ -171,10 +177,12 @@ PAIR_SLOTS = 6  #: per pair: force on the owner (3), torque on the partner (3)
 #: loop, whatever the thread count.
 FAST_MATH = {"contract", "arcp", "nsz"}
 
-#: Dynamic scheduling of the parallel loops: spheres go to threads in chunks of
-#: ``max(PAR_CHUNK_MIN, ns // PAR_CHUNKS)``, claimed as threads come free, so a thread the OS has
-#: put aside (another process on its core) holds up one chunk, not half the loop. Which thread
-#: takes which chunk never changes a result (every row is written by one thread).
+#: Dynamic scheduling of the parallel loops (set by the engine around a kernel call with
+#: ``numba.set_parallel_chunksize``; inside a kernel it would keep the kernel from being
+#: cached): spheres go to threads in chunks of ``max(PAR_CHUNK_MIN, ns // PAR_CHUNKS)``, claimed
+#: as threads come free, so a thread the OS has put aside (another process on its core) holds
+#: up one chunk, not half the loop. Which thread takes which chunk never changes a result
+#: (every row is written by one thread).
 PAR_CHUNKS = 64
 PAR_CHUNK_MIN = 32
 
@@ -322,7 +330,6 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
     muroll = p.mu_roll
     dt = p.dt
     hertz, cA, cB, cC, ct = law_coefficients(p)
-    prev_chunk = set_parallel_chunksize(max(PAR_CHUNK_MIN, ns // PAR_CHUNKS))
     for i in prange(ns):
         ri = srad[i]
         bi = sbody[i]
@@ -493,7 +500,6 @@ def compute_forces(spos, sarm, srad, sbody, bvel, bomega, bmass, start, nbr, his
         storque[i, 1] = tyi
         storque[i, 2] = tzi
         sov[i] = worst
-    set_parallel_chunksize(prev_chunk)
     # the worst overlap, scanned in sphere order (the first sphere wins a tie: reproducible)
     status = ST_OK
     wmax = 0.0
