@@ -7,16 +7,12 @@
 - :mod:`.pack` -- the ``pour`` / ``tap`` / ``compress`` protocols and :func:`~.pack.pack`
 """
 
-import os as _os
-
-# Waiting OpenMP threads sleep instead of spinning: on a machine whose cores are busy a spinning
-# waiter takes the core from the thread with work, and two threads fell below one (issue 12;
-# benchmarks/dem_threads.py). Set before Numba starts its threading layer (its first parallel
-# launch reads the environment), and only where the user has not chosen.
-if "OMP_WAIT_POLICY" not in _os.environ and "GOMP_SPINCOUNT" not in _os.environ:
-    _os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
-
-import numba as _numba  # noqa: E402
+# OpenMP's wait policy is left at GNU's default (spin a while, then sleep): measured with
+# benchmarks/dem_threads.py on this project's 2-core machine kind, sleeping waiters
+# (OMP_WAIT_POLICY=PASSIVE) lost the 2-thread gain on a quiet machine (a step holds several
+# parallel launches, each paying a wake-up) and gained nothing beside a busy process, where the
+# dynamic scheduling of the force loop (engine.Simulation.run) is what keeps 2 threads near 1.
+import numba as _numba
 
 # Numba picks its first available threading layer; the portable "workqueue" layer costs about
 # 0.7 ms per parallel launch here, ten times a whole contact loop of 2,000 spheres. Prefer OpenMP

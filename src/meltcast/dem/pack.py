@@ -56,8 +56,8 @@ refused in one line; only ``threads`` may change. See :mod:`meltcast.dem.checkpo
 Threads
 -------
 A run uses one Numba thread unless ``threads`` asks for more, and gives the caller's thread
-count back afterwards: on a machine whose cores are busy, OpenMP threads that wait by spinning
-make a small run a hundred times slower, and results are identical for any thread count.
+count back afterwards: on a machine whose cores are busy a second thread gains nothing
+(``benchmarks/dem_threads.py``), and results are identical for any thread count.
 """
 
 from __future__ import annotations
