@@ -120,6 +120,11 @@ def peer_run(kind, N, extra=None, clump=None, bi=False, L=None):
     if L:
         scene["L"] = str(L)
     env = dict(os.environ, N=str(N), MU="0.5", PEERS_DIR=str(PEERS), **scene, **(extra or {}))
+    if kind == "yade":  # YADE is Debian's Python: keep this script's virtual environment out of it
+        venv = env.pop("VIRTUAL_ENV", None)
+        env.pop("PYTHONPATH", None)
+        if venv:
+            env["PATH"] = os.pathsep.join(p for p in env["PATH"].split(os.pathsep) if not p.startswith(venv))
     if kind == "liggghts":
         cmd = [sys.executable if shutil.which("python3") is None else "python3", str(PEERS / "liggghts_settle.py")]
     else:

@@ -113,3 +113,38 @@ def test_force_work_is_the_transpose_of_the_list():
     assert rstart.tolist() == [0, 0, 1, 3, 4]
     assert rpair.tolist() == [0, 2, 3, 1]  # partner 1: pair 0; partner 2: pairs 2, 3; partner 3: pair 1
     assert pbuf.shape == (4, K.PAIR_SLOTS) and touch.all() and sov.shape == (4,)
+
+
+def test_the_governor_keeps_the_cheaper_thread_count_and_probes_the_other():
+    from meltcast.dem.engine import ThreadGovernor
+
+    def drive(cost_one, cost_two, calls=40):
+        g, seq = ThreadGovernor(2), []
+        for _ in range(calls):
+            n = g.next_threads()
+            seq.append(n)
+            g.record(n, cost_one if n == 1 else cost_two)
+        return seq
+
+    busy = drive(1.0, 3.0)  # a busy core: two threads cost three times one
+    assert busy[:2] == [2, 1]  # the first probe (second call) finds one thread cheaper ...
+    assert set(busy[2:9]) == {1} and busy[9] == 2 and set(busy[10:17]) == {1}  # ... and keeps it
+    quiet = drive(1.0, 0.7)
+    assert [i for i, n in enumerate(quiet) if n == 1] == [1, 9, 17, 25, 33]  # only the probes
+    one = ThreadGovernor(1)
+    assert {one.next_threads() for _ in range(20)} == {1}
+
+
+def test_a_run_gives_the_caller_its_thread_count_back():
+    import numba
+
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        want = numba.get_num_threads()
+        sim = frictional_bed(steps=0)
+        sim.run(200, chunk=10)  # 20 kernel calls: the governor probes (and may switch) inside the run
+        assert numba.get_num_threads() == want
+        assert sim._governor.calls >= 2  # it did probe the other count at least once
+    finally:
+        numba.set_num_threads(before)

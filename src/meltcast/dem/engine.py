@@ -133,6 +133,54 @@ class _DeferredInterrupt:
             self._old(*hit)
 
 
+class ThreadGovernor:
+    """Chooses, kernel call by kernel call, between the requested thread count and one thread.
+
+    Measured on this project's 2-core machine kind (``benchmarks/dem_threads.py``), two threads
+    run 1.4x one thread on a quiet machine but fall to 0.4-0.5x beside one busy process (a
+    descheduled thread holds up every parallel launch of a step). Since results are identical
+    for any thread count, the run may switch at any call: the second call and every
+    :attr:`probe_every`-th after it run with the other count, and the cheaper of the two latest
+    per-step costs is kept until the next probe. Probing costs one slower call in
+    ``probe_every`` on a quiet machine.
+    """
+
+    probe_every = 8
+
+    def __init__(self, threads: int):
+        self.threads = int(threads)
+        self.current = self.threads
+        self.calls = 0
+        self.cost: dict[int, float] = {}
+
+    def next_threads(self) -> int:
+        """Thread count for the next kernel call."""
+        if self.threads <= 1:
+            return 1
+        self.calls += 1
+        if self.calls % self.probe_every == 2:  # probe the count not in use (first on call 2)
+            return 1 if self.current == self.threads else self.threads
+        return self.current
+
+    def record(self, threads: int, seconds_per_step: float) -> None:
+        """Cost of the call just made; after a probe, keep the cheaper count."""
+        self.cost[threads] = seconds_per_step
+        if len(self.cost) == 2:
+            self.current = min(self.cost, key=self.cost.get)
+
+
+@contextlib.contextmanager
+def _threads_restored(n: int):
+    """Give the caller back ``n`` Numba threads, whatever the governor chose meanwhile."""
+    import numba
+
+    try:
+        yield
+    finally:
+        if numba.get_num_threads() != n:
+            numba.set_num_threads(n)
+
+
 @contextlib.contextmanager
 def _parallel_chunks(ns: int):
     """Dynamic scheduling of the kernels' parallel loops over ``ns`` spheres while inside
@@ -386,6 +434,7 @@ class Simulation:
     t: float = 0.0  # simulated time, s
     _nl: tuple = field(default=None, repr=False)
     _steps_per_call: int = field(default=100, repr=False)  # adapted by run()
+    _governor: "ThreadGovernor | None" = field(default=None, repr=False)  # set by run()
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
@@ -647,13 +696,22 @@ class Simulation:
         the result). A Ctrl-C during the run ends it between two calls, with the state
         consistent, as a :class:`KeyboardInterrupt`.
         """
+        import numba
+
         start, nbr, hist, ref = self._nl
         info = np.zeros(3)
         done = 0
         t0 = time.perf_counter()
-        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size):
+        requested = numba.get_num_threads()
+        if self._governor is None or self._governor.threads != requested:
+            self._governor = ThreadGovernor(requested)
+        gov = self._governor
+        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size), _threads_restored(requested):
             while done < n_steps:
                 k = min(chunk, n_steps - done, self._steps_per_call)
+                nth = gov.next_threads()
+                if nth != numba.get_num_threads():
+                    numba.set_num_threads(nth)
                 tc = time.perf_counter()
                 try:
                     with interrupt.held():
@@ -678,6 +736,7 @@ class Simulation:
                     raise self._instability(status, info)
                 # the next call's length: about INTERRUPT_LATENCY_S of work
                 per_step = (time.perf_counter() - tc) / max(did, 1)
+                gov.record(nth, per_step)
                 self._steps_per_call = max(1, min(chunk, int(INTERRUPT_LATENCY_S / max(per_step, 1e-9))))
                 interrupt.check()
         self.wall_s += time.perf_counter() - t0
