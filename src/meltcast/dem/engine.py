@@ -133,6 +133,18 @@ class _DeferredInterrupt:
             self._old(*hit)
 
 
+def morton_key(cells) -> np.ndarray:
+    """Z-curve keys of ``(n, 3) int`` non-negative cell indices (21 bits an axis), ``(n,) uint64``:
+    bit ``b`` of axis ``a`` goes to bit ``3 b + a``, so nearby cells get nearby keys."""
+    c = np.asarray(cells, dtype=np.uint64)
+    key = np.zeros(c.shape[0], dtype=np.uint64)
+    one = np.uint64(1)
+    for b in range(21):
+        for a in range(3):
+            key |= ((c[:, a] >> np.uint64(b)) & one) << np.uint64(3 * b + a)
+    return key
+
+
 class ThreadGovernor:
     """Chooses, kernel call by kernel call, between the requested thread count and one thread.
 
@@ -478,10 +490,13 @@ class Simulation:
             raise MeltcastError(f"dt scale {dt_scale!r} must be > 0")
         order = np.arange(nb)
         if spatial_sort:
-            # Neighbouring particles adjacent in memory: the contact loop's gathers hit cache.
+            # Neighbouring particles adjacent in memory, so the contact loop's gathers hit cache:
+            # cells of two diameters in Morton (Z-curve) order, which keeps neighbours in all three
+            # directions close; a row-by-row order puts a wide bed's vertical neighbours a whole
+            # layer apart (benchmarks/dem_scaling.py).
             h = 2.0 * max(sh.bounding_radius for sh in shapes)
             c = np.floor((pos - pos.min(axis=0)) / h).astype(np.int64)
-            order = np.lexsort((c[:, 0], c[:, 1], c[:, 2]))
+            order = np.argsort(morton_key(c), kind="stable")
             pos, quat = pos[order], quat[order]
             shapes = [shapes[i] for i in order]
         counts = np.array([sh.radii.size for sh in shapes])
