@@ -200,15 +200,15 @@ def test_bad_input_raises_value_error_naming_the_value(d, y, needle):
     assert "\n" not in message
 
 
-def test_speed_is_adequate_for_sixty_bins():
-    import time
-
+def test_a_batch_of_sixty_bin_distributions_equals_its_rows():
+    # its speed (blends per second) is measured by benchmarks/phi_models.py, not asserted here
     d, y = lognormal_volume_bins(0.8, n_bins=60)
-    Y = np.tile(y, (100, 1))
-    start = time.perf_counter()
-    farr_groot_phi(d, Y)
-    elapsed = time.perf_counter() - start
-    assert elapsed < 0.5  # ~200 evaluations per second with a wide safety margin (~0.1 s here)
+    Y = np.vstack([y, np.roll(y, 5), np.roll(y, -5)])
+    Y /= Y.sum(axis=1, keepdims=True)
+    batch = np.asarray(farr_groot_phi(d, Y), float).reshape(-1)
+    rows = [float(np.asarray(farr_groot_phi(d, Y[i:i + 1]), float).reshape(-1)[0]) for i in range(3)]
+    assert batch.shape == (3,) and np.all((batch > 0.6) & (batch < 1.0))
+    assert np.allclose(batch, rows, rtol=1e-12, atol=0)  # vectorised: equal to round-off
 
 
 # ----------------------------------------------------------------------------- properties
