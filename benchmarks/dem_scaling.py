@@ -115,9 +115,9 @@ def _timed_run(sim, steps: int) -> float:
 # --------------------------------------------------------------------------------------------
 # workers (one process per measurement, so that peak RSS belongs to one N)
 # --------------------------------------------------------------------------------------------
-def worker_base(path: str, seed: int) -> dict:
-    """Settle the peers' mono pour (N = 2,000) to rest by their rule and save the bed to ``path``."""
-    sim, _ = build_scene("mono", BASE_N, seed, 0.25, pour=True)
+def settle_to_rest(sim) -> None:
+    """Run until the peers' rest rule holds: translational KE below 1e-5 of sum(m g d), checked
+    every 0.01 s, after at least 0.05 s (at most 1 s)."""
     check = max(1, int(round(0.01 / sim.dt)))
     potref = float(np.sum(sim.mass * 9.81 * D))
     while True:
@@ -125,6 +125,12 @@ def worker_base(path: str, seed: int) -> dict:
         ke = 0.5 * float(np.sum(sim.mass * np.sum(sim.vel**2, axis=1)))
         if (sim.time >= 0.05 and ke / potref < 1e-5) or sim.time >= 1.0:
             break
+
+
+def worker_base(path: str, seed: int) -> dict:
+    """Settle the peers' mono pour (N = 2,000) to rest by their rule and save the bed to ``path``."""
+    sim, _ = build_scene("mono", BASE_N, seed, 0.25, pour=True)
+    settle_to_rest(sim)
     L = float(sim.container.size[0])
     np.savez(path, pos=sim.pos, rad=sim.srad, L=L)
     return {"N": BASE_N, "steps": sim.steps, "t": sim.time, "L": L}
@@ -191,13 +197,7 @@ def worker_settle(seed: int) -> dict:
 
     numba.set_num_threads(1)
     sim, H = build_scene("mono", 2000, seed, 0.25, pour=True)
-    check = max(1, int(round(0.01 / sim.dt)))
-    potref = float(np.sum(sim.mass * 9.81 * D))
-    while True:
-        sim.run(check)
-        ke = 0.5 * float(np.sum(sim.mass * np.sum(sim.vel**2, axis=1)))
-        if (sim.time >= 0.05 and ke / potref < 1e-5) or sim.time >= 1.0:
-            break
+    settle_to_rest(sim)
     return {"t_settle_s": sim.time, "steps": sim.steps, "dt_s": sim.dt, "cloud_height_m": H,
             "s_per_particle_step": sim.wall_s / (sim.steps * 2000)}
 

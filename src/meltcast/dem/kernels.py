@@ -56,7 +56,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from meltcast.dem.neighbours import _min_image, build_neighbours
+from meltcast.dem.neighbours import _min_image, build_neighbours, counting_sort
 
 ST_OK = 0
 ST_NONFINITE = 1
@@ -288,17 +288,7 @@ def force_work(start, nbr):
     """
     ns = start.size - 1
     npairs = nbr.size
-    rstart = np.zeros(ns + 1, np.int64)
-    for q in range(npairs):
-        rstart[nbr[q] + 1] += 1
-    for j in range(ns):
-        rstart[j + 1] += rstart[j]
-    fill = rstart[:-1].copy()
-    rpair = np.empty(npairs, np.int64)
-    for q in range(npairs):  # q ascending: each sphere's reverse pairs come out in pair order
-        j = nbr[q]
-        rpair[fill[j]] = q
-        fill[j] += 1
+    rstart, rpair = counting_sort(nbr, npairs, ns)  # stable: a sphere's reverse pairs in pair order
     # touch = 1 everywhere: the first call clears the rows of every pair not in contact
     return rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns)
 

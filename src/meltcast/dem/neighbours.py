@@ -73,6 +73,24 @@ def _wrap(c, n):
     return c
 
 
+@njit(cache=True, inline="always")
+def counting_sort(keys, n, n_keys):
+    """Stable counting sort of ``keys[:n]`` (ints in ``0..n_keys-1``): ``start (n_keys+1,)`` row
+    offsets and ``perm (n,)`` the indices of ``keys`` in key order (ties in index order). O(n +
+    n_keys); the CSR builds of the cell grid, the pair list and its reverse all use it."""
+    start = np.zeros(n_keys + 1, np.int64)
+    for k in range(n):
+        start[keys[k] + 1] += 1
+    for c in range(n_keys):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    perm = np.empty(n, np.int64)
+    for k in range(n):
+        perm[fill[keys[k]]] = k
+        fill[keys[k]] += 1
+    return start, perm
+
+
 @njit(cache=True)
 def _grid(spos, srad, sbody, skin, L, per):
     """Levels and their cell grids: per-sphere level and wrapped coordinates, per-level largest
@@ -158,17 +176,7 @@ def _grid(spos, srad, sbody, skin, L, per):
             k = min(max(k, 0), ncell[l, a] - 1)
             c = c * ncell[l, a] + k
         flat[s] = coff[l] + c
-    total = coff[n_lev]
-    cstart = np.zeros(total + 1, np.int64)
-    for s in range(ns):
-        cstart[flat[s] + 1] += 1
-    for c in range(total):
-        cstart[c + 1] += cstart[c]
-    fill = cstart[:-1].copy()
-    order = np.empty(ns, np.int64)
-    for s in range(ns):
-        order[fill[flat[s]]] = s
-        fill[flat[s]] += 1
+    cstart, order = counting_sort(flat, ns, coff[n_lev])
     # the spheres' data in cell order: a cell's candidates are contiguous in memory
     cpos = np.empty((ns, 3))
     crad = np.empty(ns)
@@ -291,17 +299,10 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     own, prt, n = _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart,
                           order, cpos, crad, cbody, old_nbr.size + old_nbr.size // 4 + ns + 16)
     # CSR by owner (counting sort: stable, so a row keeps the order pairs were found in)
-    start = np.zeros(ns + 1, np.int64)
-    for k in range(n):
-        start[own[k] + 1] += 1
-    for s in range(ns):
-        start[s + 1] += start[s]
-    wpos = start[:-1].copy()
+    start, perm = counting_sort(own, n, ns)
     nbr = np.empty(n, np.int64)
     for k in range(n):
-        o = own[k]
-        nbr[wpos[o]] = prt[k]
-        wpos[o] += 1
+        nbr[k] = prt[perm[k]]
     hist = np.zeros((nbr.size, 3))
     carry = old_start.size == ns + 1
     for i in range(ns):
