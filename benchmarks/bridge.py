@@ -4,6 +4,7 @@ S-3/S-2 size ratio.
 
     python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes)
     python benchmarks/bridge.py report                               # numbers + chart
+    python benchmarks/bridge.py ceiling                              # what shapes the bridge can make
 
 ``report`` reads the shipped calibration runs (``surrogate/hmx_calibration_runs.jsonl``, made by
 ``meltcast calibrate``) and the binary runs (``benchmarks/results/bridge_binary.jsonl``); writes
@@ -17,6 +18,15 @@ S-3/S-2 size ratio.
 (c) leave-one-out error over the three measured blends against the compaction index K;
 (d) binary S-3/S-2 spheres at the true ratio 7.5: DEM pours against the CPM with the DEM's
     monosized packing (the check of the CPM's interaction functions at a true ratio).
+
+``ceiling`` asks which shapes the bridge can make at all. G-1, G-5 and G-9 lie on one line of the
+simplex, evenly spaced, so two numbers describe any model's shape there: the curvature
+``Phi(G-5) - (Phi(G-1) + Phi(G-9))/2`` (how sharp the peak at 20 % fines is) and the slope
+``Phi(G-9) - Phi(G-1)``. A smooth discrepancy term learnt from two of the three cannot add
+curvature that the physics lacks, so the leave-one-out error of G-5 is about the curvature
+missing. It maps both over every surface energy and friction of the prior, for compaction indices
+4.1-20 and both readings of the paper's spreads (log10, ln), writes
+``benchmarks/results/bridge_ceiling.json`` and ``docs/figures/dem_bridge_ceiling.png``.
 """
 
 from __future__ import annotations
@@ -222,6 +232,60 @@ def report(runs: Path) -> int:
     return 0
 
 
+def ceiling() -> int:
+    """Curvature and slope of the bridge along the G-1, G-5, G-9 line over the prior (docstring)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meltcast.materials import HMX_CLASSES
+    from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
+
+    b = load_bridge()
+    X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3]])
+    V = b._mass_to_volume(X)
+    y = np.array([MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]])
+    meas = {"curvature": float(y[1] - (y[0] + y[2]) / 2), "slope": float(y[2] - y[0])}
+    lg, mu = b.lg, b.mu
+    cases = []
+    for base_name, base in (("log10", 10.0), ("ln", math.e)):
+        classes = tuple(c.with_(log_base=base) for c in HMX_CLASSES)
+        for K in (4.1, 4.75, 9.0, 20.0):
+            P = BridgeGrid(b.response, classes, K).predict(V, 10.0**lg, mu)  # (3, grid)
+            curv = P[1] - (P[0] + P[2]) / 2
+            slope = P[2] - P[0]
+            cal = BridgeCalibration(b.response, K=K, classes=classes).fit(X, y)
+            loo = cal.loo()
+            cases.append({"spread": base_name, "K": K, "curvature_max": float(curv.max()),
+                          "curvature_min": float(curv.min()), "slope_min": float(slope.min()),
+                          "slope_max": float(slope.max()), "loo_rmse": loo["loo_rmse"],
+                          "loo_errors": [e["error"] for e in loo["loo"]], "gp_std": cal._p.gp_std,
+                          "points": np.stack([curv, slope], 1)[::3].tolist()})
+            print(f"{base_name:5s} K {K:5.2f}: curvature {curv.min():+.3f}..{curv.max():+.3f}  slope "
+                  f"{slope.min():+.3f}..{slope.max():+.3f}  LOO {loo['loo_rmse']:.4f}")
+    print(f"measured: curvature {meas['curvature']:+.4f}  slope {meas['slope']:+.4f}")
+    out = {"measured": meas, "cases": cases, "grid": {"log10_gamma": [float(lg.min()), float(lg.max())],
+                                                      "friction": [float(mu.min()), float(mu.max())]}}
+    RES.mkdir(parents=True, exist_ok=True)
+    (RES / "bridge_ceiling.json").write_text(json.dumps(out, indent=1))
+    fig, axs = plt.subplots(1, 2, figsize=(10, 4.2))
+    for i, base_name in enumerate(("log10", "ln")):
+        ax = axs[i]
+        for j, c in enumerate(cc for cc in cases if cc["spread"] == base_name):
+            pts = np.array(c["points"])
+            ax.plot(pts[:, 1], pts[:, 0], ".", ms=3, color=f"C{j}", label=f"K {c['K']:g} (LOO {c['loo_rmse']:.3f})")
+        ax.plot(meas["slope"], meas["curvature"], "*", ms=14, color="k", label="measured (tapped)")
+        ax.set_xlabel("slope  Phi(G-9) - Phi(G-1)")
+        ax.set_ylabel("curvature  Phi(G-5) - mean(G-1, G-9)")
+        ax.set_title(f"bridge over the prior, spreads read as {base_name}", fontsize=9)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    FIGS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(FIGS / "dem_bridge_ceiling.png", dpi=120)
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="what", required=True)
@@ -234,6 +298,7 @@ def main() -> int:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--bond-number", type=float, default=None, help="the fines' Bond number (default: no adhesion)")
     b.add_argument("--rolling-friction", type=float, default=None, help="default 0.1 with adhesion, else 0")
+    sub.add_parser("ceiling")
     r = sub.add_parser("report")
     r.add_argument("--runs", type=Path, default=ROOT / "surrogate" / "hmx_calibration_runs.jsonl")
     a = ap.parse_args()
@@ -245,6 +310,8 @@ def main() -> int:
             f.write(json.dumps(row) + "\n")
         print(json.dumps(row))
         return 0
+    if a.what == "ceiling":
+        return ceiling()
     return report(a.runs)
 
 
