@@ -46,6 +46,7 @@ from meltcast.validation import Interval, check_params
 
 __all__ = [
     "ParticleClass",
+    "MeasuredPSD",
     "Matrix",
     "Blend",
     "S1",
@@ -131,6 +132,13 @@ class ParticleClass:
         The paper's fitted lognormal location, for the record (not used).
     source : str
         Where the numbers come from.
+    psd : MeasuredPSD or None
+        A measured volume size distribution used as given instead of the lognormal
+        (:mod:`meltcast.materials_file` reads it from a laser-diffraction CSV); ``d50_um`` and
+        ``sigma`` are then its median and log spread, for the record and for the DEM scenes that
+        scale sizes.
+    surface_energy : float or None
+        Surface energy of the crystals, J/m^2 (adhesion in the DEM); None: not given.
     """
 
     name: str
@@ -143,6 +151,8 @@ class ParticleClass:
     phi_mono: float = 0.64
     mu: float | None = None
     source: str = ""
+    psd: "MeasuredPSD | None" = None
+    surface_energy: float | None = None
 
     def __post_init__(self) -> None:
         # "S-1 d50_um -1.0 must be > 0": the class, the field, the value and the limit
@@ -169,6 +179,8 @@ class ParticleClass:
         volume_fractions : (n_bins,) float
             Fraction of the class's solid volume in each bin; sums to 1.
         """
+        if self.psd is not None:
+            return self.psd.size_bins(n_bins)
         if self.sigma == 0.0 or n_bins == 1:
             return np.array([self.d50_um]), np.array([1.0])
         from scipy.special import ndtr
@@ -186,6 +198,72 @@ class ParticleClass:
         from dataclasses import replace
 
         return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class MeasuredPSD:
+    """A measured volume size distribution: bin edges (micrometres, ascending) and the fraction
+    of the solid volume in each bin (summing to 1). Within a bin the volume is taken as uniform in
+    ``ln d`` (the assumption behind every laser-diffraction bin table)."""
+
+    edges_um: tuple[float, ...]
+    fractions: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        e, f = np.asarray(self.edges_um, float), np.asarray(self.fractions, float)
+        if e.ndim != 1 or f.shape != (e.size - 1,) or f.size < 1:
+            raise MeltcastError(f"a size distribution needs n+1 edges for n bins, got {e.size} and {f.size}")
+        if not (np.all(np.isfinite(e)) and e[0] > 0 and np.all(np.diff(e) > 0)):
+            raise MeltcastError("size-distribution edges must be positive and strictly increasing")
+        if not (np.all(np.isfinite(f)) and np.all(f >= 0) and abs(f.sum() - 1.0) <= 1e-6):
+            raise MeltcastError(f"size-distribution fractions must be >= 0 and sum to 1 (sum {f.sum():.6g})")
+
+    def cumulative(self, d_um) -> np.ndarray:
+        """Volume fraction finer than ``d_um`` (linear in ``ln d`` within a bin)."""
+        e = np.log(np.asarray(self.edges_um, float))
+        c = np.concatenate([[0.0], np.cumsum(self.fractions)])
+        return np.interp(np.log(np.asarray(d_um, float)), e, c)
+
+    def quantile(self, q: float) -> float:
+        """The diameter (um) below which a fraction ``q`` of the volume lies."""
+        e = np.log(np.asarray(self.edges_um, float))
+        c = np.concatenate([[0.0], np.cumsum(self.fractions)])
+        keep = np.concatenate([[True], np.diff(c) > 0])  # interp needs increasing x
+        return float(np.exp(np.interp(q, c[keep], e[keep])))
+
+    @property
+    def d50_um(self) -> float:
+        return self.quantile(0.5)
+
+    @property
+    def sigma_ln(self) -> float:
+        """Standard deviation of ``ln d`` over the volume distribution (bins at their centres)."""
+        e = np.log(np.asarray(self.edges_um, float))
+        m = 0.5 * (e[:-1] + e[1:])
+        f = np.asarray(self.fractions, float)
+        mean = float(f @ m)
+        return math.sqrt(max(float(f @ (m - mean) ** 2), 0.0))
+
+    def size_bins(self, n_bins: int = 15) -> tuple[np.ndarray, np.ndarray]:
+        """``n_bins`` geometric bins over the measured support (from the first to the last size
+        with volume), each carrying the measured volume between its edges; diameters descending,
+        as :meth:`ParticleClass.size_bins`."""
+        f = np.asarray(self.fractions, float)
+        nz = np.flatnonzero(f > 0)
+        lo, hi = float(self.edges_um[nz[0]]), float(self.edges_um[nz[-1] + 1])
+        if n_bins <= 1 or hi / lo < 1.0 + 1e-12:
+            return np.array([self.d50_um]), np.array([1.0])
+        edges = np.exp(np.linspace(math.log(hi), math.log(lo), n_bins + 1))
+        cum = self.cumulative(edges)
+        w = cum[:-1] - cum[1:]
+        d = np.sqrt(edges[:-1] * edges[1:])
+        keep = w > 0
+        return d[keep], w[keep] / w[keep].sum()
+
+    def scaled(self, ref_um: float, c: float) -> "MeasuredPSD":
+        """The distribution with every size mapped ``d -> ref (d / ref)^c`` (size compression)."""
+        e = ref_um * (np.asarray(self.edges_um, float) / ref_um) ** c
+        return MeasuredPSD(tuple(float(v) for v in e), self.fractions)
 
 
 @dataclass(frozen=True)
@@ -401,6 +479,9 @@ class Blend:
         t = text.strip()
         order = class_order(classes)
         if t.upper() in REFERENCE_BLENDS:
+            if tuple(classes) != HMX_CLASSES:
+                raise CompositionError(f"{t.upper()} is a blend of the study's HMX classes; give ratios in the order "
+                                       f"{order}")
             return cls.reference(t.upper())
         parts = re.split(r"\s*:\s*", t)
         try:

@@ -19,6 +19,16 @@ Trans. Graph. 21 (2002) 807, eq. 1); the area shares make it uniform over the wh
 
 For the unbounded simplex with ``v0`` the pure-coarse corner:
 ``x = (1 - sqrt(u1), sqrt(u1) (1 - u2), sqrt(u1) u2)``.
+
+Other numbers of classes (``k`` classes, ``k - 1`` numbers ``u``):
+
+- ``k = 2``: the feasible segment, walked linearly by ``u1`` (uniform).
+- ``k = 4, 5``: stick breaking. Class ``i`` takes ``x_i = a_i + t_i (b_i - a_i)`` of what is
+  left, with ``t_i = 1 - (1 - u_i)^(1/m)`` (the quantile of Beta(1, m), ``m`` the classes still
+  to come) and ``[a_i, b_i]`` the range that keeps the rest feasible under the bounds. Without
+  bounds this is exactly uniform over the simplex (the marginals of a flat Dirichlet: Devroye,
+  *Non-Uniform Random Variate Generation*, 1986, ch. XI.4); with bounds it is continuous and
+  reaches the whole polytope but is not exactly uniform over it.
 """
 
 from __future__ import annotations
@@ -33,12 +43,12 @@ _EPS = 1e-12
 
 
 class SimplexMap:
-    """Uniform map of ``[0, 1]^2`` onto the blends allowed by per-class bounds.
+    """Uniform map of ``[0, 1]^(k-1)`` onto the blends allowed by per-class bounds.
 
     Parameters
     ----------
     lower, upper : (k,) float, optional
-        Bounds on each class's mass fraction (k = 3), in [0, 1]. Default: no bounds.
+        Bounds on each class's mass fraction (k = 2 to 5 classes), in [0, 1]. Default: no bounds.
     names : sequence of str
         Class names, for error messages.
 
@@ -62,9 +72,13 @@ class SimplexMap:
             raise MeltcastError(f"bounds leave no feasible blend: minimum fractions sum to {lo.sum():g} > 1")
         if hi.sum() < 1 - 1e-9:
             raise MeltcastError(f"bounds leave no feasible blend: maximum fractions sum to {hi.sum():g} < 1")
+        if not 2 <= k <= 5:
+            raise MeltcastError(f"a blend space needs 2 to 5 classes, got {k}")
         self.lower, self.upper, self.names = lo, hi, tuple(names)
-        self.vertices = self._polygon(lo, hi)
-        self._build()
+        self.k, self.dim = k, k - 1
+        if k == 3:
+            self.vertices = self._polygon(lo, hi)
+            self._build()
 
     # -- geometry ------------------------------------------------------------------------------
     @staticmethod
@@ -115,8 +129,38 @@ class SimplexMap:
             self._mode = "point"
 
     # -- the map -------------------------------------------------------------------------------
-    def __call__(self, u1, u2) -> np.ndarray:
-        """Blend(s) for ``u1, u2`` in [0, 1]: ``(3,)`` for scalars, ``(n, 3)`` for arrays."""
+    def map(self, U) -> np.ndarray:
+        """(n, k) blends for ``U (n, k - 1)`` in [0, 1] (any number of classes)."""
+        U = np.atleast_2d(np.asarray(U, dtype=float))
+        if U.shape[1] != self.dim:
+            raise MeltcastError(f"{self.k} classes need {self.dim} numbers per blend, got {U.shape[1]}")
+        if self.k == 3:
+            return self(U[:, 0], U[:, 1])
+        U = np.clip(U, 0.0, 1.0)
+        lo, hi, k = self.lower, self.upper, self.k
+        x = np.zeros((U.shape[0], k))
+        rem = np.ones(U.shape[0])
+        for i in range(k - 1):
+            a = np.maximum(lo[i], rem - hi[i + 1:].sum())
+            b = np.minimum(hi[i], rem - lo[i + 1:].sum())
+            b = np.maximum(a, b)
+            m = k - 1 - i
+            t = U[:, i] if k == 2 else 1.0 - (1.0 - U[:, i]) ** (1.0 / m)
+            x[:, i] = a + t * (b - a)
+            rem = rem - x[:, i]
+        x[:, -1] = np.maximum(rem, 0.0)
+        x = np.clip(x, lo, hi)
+        return x / x.sum(axis=1, keepdims=True)
+
+    def __call__(self, u1, u2=None) -> np.ndarray:
+        """Blend(s) for ``u1, u2`` in [0, 1] (three classes): ``(3,)`` for scalars, ``(n, 3)``
+        for arrays. Two classes take ``u1`` alone; for any ``k`` see :meth:`map`."""
+        if self.k != 3:
+            scalar = np.ndim(u1) == 0
+            if self.k == 2 and u2 is None:
+                x = self.map(np.atleast_1d(np.asarray(u1, float))[:, None])
+                return x[0] if scalar else x
+            raise MeltcastError(f"{self.k} classes: use SimplexMap.map with {self.dim} numbers per blend")
         scalar = np.ndim(u1) == 0 and np.ndim(u2) == 0
         u1 = np.clip(np.atleast_1d(np.asarray(u1, dtype=float)), 0.0, 1.0)
         u2 = np.clip(np.atleast_1d(np.asarray(u2, dtype=float)), 0.0, 1.0)
@@ -140,10 +184,25 @@ class SimplexMap:
     def sample(self, n: int, seed: int | None = None) -> np.ndarray:
         """(n, 3) float: ``n`` blends uniform over the feasible region."""
         rng = np.random.default_rng(seed)
+        if self.k != 3:
+            return self.map(rng.random((n, self.dim)))
         return self(rng.random(n), rng.random(n))
 
     def grid(self, n: int = 40) -> np.ndarray:
-        """(~n^2, 3) float: a regular grid in ``u`` mapped onto the region (includes corners)."""
+        """(~n^2, 3) float: a regular grid in ``u`` mapped onto the region (includes corners).
+        Two classes: ``n`` points along the segment; four or five: ``min(n^(k-1), 4096)`` points
+        of a Sobol sequence (seed 0) plus the corners of the ``u`` cube."""
+        if self.k == 2:
+            return self.map(np.linspace(0.0, 1.0, n)[:, None])
+        if self.k > 3:
+            import itertools
+
+            from scipy.stats import qmc
+
+            m = int(min(n ** self.dim, 4096))
+            U = qmc.Sobol(self.dim, scramble=True, seed=0).random(2 ** int(np.ceil(np.log2(m))))
+            corners = np.array(list(itertools.product((0.0, 1.0), repeat=self.dim)))
+            return np.unique(np.round(self.map(np.vstack([corners, U])), 12), axis=0)
         g = np.linspace(0.0, 1.0, n)
         U1, U2 = np.meshgrid(g, g)
         return np.unique(np.round(self(U1.ravel(), U2.ravel()), 12), axis=0)

@@ -83,10 +83,25 @@ def _json_safe(o):
     return o
 
 
-def _phi_model(a):
-    """The Phi_m model the arguments name (``--model``, ``--surrogate``, ``--calibration``)."""
+def _add_materials_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--materials", default=None, metavar="FILE.toml",
+                   help="the matrix and the 2-5 particle classes (default: the shipped HMX/DNAN of the study; "
+                        "format in the README, 'Your own powders')")
+
+
+def _materials(a):
+    """The :class:`~meltcast.materials_file.Materials` that ``--materials`` names (or the default)."""
+    from meltcast.materials_file import load_materials
+
+    return load_materials(getattr(a, "materials", None))
+
+
+def _phi_model(a, materials=None):
+    """The Phi_m model the arguments name (``--model``, ``--surrogate``, ``--calibration``,
+    ``--materials``)."""
     from meltcast.models import get_model
 
+    mat = materials if materials is not None else _materials(a)
     name = a.model.strip().lower()
     surrogate = getattr(a, "surrogate", None)
     if surrogate and name not in ("gp", "dem"):
@@ -97,8 +112,8 @@ def _phi_model(a):
     if a.calibration:
         from meltcast.models.calibration import load_measured_csv
 
-        measured = load_measured_csv(a.calibration)  # a bad file fails before any model loads
-    model = get_model(name, path=surrogate) if name in ("gp", "dem") else get_model(name)
+        measured = load_measured_csv(a.calibration, mat.names)  # a bad file fails before any model loads
+    model = get_model(name, materials=mat, path=surrogate) if name in ("gp", "dem") else get_model(name, materials=mat)
     if measured is not None:
         from meltcast.models.calibration import CalibratedModel
 

@@ -12,7 +12,7 @@ from meltcast import validation as V
 from meltcast.errors import MeltcastError
 from meltcast.resources import DEFAULT_USER_DATASET, SHIPPED
 
-from meltcast.cli.common import EXIT_INTERRUPTED, _json_safe, _seeds
+from meltcast.cli.common import EXIT_INTERRUPTED, _add_materials_arg, _json_safe, _seeds
 
 
 def _num(v, spec: str, blank: str = "-") -> str:
@@ -141,7 +141,10 @@ def _run_calibrate(a) -> int:
     fid = CAL_FIDELITIES[a.fidelity]
     if not (math.isfinite(a.compaction_index) and a.compaction_index > 0):
         raise MeltcastError(f"compaction index K = {a.compaction_index!r} must be a finite number > 0")
-    X, y = load_measured_csv(a.measured)  # checked before any DEM run
+    from meltcast.cli.common import _materials
+
+    mat = _materials(a)
+    X, y = load_measured_csv(a.measured, mat.names)  # checked before any DEM run
     if y.size < 2:
         raise MeltcastError(f"{a.measured}: {y.size} measured blend; calibration with leave-one-out needs >= 2")
     if a.output:
@@ -167,19 +170,23 @@ def _run_calibrate(a) -> int:
     rows = training_rows(log, fid.name)
     from meltcast._version import code_version
 
-    model = BridgeCalibration(MonoResponse(rows), K=a.compaction_index).fit(X, y, source=str(a.measured))
+    # the DEM response is dimensionless (Bond number x friction): any materials' classes use it
+    model = BridgeCalibration(MonoResponse(rows), K=a.compaction_index, classes=mat.classes).fit(
+        X, y, source=str(a.measured))
     post = model.posterior_summary()
     loo = model.loo()
     model.meta_.update(runs=str(log.path), dem_design=fid.as_dict(), n_runs=len(rows), version=code_version(),
+                       materials=mat.path,
                        command="meltcast calibrate " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "")
     if a.output:
         model.save(a.output)
     from meltcast.materials import Blend
 
-    refs = Blend.references()
+    refs = Blend.references() if mat.is_default else []
     import numpy as np
 
-    pm, ps = model.predict(np.array([b.mass_fractions for b in refs]), return_std=True)
+    pm, ps = (model.predict(np.array([b.mass_fractions for b in refs]), return_std=True) if refs
+              else (np.zeros(0), np.zeros(0)))
     out = {"params": post["params"], "std": post["std"], "correlation": post["correlation"], "map": post["map"],
            "loo_rmse": loo["loo_rmse"], "loo": loo["loo"], "K": model.K, "runs": {**counts, "log": str(log.path),
            "used": len(rows)}, "reference_blends": {b.name: {"phi_m": float(m), "std": float(s)}
@@ -197,9 +204,10 @@ def _run_calibrate(a) -> int:
     for r in loo["loo"]:
         print(f"    {':'.join(f'{100 * v:.0f}' for v in r['blend']):>9}  measured {r['measured']:.4f}  "
               f"predicted {r['predicted']:.4f} +- {r['std']:.4f}")
-    best = int(np.argmax(pm))
-    print("  reference blends: " + "  ".join(f"{b.name} {m:.3f}" for b, m in zip(refs, pm))
-          + f"   (highest: {refs[best].name})")
+    if refs:
+        best = int(np.argmax(pm))
+        print("  reference blends: " + "  ".join(f"{b.name} {m:.3f}" for b, m in zip(refs, pm))
+              + f"   (highest: {refs[best].name})")
     if a.output:
         print(f"Saved: {a.output}  (use it: optimize --model dem --surrogate {a.output})")
     return 0
@@ -242,7 +250,9 @@ def register(sub) -> dict:
     pg.add_argument("--quiet", action="store_true")
     pc = sub.add_parser("calibrate", help="calibrate the DEM's micro-parameters to measured tapped densities "
                                           "(Bayesian, through the scale bridge)")
-    pc.add_argument("--measured", required=True, metavar="CSV", help="measured Phi_m, header S-3,S-2,S-1,phi_m")
+    pc.add_argument("--measured", required=True, metavar="CSV",
+                    help="measured Phi_m, header S-3,S-2,S-1,phi_m (the --materials file's class names)")
+    _add_materials_arg(pc)
     pc.add_argument("--fidelity", default="campaign", help="DEM design: campaign (default) or smoke (a pipeline test)")
     pc.add_argument("--runs", default="studies/calibration_runs.jsonl", metavar="FILE.jsonl|shipped",
                     help="run log of the DEM design (created if absent; resumed: runs already in it are not rerun; "

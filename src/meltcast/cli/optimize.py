@@ -11,8 +11,8 @@ from dataclasses import replace
 from meltcast import validation as V
 from meltcast.resources import DEFAULT_USER_DATASET
 
-from meltcast.cli.common import (EXIT_INTERRUPTED, _add_calibration_args, _fmt_mu, _fraction,
-                                 _json_safe, _phi_model)
+from meltcast.cli.common import (EXIT_INTERRUPTED, _add_calibration_args, _add_materials_arg, _fmt_mu, _fraction,
+                                 _json_safe, _materials, _phi_model)
 
 
 def _add_optimize_args(p: argparse.ArgumentParser) -> None:
@@ -50,22 +50,42 @@ def _add_optimize_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--study", default=None, help="study name (default derived from the settings)")
     p.add_argument("--storage", default=None,
                    help="Optuna storage URL (default sqlite:///studies/<study>.db in the working directory)")
+    _add_materials_arg(p)
+    p.add_argument("--bound", action="append", default=[], metavar="CLASS=LO:HI",
+                   help="allowed mass fractions of a class by name, e.g. --bound S-1=0.1:0.3 (repeatable)")
     for role, name in (("coarse", "S-3"), ("medium", "S-2"), ("fine", "S-1")):
         p.add_argument(f"--min-{role}", type=_fraction, default=None, metavar="F",
-                       help=f"lowest mass fraction of {name} ({role})")
+                       help=f"lowest mass fraction of the {role} class ({name} by default)")
         p.add_argument(f"--max-{role}", type=_fraction, default=None, metavar="F",
-                       help=f"highest mass fraction of {name} ({role})")
+                       help=f"highest mass fraction of the {role} class ({name} by default)")
     p.add_argument("--no-polish", action="store_true", help="skip the final Nelder-Mead polish trial")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _bounds_from_args(a) -> dict:
+def _bounds_from_args(a, mat) -> dict:
+    """``{class name: (lo, hi)}`` from ``--bound NAME=LO:HI`` and ``--min/--max-ROLE``."""
+    from meltcast.errors import MeltcastError
+    from meltcast.materials import class_for_role
+
     out = {}
-    for role, name in (("coarse", "S-3"), ("medium", "S-2"), ("fine", "S-1")):
+    for role in ("coarse", "medium", "fine"):
         lo, hi = getattr(a, f"min_{role}"), getattr(a, f"max_{role}")
         if lo is not None or hi is not None:
+            name = class_for_role(role, mat.classes).name
             out[name] = (0.0 if lo is None else lo, 1.0 if hi is None else hi)
+    for text in a.bound:
+        name, eq, rng = text.rpartition("=")
+        parts = rng.split(":")
+        try:
+            lo, hi = (float(parts[0]), float(parts[1])) if eq and len(parts) == 2 else (None, None)
+        except ValueError:
+            lo = hi = None
+        if lo is None or not name.strip():
+            raise MeltcastError(f"--bound {text!r} must read CLASS=LO:HI, e.g. {mat.names[-1]}=0.1:0.3")
+        if name.strip() not in mat.names:
+            raise MeltcastError(f"--bound names unknown class {name.strip()!r}; the classes are {', '.join(mat.names)}")
+        out[name.strip()] = (lo, hi)
     return out
 
 
@@ -73,12 +93,13 @@ def _run_optimize(a) -> int:
     from meltcast.study import OptimizeSettings, default_study_name, run_study, study_identity
     from meltcast.study.storage import default_storage
 
-    model = _phi_model(a)
+    mat = _materials(a)
+    model = _phi_model(a, mat)
     settings = OptimizeSettings(
         solids=a.solids, shear=a.shear, objective=a.objective, model=model, trials=a.trials, seed=a.seed,
-        study=a.study, storage=a.storage, bounds=_bounds_from_args(a), convention=a.convention,
+        study=a.study, storage=a.storage, bounds=_bounds_from_args(a, mat), convention=a.convention,
         viscosity_model=a.viscosity_model, quiet=a.quiet or a.json, polish=not a.no_polish, kappa=a.kappa,
-        verify=a.verify, dataset=a.dataset, verify_fidelity=a.verify_fidelity)
+        verify=a.verify, dataset=a.dataset, verify_fidelity=a.verify_fidelity, materials=mat)
     if settings.storage is None:
         # the command line's documented default: one SQLite file per study in ./studies
         names = [c.name for c in model.classes]
@@ -119,10 +140,11 @@ def _print_result(res) -> None:
     b, best = res.blend, res.best
     print(f"Best blend ({res.objective} objective, Phi_m model {res.model}, {res.n_trials} trials in study "
           f"{res.study!r})")
-    print(f"  S-3:S-2:S-1 = {b.label()} wt%")
+    print(f"  {':'.join(c.name for c in b.classes)} = {b.label()} wt%")
     print(f"  Phi_m = {best.phi_m:.4f}{_pm(best.total_std)}   maximum packing fraction (solid volume fraction "
           f"at which the blend jams)")
-    print(f"  mu_r  = {_fmt_mu(best.mu_r)}   relative viscosity (suspension over molten DNAN) at the mean Phi_m, "
+    matrix = (res.materials.get("matrix") or {}).get("name", "DNAN")
+    print(f"  mu_r  = {_fmt_mu(best.mu_r)}   relative viscosity (suspension over the molten {matrix}) at the mean Phi_m, "
           f"{res.solids:g} solids ({res.convention} fraction), {res.shear:g} 1/s")
     if best.std and res.kappa:
         print(f"          {_fmt_mu(best.mu_r_lcb)} at the lower bound Phi_m - {res.kappa:g} x {best.std:.4f} "
@@ -170,10 +192,12 @@ def _run_predict(a) -> int:
     from meltcast.study import predict_blends
     from meltcast.study.uncertainty import region_note, total_uncertainty, uncertainty_covers
 
-    blend = Blend.parse(a.blend)
-    model = _phi_model(a)
+    mat = _materials(a)
+    blend = Blend.parse(a.blend, mat.classes)
+    model = _phi_model(a, mat)
     # the same function as optimize's reference table: the same mu_r for the same blend
-    p = predict_blends(model, [blend], solids=a.solids, shear=a.shear, convention=a.convention)[0]
+    p = predict_blends(model, [blend], solids=a.solids, shear=a.shear, convention=a.convention,
+                       rho_m=mat.matrix.density)[0]
     u = total_uncertainty(model, blend.mass_fractions[None, :])
     out = {"blend": blend.as_dict(), "phi_m": p.phi_m, "std": p.std, "total_std": p.total_std,
            "uncertainty": {"covers": uncertainty_covers(model),
@@ -197,7 +221,7 @@ def _run_predict(a) -> int:
     print(f"  +- is one standard deviation: {out['uncertainty']['covers']}" if _pm(p.total_std) else
           f"  Phi_m has no +-: {out['uncertainty']['covers']}")
     if "mu_r" in out:
-        print(f"  mu_r = {_fmt_mu(p.mu_r)} (relative viscosity, suspension over molten DNAN) at the mean Phi_m, "
+        print(f"  mu_r = {_fmt_mu(p.mu_r)} (relative viscosity, suspension over the molten {mat.matrix.name}) at the mean Phi_m, "
               f"{a.solids:g} solids ({a.convention} fraction), {a.shear:g} 1/s")
     if out["region_note"]:
         print(f"  Note: {out['region_note']}")
@@ -209,7 +233,9 @@ def register(sub) -> dict:
     po = sub.add_parser("optimize", help="find the best S-3:S-2:S-1 blend (Optuna study)")
     _add_optimize_args(po)
     pp = sub.add_parser("predict", help="Phi_m (and mu_r) of one blend")
-    pp.add_argument("--blend", required=True, help="S-3:S-2:S-1 as 50:30:20, or G-1..G-9")
+    pp.add_argument("--blend", required=True, help="S-3:S-2:S-1 as 50:30:20 (the --materials file's classes in its "
+                                                   "order), or G-1..G-9")
+    _add_materials_arg(pp)
     pp.add_argument("--model", default="dem", choices=V.PHI_MODELS,
                     help="Phi_m model: dem (default: the shipped calibrated DEM bridge), gp, cpm, farr-groot")
     pp.add_argument("--surrogate", default=None, metavar="FILE.json",

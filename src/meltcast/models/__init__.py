@@ -22,7 +22,8 @@ from meltcast.errors import MeltcastError
 from meltcast.materials import Blend
 from meltcast.models.base import CPMModel, FarrGrootModel, PhiModel
 
-__all__ = ["PhiModel", "CPMModel", "FarrGrootModel", "get_model", "max_packing_density", "MODEL_NAMES"]
+__all__ = ["PhiModel", "CPMModel", "FarrGrootModel", "get_model", "max_packing_density", "MODEL_NAMES",
+           "check_materials", "model_fingerprint"]
 
 
 def _gp(path=None, **settings):
@@ -41,14 +42,60 @@ _FACTORIES = {"dem": _dem, "gp": _gp, "cpm": CPMModel, "farr-groot": FarrGrootMo
 MODEL_NAMES = tuple(_FACTORIES)
 
 
-def get_model(name: str = "cpm", **settings) -> PhiModel:
+#: How to build a fitted model of each kind for other materials (the refusal's second half).
+_HOW_TO_BUILD = {
+    "gp": "the size-compressed campaign behind gp exists for the study's HMX classes only (campaigns of other "
+          "materials are not built yet); use --model dem after meltcast calibrate --materials {file} --measured "
+          "MEASURED.csv --runs shipped -o FILE.json (then --surrogate FILE.json)",
+    "dem": "calibrate one for them: meltcast calibrate --materials {file} --measured MEASURED.csv --runs shipped "
+           "-o FILE.json, then --surrogate FILE.json",
+}
+
+
+def get_model(name: str = "cpm", materials=None, **settings) -> PhiModel:
     """Build a Phi_m model by name: ``"dem"`` (the shipped calibrated DEM bridge, or ``path=`` a
     saved one: :mod:`meltcast.models.bridge`), ``"gp"`` (the GP on the size-compressed DEM
-    campaign, or ``path=`` a saved one), ``"cpm"`` or ``"farr-groot"``."""
+    campaign, or ``path=`` a saved one), ``"cpm"`` or ``"farr-groot"``.
+
+    ``materials`` (a :class:`~meltcast.materials_file.Materials`, default the shipped HMX/DNAN):
+    the analytic models are built on its classes at once; a fitted model (``dem``, ``gp``) must
+    have been fitted for the same classes (its recorded fingerprint), else one line refuses and
+    says how to build one."""
     key = name.strip().lower()
     if key not in _FACTORIES:
         raise MeltcastError(f"unknown Phi_m model {name!r}; expected one of {', '.join(_FACTORIES)}")
-    return _FACTORIES[key](**settings)
+    if key in ("cpm", "farr-groot"):
+        if materials is not None:
+            settings.setdefault("classes", materials.classes)
+        return _FACTORIES[key](**settings)
+    model = _FACTORIES[key](**settings)
+    if materials is not None:
+        check_materials(model, materials)
+    return model
+
+
+def model_fingerprint(model) -> str:
+    """The classes' fingerprint a model was built or fitted for (:mod:`meltcast.materials_file`)."""
+    from meltcast.materials_file import materials_fingerprint
+
+    base = getattr(model, "base", None)  # a calibrated model: its base's classes
+    if base is not None:
+        return model_fingerprint(base)
+    fp = getattr(model, "materials_fingerprint_", None)
+    return fp or materials_fingerprint(model.classes)
+
+
+def check_materials(model, materials) -> None:
+    """Refuse (one line) a fitted model whose classes are not those of ``materials``."""
+    fp = model_fingerprint(model)
+    if fp == materials.classes_fingerprint:
+        return
+    kind = model.name.split("+")[0]
+    src = materials.path or "these materials"
+    how = _HOW_TO_BUILD.get(kind, "").format(file=src)
+    raise MeltcastError(f"the {kind} model was fitted for other particle classes (fingerprint {fp}), not those of "
+                        f"{src} ({materials.classes_fingerprint}); {how}; --model cpm or farr-groot work on any "
+                        f"materials at once")
 
 
 def max_packing_density(blend: Blend | str, model: str | PhiModel = "cpm") -> float:

@@ -57,9 +57,13 @@ GP_LENGTH_SCALES = (0.1, 0.15, 0.2, 0.3, 0.5, 1.0)
 MEASUREMENT_STD = 0.005
 
 
-def load_measured_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """``X (n, 3)`` mass fractions and ``y (n,)`` measured Phi_m from a CSV (see module doc)."""
+def load_measured_csv(path: str | Path, names=None) -> tuple[np.ndarray, np.ndarray]:
+    """``X (n, k)`` mass fractions and ``y (n,)`` measured Phi_m from a CSV (see module doc);
+    ``names``: the class names the header must start with (default S-3, S-2, S-1), then
+    ``phi_m``."""
     path = Path(path)
+    header = HEADER if names is None else (*names, "phi_m")
+    k = len(header) - 1
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -67,8 +71,8 @@ def load_measured_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"cannot read {path}: {exc}") from None
     rows = list(csv.reader(text.splitlines()))
-    if not rows or tuple(c.strip() for c in rows[0]) != HEADER:
-        raise DataError(f"{path}: header must be {','.join(HEADER)}, got {','.join(rows[0]) if rows else 'nothing'}")
+    if not rows or tuple(c.strip() for c in rows[0]) != header:
+        raise DataError(f"{path}: header must be {','.join(header)}, got {','.join(rows[0]) if rows else 'nothing'}")
     X, y = [], []
     for i, r in enumerate(rows[1:], start=2):
         if not r or all(not c.strip() for c in r):
@@ -76,17 +80,17 @@ def load_measured_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         try:
             vals = [float(c) for c in r]
         except ValueError:
-            raise DataError(f"{path}, line {i}: {','.join(r)} is not four numbers") from None
-        if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
-            raise DataError(f"{path}, line {i}: expected 4 finite numbers, got {','.join(r)}")
-        x = np.array(vals[:3])
+            raise DataError(f"{path}, line {i}: {','.join(r)} is not {k + 1} numbers") from None
+        if len(vals) != k + 1 or not all(math.isfinite(v) for v in vals):
+            raise DataError(f"{path}, line {i}: expected {k + 1} finite numbers, got {','.join(r)}")
+        x = np.array(vals[:k])
         if np.any(x < 0) or abs(x.sum() - 1.0) > 1e-6:
             raise DataError(f"{path}, line {i}: mass fractions {x.tolist()} must be >= 0 and sum to 1 "
                             f"(they sum to {x.sum():g})")
-        if not (0.0 < vals[3] < 1.0):
-            raise DataError(f"{path}, line {i}: phi_m {vals[3]:g} must lie in (0, 1)")
+        if not (0.0 < vals[k] < 1.0):
+            raise DataError(f"{path}, line {i}: phi_m {vals[k]:g} must lie in (0, 1)")
         X.append(x)
-        y.append(vals[3])
+        y.append(vals[k])
     if not X:
         raise DataError(f"{path} holds no measurements")
     return np.array(X), np.array(y)
@@ -197,7 +201,7 @@ class CalibratedModel(PhiModel):
     def from_csv(cls, base: PhiModel, path: str | Path, form: str = "auto", measured=None) -> "CalibratedModel":
         """Calibrate ``base`` to the measurement CSV at ``path`` (``measured``: its already
         loaded ``(X, y)``, when the caller read it first to fail early)."""
-        X, y = load_measured_csv(path) if measured is None else measured
+        X, y = load_measured_csv(path, [c.name for c in base.classes]) if measured is None else measured
         return cls(base, form=form).fit(X, y, source=str(path))
 
     def fit(self, X, y, source: str = "") -> "CalibratedModel":

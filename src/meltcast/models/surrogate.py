@@ -206,7 +206,8 @@ class GPSurrogate(PhiModel):
     # -- persistence -------------------------------------------------------------------------
     def to_dict(self) -> dict:
         return {"format": "meltcast-gp-surrogate/1", "params": self.get_params(),
-                "classes": [c.name for c in self.classes], "theta": self.gp_.kernel_.theta.tolist(),
+                "classes": [c.name for c in self.classes], "materials_fingerprint": _fingerprint(self.classes),
+                "theta": self.gp_.kernel_.theta.tolist(),
                 "X": self.X_train_.tolist(), "y": self.y_train_.tolist(),
                 "noise_floor_used": float(np.exp(self.gp_.kernel_.k2.bounds[0, 0])),
                 "meta": getattr(self, "meta_", {})}
@@ -226,7 +227,11 @@ class GPSurrogate(PhiModel):
         m = cls(**p)
         m.fit(np.array(d["X"]), np.array(d["y"]), theta=np.array(d["theta"]))
         m.meta_ = dict(d.get("meta", {}))
+        # files written before fingerprints were recorded were fitted on the HMX classes (the
+        # names were checked above)
+        m.materials_fingerprint_ = d.get("materials_fingerprint") or _fingerprint(HMX_CLASSES)
         return m
+
 
     @classmethod
     def load(cls, path: str | Path) -> "GPSurrogate":
@@ -235,6 +240,12 @@ class GPSurrogate(PhiModel):
             return cls.from_dict(d)
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"surrogate {path} is malformed: {exc}") from None
+
+
+def _fingerprint(classes) -> str:
+    from meltcast.materials_file import materials_fingerprint
+
+    return materials_fingerprint(classes)
 
 
 def _groups(X: np.ndarray, decimals: int = 6) -> np.ndarray:

@@ -76,24 +76,26 @@ def _num(v) -> float:
     return float("nan") if v is None else float(v)
 
 
-def _model_from_settings(ms: dict):
-    """The Phi_m model a study used, rebuilt from its stored description."""
+def _model_from_settings(ms: dict, materials=None):
+    """The Phi_m model a study used, rebuilt from its stored description (and its materials)."""
     from meltcast.models import get_model
 
     name = ms.get("name", "cpm")
+    classes = materials.classes if materials is not None else HMX_CLASSES
     if name.endswith("+cal"):
         from meltcast.models.calibration import CalibratedModel
 
-        base = _model_from_settings(ms["base"])
+        base = _model_from_settings(ms["base"], materials)
         rows = ms.get("measurements", [])
-        X = np.array([[r[c.name] for c in HMX_CLASSES] for r in rows])
+        X = np.array([[r[c.name] for c in classes] for r in rows])
         y = np.array([r["phi_m"] for r in rows])
         kw = {"noise": ms["noise"]} if "noise" in ms else {}  # studies saved before it was recorded: default
         return CalibratedModel(base, form=ms.get("form", "auto"), **kw).fit(X, y, source=ms.get("source", ""))
     if name in ("gp", "dem"):
         p = ms.get("path")
-        return get_model(name, path=None if p in (None, "") or str(p).startswith("shipped:") else p)
-    return get_model(name)
+        return get_model(name, materials=materials,
+                         path=None if p in (None, "") or str(p).startswith("shipped:") else p)
+    return get_model(name, materials=materials)
 
 
 class StudyView:
@@ -107,8 +109,15 @@ class StudyView:
         self.settings = {k: a.get(k) for k in ("objective", "solids", "shear", "model", "convention",
                                                "viscosity_model", "bounds", "kappa", "seed", "version")}
         self.model_settings = a.get("model_settings", {"name": a.get("model", "cpm")})
-        self.model = _model_from_settings(self.model_settings)
-        self.names = [c.name for c in HMX_CLASSES]
+        from meltcast.materials_file import Materials, default_materials
+
+        md = a.get("materials_file")
+        self.materials = Materials.from_dict(md) if md else default_materials()
+        self.classes = self.materials.classes
+        #: the study's own HMX classes: the reference blends G-1..G-9 and the ternary key apply
+        self.hmx = md is None
+        self.model = _model_from_settings(self.model_settings, self.materials)
+        self.names = [c.name for c in self.classes]
         done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE and "blend" in t.user_attrs]
         self.trials = done
         self.X_trials = np.array([[t.user_attrs["blend"][n] for n in self.names] for t in done])
@@ -116,10 +125,10 @@ class StudyView:
         self.best = np.array([best.user_attrs["blend"][n] for n in self.names])
         self.best_trial = best
         base = getattr(self.model, "base", self.model)
-        self.X_dem = getattr(base, "X_train_", np.zeros((0, 3)))
+        self.X_dem = getattr(base, "X_train_", np.zeros((0, len(self.names))))
         self.y_dem = getattr(base, "y_train_", np.zeros(0))
         self.verification = a.get("verification", [])
-        self.extra = [Blend.parse(b) for b in extra_blends]
+        self.extra = [Blend.parse(b, self.classes) for b in extra_blends]
         self.extra_names = [b.name or b.label() for b in self.extra]
 
     def colour(self, name: str) -> str:
@@ -140,8 +149,14 @@ class StudyView:
         return relative_viscosity(w, phi_m, g, model=self.settings.get("viscosity_model") or "paper",
                                   convention=self.settings.get("convention") or "mass")
 
+    def references(self) -> list:
+        """G-1..G-9 where the study is on the study's HMX classes, else none."""
+        return Blend.references() if self.hmx else []
+
     def curve_blends(self) -> list[tuple[str, np.ndarray]]:
-        out = [("optimum", self.best), ("G-5 (today)", Blend.parse("G-5").mass_fractions)]
+        out = [("optimum", self.best)]
+        if self.hmx:
+            out.append(("G-5 (today)", Blend.parse("G-5").mass_fractions))
         out += [(n, b.mass_fractions) for n, b in zip(self.extra_names, self.extra)]
         return out
 
@@ -154,7 +169,7 @@ class StudyView:
 
         cache = self.__dict__.setdefault("_grids", {})
         if n not in cache:
-            G = SimplexMap().grid(n)
+            G = SimplexMap(names=self.names).grid(n)
             cache[n] = (G, *self.phi(G))
         return cache[n]
 
@@ -189,7 +204,7 @@ class StudyView:
     def max_castable(self, mu_max: float):
         from meltcast.rheology import max_castable_solids
 
-        rows = [("optimum", self.best)] + [(b.name, b.mass_fractions) for b in Blend.references()]
+        rows = [("optimum", self.best)] + [(b.name, b.mass_fractions) for b in self.references()]
         rows += [(n, b.mass_fractions) for n, b in zip(self.extra_names, self.extra)]
         X = np.array([x for _, x in rows])
         m, _ = self.phi(X)
@@ -212,13 +227,13 @@ def _tern(X):
     return dict(a=X[:, a], b=X[:, b], c=X[:, c])
 
 
-def _class_titles() -> list[str]:
-    return [f"{c.name} ({c.role})" for c in HMX_CLASSES]
+def _class_titles(classes=HMX_CLASSES) -> list[str]:
+    return [f"{c.name} ({c.role})" for c in classes]
 
 
-def _hover() -> str:
+def _hover(classes=HMX_CLASSES) -> str:
     """Hover text with the fractions in blend order (plotly's a, b, c mapped back)."""
-    names = [c.name for c in HMX_CLASSES]
+    names = [c.name for c in classes]
     letter = {col: "abc"[i] for i, col in enumerate(PLOTLY_ABC)}
     return " ".join(f"{names[j]} %{{{letter[j]}:.1%}}" for j in range(3))
 
@@ -229,8 +244,8 @@ def _lists(X, decimals: int = 5) -> list:
     return np.round(np.asarray(X, float), decimals).tolist()
 
 
-def _ternary_layout(title) -> dict:
-    t = _class_titles()
+def _ternary_layout(title, classes=HMX_CLASSES) -> dict:
+    t = _class_titles(classes)
     ax = dict(tickformat=".0%", dtick=0.2, showgrid=True, ticks="outside")
     return dict(title=dict(text=title), height=560, legend=dict(orientation="h", y=-0.12),
                 ternary=dict(sum=1, aaxis=dict(title=dict(text=t[PLOTLY_ABC[0]]), **ax),
@@ -252,7 +267,7 @@ def ternary_spec(v: StudyView, what: str = "mean") -> dict:
     data = [_ternary_trace(G, mode="markers", name=f"surrogate {lab}",
                            marker=dict(color=_lists(z), colorscale="Viridis" if what == "mean" else "Magma",
                                        size=7, symbol="hexagon", colorbar=dict(title=dict(text=lab))),
-                           hovertemplate=_hover() + f"<br>{lab} %{{marker.color:.4f}}<extra></extra>")]
+                           hovertemplate=_hover(v.classes) + f"<br>{lab} %{{marker.color:.4f}}<extra></extra>")]
     if len(v.X_dem):
         data.append(_ternary_trace(v.X_dem, mode="markers", name="DEM runs",
                                    marker=dict(color="white", line=dict(color="black", width=1), size=6)))
@@ -260,12 +275,13 @@ def ternary_spec(v: StudyView, what: str = "mean") -> dict:
         data.append(_ternary_trace(v.X_trials, mode="markers", name="trials",
                                    marker=dict(color="rgba(255,255,255,0.6)", size=4,
                                                line=dict(color="rgba(90,90,90,0.7)", width=0.5))))
-    refs = Blend.references()
-    R = np.array([b.mass_fractions for b in refs])
-    data.append(_ternary_trace(R, mode="markers+text", name="G-1..G-9", text=[b.name for b in refs],
-                               textposition="top center",
-                               marker=dict(color=[v.colour(b.name) for b in refs], symbol="diamond", size=10,
-                                           line=dict(color="black", width=1))))
+    refs = v.references()
+    if refs:
+        R = np.array([b.mass_fractions for b in refs])
+        data.append(_ternary_trace(R, mode="markers+text", name="G-1..G-9", text=[b.name for b in refs],
+                                   textposition="top center",
+                                   marker=dict(color=[v.colour(b.name) for b in refs], symbol="diamond", size=10,
+                                               line=dict(color="black", width=1))))
     for n, b in zip(v.extra_names, v.extra):
         data.append(_ternary_trace(b.mass_fractions, mode="markers", name=n,
                                    marker=dict(color=v.colour(n), symbol="square", size=10,
@@ -273,7 +289,7 @@ def ternary_spec(v: StudyView, what: str = "mean") -> dict:
     data.append(_ternary_trace(v.best, mode="markers", name="optimum",
                                marker=dict(color=v.colour("optimum"), symbol="star", size=16,
                                            line=dict(color="black", width=1))))
-    return {"data": data, "layout": _ternary_layout(f"{lab} over the simplex ({v.model.name})")}
+    return {"data": data, "layout": _ternary_layout(f"{lab} over the simplex ({v.model.name})", v.classes)}
 
 
 def fig_ternary(v: StudyView, what: str = "mean"):
@@ -366,8 +382,52 @@ def fig_castable(v: StudyView, mu_max: float):
     return fig
 
 
+def blend_map_spec(v: StudyView) -> dict:
+    """The blend-space map as plotly's figure structure, for any number of classes: the ternary
+    (:func:`ternary_spec`) for 3; Phi_m (mean and +-1 std band) against the first class's
+    fraction for 2; for 4 and 5 a matrix of pairwise maps (plotly ``splom``): every pair of
+    class fractions, the trials coloured by Phi_m, the optimum marked."""
+    k = len(v.names)
+    if k == 3:
+        return ternary_spec(v)
+    if k == 2:
+        G, m, sd = v.grid(201)
+        order = np.argsort(G[:, 0])
+        x = G[order, 0]
+        data = [dict(type="scatter", x=_lists(x), y=_lists(m[order] + sd[order]), mode="lines",
+                     line=dict(width=0), showlegend=False, hoverinfo="skip"),
+                dict(type="scatter", x=_lists(x), y=_lists(m[order] - sd[order]), mode="lines", line=dict(width=0),
+                     fill="tonexty", fillcolor="rgba(31,119,180,0.2)", name="+-1 std"),
+                dict(type="scatter", x=_lists(x), y=_lists(m[order]), mode="lines", name=f"Phi_m ({v.model.name})")]
+        if len(v.X_trials):
+            data.append(dict(type="scatter", x=_lists(v.X_trials[:, 0]), y=_lists(v.phi(v.X_trials)[0]),
+                             mode="markers", marker=dict(size=4, color="grey"), name="trials"))
+        data.append(dict(type="scatter", x=[float(v.best[0])], y=[float(v.phi(v.best)[0][0])], mode="markers",
+                         marker=dict(symbol="star", size=16, color=v.colour("optimum")), name="optimum"))
+        return {"data": data, "layout": {"title": {"text": f"Phi_m against the {v.names[0]} fraction "
+                                                           f"(the rest {v.names[1]})"},
+                                         "xaxis": {"title": {"text": f"{v.names[0]} (mass fraction)"}},
+                                         "yaxis": {"title": {"text": "Phi_m"}}}}
+    X = v.X_trials if len(v.X_trials) else v.best[None, :]
+    phi = v.phi(X)[0]
+    dims = [dict(label=n, values=_lists(X[:, i])) for i, n in enumerate(v.names)]
+    data = [dict(type="splom", dimensions=dims, name="trials", showupperhalf=False, diagonal=dict(visible=False),
+                 marker=dict(size=4, color=_lists(phi), colorscale="Viridis", showscale=True,
+                             colorbar=dict(title=dict(text="Phi_m")))),
+            dict(type="splom", dimensions=[dict(label=n, values=[float(v.best[i])]) for i, n in enumerate(v.names)],
+                 name="optimum", showupperhalf=False, diagonal=dict(visible=False),
+                 marker=dict(symbol="star", size=14, color=v.colour("optimum"), line=dict(width=1, color="black")))]
+    return {"data": data, "layout": {"title": {"text": f"Pairwise maps of the {k} class fractions: trials "
+                                                       f"coloured by Phi_m ({v.model.name}), the star the optimum"},
+                                     "height": 200 * k}}
+
+
 def figures(v: StudyView, mu_max: float = 1000.0) -> dict:
-    return {"ternary": fig_ternary(v, "mean"), "ternary_std": fig_ternary(v, "std"),
+    import plotly.graph_objects as go
+
+    maps = ({"ternary": fig_ternary(v, "mean"), "ternary_std": fig_ternary(v, "std")} if len(v.names) == 3
+            else {"blend_map": go.Figure(blend_map_spec(v))})
+    return {**maps,
             "viscosity_solids": fig_viscosity_solids(v), "viscosity_shear": fig_viscosity_shear(v),
             "history": fig_history(v), "verification": fig_verification(v), "castable": fig_castable(v, mu_max)}
 
@@ -412,11 +472,16 @@ def study_note(v: StudyView) -> str:
                      f"form `{ms['form']}`, LOO RMSE {_num(ms.get('loo_rmse', {}).get(ms['form'])):.4f}"
                      + (f" (GP on residuals, length scale {ms['gp']['length_scale']:g} in mass fraction)"
                         if "gp" in ms else ""))
-    c = HMX_CLASSES
-    lines += ["", f"Ternary map: {c[0].name} ({c[0].role}) bottom left, {c[1].name} ({c[1].role}) bottom right, "
-              f"{c[2].name} ({c[2].role}) top; white circles the DEM runs, small dots the trials, diamonds "
-              "G-1..G-9, the red star the best blend."]
-    lines += ["", f"{len(v.trials)} trials (the sampler draws u1, u2 in [0, 1]; each trial's blend is "
+    c = v.classes
+    if not v.hmx:
+        lines += ["", f"**Materials** {v.materials.path or '(recorded)'} (fingerprint {v.materials.fingerprint}): "
+                  f"matrix {v.materials.matrix.name}; classes " + ", ".join(f"{k.name} ({k.role})" for k in c)]
+    if len(c) == 3:
+        lines += ["", f"Ternary map: {c[0].name} ({c[0].role}) bottom left, {c[1].name} ({c[1].role}) bottom right, "
+                  f"{c[2].name} ({c[2].role}) top; white circles the DEM runs, small dots the trials"
+                  + (", diamonds G-1..G-9" if v.hmx else "") + ", the red star the best blend."]
+    us = ", ".join(f"u{i + 1}" for i in range(len(c) - 1))
+    lines += ["", f"{len(v.trials)} trials (the sampler draws {us} in [0, 1]; each trial's blend is "
               f"its user attribute `blend`); seed {s.get('seed')}; meltcast {s.get('version')}."]
     if v.verification:
         lines += ["", "**Verification by direct DEM**", "", f"| trial | blend ({':'.join(v.names)}, wt%) | predicted | DEM |",
@@ -476,7 +541,7 @@ def _xy(X):
     return P[:, 0], P[:, 1]
 
 
-def _triangle(ax):
+def _triangle(ax, classes=HMX_CLASSES):
     """Ternary axes in the :func:`ternary_xy` orientation: edges, grid lines every 20 %, tick
     labels and corner labels. Class ``i``'s ticks sit on the edge from its corner to the next
     corner (counter-clockwise), where its fraction runs from 100 % at its corner to 0 %."""
@@ -499,7 +564,7 @@ def _triangle(ax):
             ax.plot(x, y, color=col, lw=0.5, alpha=0.45)
             tx, ty = np.array([x[0], y[0]]) + 0.035 * out
             ax.text(tx, ty, f"{100 * t:.0f}%", color=col, fontsize=7, ha="center", va="center")
-        c = HMX_CLASSES[i]
+        c = classes[i]
         pos = corners[i] + 0.075 * (corners[i] - centre) / np.linalg.norm(corners[i] - centre)
         ax.text(*pos, f"{c.name} ({c.role})", color=col, fontsize=8, ha="center", va="center", fontweight="bold")
     ax.set_xlim(-0.14, 1.14)
@@ -519,22 +584,70 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
 
     folder, _ = writable_dir(folder, "PNG folder")
     out = []
+    if len(v.names) == 3:
+        out.append(_ternary_png(v, folder, plt, Triangulation))
+    else:
+        out.append(_blend_map_png(v, folder, plt))
+    return out + _curves_pngs(v, folder, plt, mu_max)
+
+
+def _blend_map_png(v: StudyView, folder: Path, plt) -> Path:
+    """Two classes: Phi_m against the first class's fraction; four or five: pairwise maps."""
+    k = len(v.names)
+    if k == 2:
+        G, m, sd = v.grid(201)
+        o = np.argsort(G[:, 0])
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        ax.fill_between(G[o, 0], m[o] - sd[o], m[o] + sd[o], alpha=0.25, label="+-1 std")
+        ax.plot(G[o, 0], m[o], label=f"Phi_m ({v.model.name})")
+        ax.plot(v.best[0], v.phi(v.best)[0][0], "*", ms=16, color=v.colour("optimum"), mec="k", label="optimum")
+        ax.set_xlabel(f"{v.names[0]} (mass fraction; the rest {v.names[1]})")
+        ax.set_ylabel("Phi_m")
+        ax.legend(fontsize=8)
+    else:
+        X = v.X_trials if len(v.X_trials) else v.best[None, :]
+        phi = v.phi(X)[0]
+        fig, axs = plt.subplots(k - 1, k - 1, figsize=(2.6 * (k - 1), 2.5 * (k - 1)), squeeze=False)
+        for i in range(1, k):
+            for j in range(k - 1):
+                ax = axs[i - 1, j]
+                if j >= i:
+                    ax.axis("off")
+                    continue
+                sc = ax.scatter(X[:, j], X[:, i], c=phi, s=5, cmap="viridis")
+                ax.plot(v.best[j], v.best[i], "*", ms=12, color=v.colour("optimum"), mec="k")
+                if i == k - 1:
+                    ax.set_xlabel(v.names[j], fontsize=8)
+                if j == 0:
+                    ax.set_ylabel(v.names[i], fontsize=8)
+                ax.tick_params(labelsize=6)
+        fig.colorbar(sc, ax=axs.ravel().tolist(), shrink=0.6, label="Phi_m of the trial")
+        fig.suptitle(f"pairwise maps of the {k} class fractions (trials, star: optimum), {v.model.name} model",
+                     fontsize=9)
+    path = folder / "blend_map.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _ternary_png(v: StudyView, folder: Path, plt, Triangulation) -> Path:
     G, m, s = v.grid(61)
     gx, gy = _xy(G)
     tri = Triangulation(gx, gy)
-    refs = Blend.references()
+    refs = v.references()
     fig, axs = plt.subplots(1, 2, figsize=(13, 5.6))
     for ax, z, lab, cmap in ((axs[0], m, "Phi_m (mean)", "viridis"), (axs[1], s, "std of Phi_m", "magma")):
         cs = ax.tricontourf(tri, z, levels=20, cmap=cmap)
         fig.colorbar(cs, ax=ax, shrink=0.75, label=lab)
-        _triangle(ax)
+        _triangle(ax, v.classes)
         if len(v.X_dem):
             ax.scatter(*_xy(v.X_dem), s=12, facecolors="white", edgecolors="k", lw=0.6, label="DEM runs", zorder=3)
         if len(v.X_trials):
             ax.scatter(*_xy(v.X_trials), s=4, c="w", edgecolors="0.4", lw=0.3, alpha=0.7, label="trials", zorder=3)
-        R = np.array([b.mass_fractions for b in refs])
-        ax.scatter(*_xy(R), marker="D", s=26, c=[v.colour(b.name) for b in refs], edgecolors="k", lw=0.5,
-                   label="G-1..G-9", zorder=4)
+        if refs:
+            R = np.array([b.mass_fractions for b in refs])
+            ax.scatter(*_xy(R), marker="D", s=26, c=[v.colour(b.name) for b in refs], edgecolors="k", lw=0.5,
+                       label="G-1..G-9", zorder=4)
         for b in refs:
             x, y = _xy(b.mass_fractions)
             ax.annotate(b.name, (x[0], y[0]), xytext=(3, 3), textcoords="offset points", fontsize=6)
@@ -546,10 +659,14 @@ def write_pngs(v: StudyView, folder: str | Path, mu_max: float = 1000.0) -> list
         ax.set_title(f"{lab}, {v.model.name} model", fontsize=10)
     axs[0].legend(fontsize=7, loc="upper left", bbox_to_anchor=(-0.02, 1.0))
     fig.tight_layout()
-    out.append(folder / "ternary.png")
-    fig.savefig(out[-1], dpi=120)
+    path = folder / "ternary.png"
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+    return path
 
+
+def _curves_pngs(v: StudyView, folder: Path, plt, mu_max: float) -> list[Path]:
+    out = []
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.5))
     for name, pm, wmax, w, mu in v.solids_curves():
         axs[0].semilogy(w, mu, color=v.colour(name), label=f"{name} (Phi_m {pm:.3f})")
@@ -637,10 +754,11 @@ def annotate_study(study, storage_url: str, result: dict | None = None) -> None:
     attrs = study._storage.get_study_system_attrs(study._study_id)  # what optuna-dashboard reads too
     study._storage.set_study_system_attr(study._study_id, _NOTE_VERSION, int(attrs.get(_NOTE_VERSION, 0)) + 1)
     _store_chunks(study, _NOTE_PREFIX, study_note(v), attrs)
-    tern = ternary_spec(v)
+    tern = blend_map_spec(v)
     # the dashboard's cards are ~450 px high: no legend (the note's key), small margins
     tern["layout"].update(height=450, showlegend=False, margin=dict(l=50, r=30, t=60, b=40))
-    for gid, spec in (("ternary", tern), ("viscosity_solids", viscosity_solids_spec(v))):
+    gid_map = "ternary" if len(v.names) == 3 else "blend_map"
+    for gid, spec in ((gid_map, tern), ("viscosity_solids", viscosity_solids_spec(v))):
         _store_chunks(study, f"{_PLOT_PREFIX}{gid}:", json.dumps(spec, separators=(",", ":")), attrs)
     # the dashboard labels the objective with this name instead of "Objective 0"
     with warnings.catch_warnings():

@@ -134,6 +134,7 @@ class OptimizeResult:
     verification: list = field(default_factory=list)
     uncertainty: dict = field(default_factory=dict)
     region_note: str | None = None
+    materials: dict = field(default_factory=dict)
     #: the Optuna study itself (not serialised). For an SQLite storage it is the in-memory copy
     #: the run used, already written to the file; write later changes with
     #: :func:`meltcast.study.storage.save_study` (``report.annotate_study`` does).
@@ -168,6 +169,7 @@ class OptimizeResult:
             "max_phi_m_lcb": self.max_phi_m_lcb, "uncertainty": self.uncertainty,
             "region_note": self.region_note, "model_settings": self.model_settings,
             "references": [r.to_dict() for r in self.references], "version": self.version,
+            "materials": self.materials,
             "verification": self.verification,
         }
 
@@ -176,44 +178,51 @@ class _Evaluator:
     """Phi_m (mean, std, objective bound) and mu_r of blends under one run's conditions."""
 
     def __init__(self, model: PhiModel, solids: float | None, shear: float, kappa: float = 0.0,
-                 convention: str = "mass", viscosity_model: str | None = None):
+                 convention: str = "mass", viscosity_model: str | None = None, rho_m: float = DNAN.density):
         from meltcast.rheology import DEFAULT_MODEL
 
         self.model, self.solids, self.shear, self.kappa = model, solids, shear, kappa
         self.convention, self.viscosity_model = convention, viscosity_model or DEFAULT_MODEL
-        self.rho_p = model.classes[0].density
+        self.inv_rho = 1.0 / np.array([c.density for c in model.classes])
+        self.rho_m = float(rho_m)
+
+    def rho_p(self, X) -> np.ndarray:
+        """(n,) mean crystal density of blends ``X`` (harmonic mean by mass), kg/m^3."""
+        return 1.0 / (np.atleast_2d(X) @ self.inv_rho)
 
     def phi(self, X):
         """``(mean, std, objective Phi_m)`` at blends ``X``."""
         mean, sd = self.model.predict(X, return_std=True)
         return mean, sd, mean - self.kappa * sd
 
-    def mu(self, phi_m):
-        """mu_r at the run's solids and shear for each Phi_m (inf where it cannot flow)."""
+    def mu(self, phi_m, X):
+        """mu_r at the run's solids and shear for each Phi_m of blends ``X`` (inf where it cannot
+        flow); the blend's crystal density enters the volume convention."""
         phi_m = np.asarray(phi_m, float)
         if self.solids is None:
             return np.full_like(phi_m, math.nan)
         return relative_viscosity(np.full_like(phi_m, self.solids), phi_m, np.full_like(phi_m, self.shear),
-                                  model=self.viscosity_model, convention=self.convention, rho_p=self.rho_p,
-                                  rho_m=DNAN.density)
+                                  model=self.viscosity_model, convention=self.convention,
+                                  rho_p=self.rho_p(X).reshape(phi_m.shape), rho_m=self.rho_m)
 
     def predictions(self, blends) -> list[BlendPrediction]:
         if not blends:
             return []
-        u = total_uncertainty(self.model, np.array([b.mass_fractions for b in blends]))
+        X = np.array([b.mass_fractions for b in blends])
+        u = total_uncertainty(self.model, X)
         lcb = u["mean"] - self.kappa * u["std"]
-        mu_mean, mu_lcb = self.mu(u["mean"]), self.mu(lcb)
+        mu_mean, mu_lcb = self.mu(u["mean"], X), self.mu(lcb, X)
         return [BlendPrediction(b, float(m), float(mm), float(sd), float(lo), float(ml), float(t))
                 for b, m, mm, sd, lo, ml, t in zip(blends, u["mean"], mu_mean, u["std"], lcb, mu_lcb, u["total"])]
 
 
 def predict_blends(model: PhiModel, blends, *, solids: float | None = None, shear: float = 10.0,
-                   kappa: float = 0.0, convention: str = "mass", viscosity_model: str | None = None
-                   ) -> list[BlendPrediction]:
+                   kappa: float = 0.0, convention: str = "mass", viscosity_model: str | None = None,
+                   rho_m: float = DNAN.density) -> list[BlendPrediction]:
     """Phi_m, its uncertainty and mu_r of ``blends`` exactly as ``optimize`` reports them (so
     ``meltcast predict`` and the reference table agree): mu_r at the mean Phi_m and, with
     ``kappa``, at the lower bound. ``solids=None``: no mu_r (NaN)."""
-    return _Evaluator(model, solids, shear, kappa, convention, viscosity_model).predictions(list(blends))
+    return _Evaluator(model, solids, shear, kappa, convention, viscosity_model, rho_m).predictions(list(blends))
 
 
 def optimize(solids: float = 0.7, shear: float = 10.0, **settings) -> OptimizeResult:
@@ -287,7 +296,11 @@ def run_study(s: OptimizeSettings) -> OptimizeResult:
     model = _build_model(s)
     names = [c.name for c in model.classes]
     smap = _simplex_map(s, names)
-    ev = _Evaluator(model, s.solids, s.shear, s.kappa, s.convention, s.viscosity_model)
+    mat = s.materials_
+    if s.verify and not mat.is_default:
+        raise MeltcastError("--verify runs the HMX campaign scene; DEM verification of other materials is not "
+                            "available yet (run meltcast pack on the blend instead)")
+    ev = _Evaluator(model, s.solids, s.shear, s.kappa, s.convention, s.viscosity_model, mat.matrix.density)
     max_phi = _feasibility_scan(ev, smap, s)
     dataset = _verify_dataset(s)  # a dataset that cannot take the runs is refused before any trial
     identity = study_identity(s, model, names)
@@ -305,7 +318,7 @@ def run_study(s: OptimizeSettings) -> OptimizeResult:
         study=name, storage=where, n_trials=len(st.trials), seed=s.seed,
         convention=s.convention, viscosity_model=s.viscosity_model,
         bounds=identity["bounds"], max_phi_m_lcb=max_phi, references=refs,
-        model_settings=model.describe(), version=code_version(), kappa=s.kappa,
+        model_settings=model.describe(), version=code_version(), kappa=s.kappa, materials=mat.to_dict(),
         verification=verification, uncertainty=_uncertainty_parts(model, best.blend.mass_fractions),
         region_note=region_note(model, best.blend.mass_fractions), optuna_study=st,
     )
@@ -319,7 +332,14 @@ def _uncertainty_parts(model: PhiModel, x) -> dict:
 
 
 def _build_model(s: OptimizeSettings) -> PhiModel:
-    model = get_model(s.model) if isinstance(s.model, str) else s.model
+    from meltcast.models import check_materials
+
+    mat = s.materials_
+    if isinstance(s.model, str):
+        model = get_model(s.model, materials=mat)
+    else:
+        model = s.model
+        check_materials(model, mat)
     if s.calibration is not None:
         from meltcast.models.calibration import CalibratedModel
 
@@ -339,8 +359,11 @@ def _simplex_map(s: OptimizeSettings, names: list[str]) -> SimplexMap:
 def _feasibility_scan(ev: _Evaluator, smap: SimplexMap, s: OptimizeSettings) -> float:
     """The highest objective Phi_m the bounds allow (also a sanity net for the search); refuse a
     solids content no allowed blend can carry."""
-    max_phi = float(np.max(ev.phi(smap.grid(61))[2]))
-    w_max = float(max_feasible_solids(max_phi, s.convention, ev.rho_p, DNAN.density))
+    G = smap.grid(61)
+    phis = ev.phi(G)[2]
+    j = int(np.argmax(phis))
+    max_phi = float(phis[j])
+    w_max = float(np.max(max_feasible_solids(phis, s.convention, ev.rho_p(G), ev.rho_m)))
     if s.objective == "viscosity" and s.solids >= w_max:
         raise InfeasibleSolidsError(
             f"solids content {s.solids:g} is at or beyond the highest Phi_m achievable here "
@@ -407,6 +430,8 @@ def _open_study(s: OptimizeSettings, model: PhiModel, identity: dict):
             st.set_user_attr(k, v)
         st.set_user_attr("seed", s.seed)
         st.set_user_attr("model_settings", model.describe())
+        if identity.get("materials"):  # a user's materials: what a report needs to rebuild the model
+            st.set_user_attr("materials_file", s.materials_.to_dict())
         st.set_user_attr("version", code_version())
     runs = list(st.user_attrs.get("runs", []))
     runs.append({"seed": s.seed, "sampler_seed": s.seed + n_before, "trials": s.trials, "version": code_version()})
@@ -415,25 +440,25 @@ def _open_study(s: OptimizeSettings, model: PhiModel, identity: dict):
 
 
 class _Objective:
-    """The trial function: ``u1, u2`` -> blend -> Phi_m and mu_r, recorded on the trial."""
+    """The trial function: ``u1 .. u(k-1)`` -> blend -> Phi_m and mu_r, recorded on the trial."""
 
     def __init__(self, ev: _Evaluator, smap: SimplexMap, objective: str, names: list[str]):
         self.ev, self.smap, self.objective, self.names = ev, smap, objective, names
+        self.params = [f"u{i + 1}" for i in range(smap.dim)]
 
-    def evaluate(self, u1: float, u2: float):
+    def evaluate(self, *u: float):
         """``(blend, (mean, std, objective Phi_m), mu_r at the objective Phi_m)``."""
-        x = self.smap(u1, u2)
+        x = self.smap.map(np.array(u, float)[None, :])[0]
         mean, sd, phi_obj = (float(v[0]) for v in self.ev.phi(x[None, :]))
-        mu = float(self.ev.mu(np.array([phi_obj]))[0])
+        mu = float(self.ev.mu(np.array([phi_obj]), x[None, :])[0])
         return x, (mean, sd, phi_obj), mu
 
     def value(self, phis, mu) -> float:
         return mu if self.objective == "viscosity" else phis[2]
 
     def __call__(self, trial) -> float:
-        u1 = trial.suggest_float("u1", 0.0, 1.0)
-        u2 = trial.suggest_float("u2", 0.0, 1.0)
-        x, phis, mu = self.evaluate(u1, u2)
+        u = [trial.suggest_float(p, 0.0, 1.0) for p in self.params]
+        x, phis, mu = self.evaluate(*u)
         # Few attributes per trial: on a direct (non-SQLite) storage each is one round trip.
         trial.set_user_attr("blend", {n: float(v) for n, v in zip(self.names, x)})
         trial.set_user_attr("phi_m", phis[0])
@@ -581,17 +606,17 @@ def _polish(st, fn: _Objective) -> None:
 
     def f(u):
         u = np.clip(u, 0.0, 1.0)
-        _, phis, mu = fn.evaluate(u[0], u[1])
+        _, phis, mu = fn.evaluate(*u)
         v = fn.value(phis, mu)
         return sign * v if math.isfinite(v) else 1e300
 
     try:
         start = st.best_trial
-        u0 = np.array([start.params["u1"], start.params["u2"]])
+        u0 = np.array([start.params[p] for p in fn.params])
     except ValueError:  # no completed trial yet
-        u0 = np.array([0.5, 0.5])
-    res = minimize(f, u0, method="Nelder-Mead", bounds=[(0, 1), (0, 1)],
-                   options={"xatol": 1e-7, "fatol": 1e-10, "maxiter": 400})
+        u0 = np.full(len(fn.params), 0.5)
+    res = minimize(f, u0, method="Nelder-Mead", bounds=[(0, 1)] * len(fn.params),
+                   options={"xatol": 1e-7, "fatol": 1e-10, "maxiter": 200 * len(fn.params)})
     u = np.clip(res.x, 0.0, 1.0)
-    st.enqueue_trial({"u1": float(u[0]), "u2": float(u[1])}, user_attrs={"source": "polish"})
+    st.enqueue_trial({p: float(v) for p, v in zip(fn.params, u)}, user_attrs={"source": "polish"})
     st.optimize(fn, n_trials=1, catch=())

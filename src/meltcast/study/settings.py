@@ -37,7 +37,7 @@ DEFAULT_SOLIDS = 0.7
 DEFAULT_SHEAR = 10.0
 #: Study user attributes a resumed study must match (see the module docstring).
 IDENTITY_KEYS = ("objective", "solids", "shear", "model", "convention", "viscosity_model", "bounds", "kappa",
-                 "calibration")
+                 "calibration", "materials")
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,14 @@ class OptimizeSettings:
     dataset: str | Path | None = None  # None: verification runs are kept in the study only
     executor: Any = field(default=None, compare=False, repr=False)
     verify_fidelity: Any = "campaign"  # a FIDELITIES name or a Fidelity
+    materials: Any = None  # None: the shipped HMX/DNAN; a path to a materials TOML, or a Materials
+
+    @property
+    def materials_(self):
+        """The :class:`~meltcast.materials_file.Materials` of the run."""
+        from meltcast.materials_file import Materials, load_materials
+
+        return self.materials if isinstance(self.materials, Materials) else load_materials(self.materials)
 
     def __post_init__(self) -> None:
         def put(name, value):
@@ -104,6 +112,8 @@ class OptimizeSettings:
                 raise MeltcastError(f"unknown calibration form {self.calibration_form!r}; expected auto or one of "
                                     f"{', '.join(CALIBRATION_FORMS)}")
         self.fidelity  # an unknown verification fidelity fails here, before any work
+        if self.materials is not None:
+            put("materials", self.materials_)  # a bad file fails here, once
 
     @property
     def fidelity(self):
@@ -147,13 +157,17 @@ def calibration_identity(model) -> dict | None:
 
 
 def study_identity(settings: OptimizeSettings, model, names) -> dict:
-    """The settings a resumed study must match (:data:`IDENTITY_KEYS`), as stored on the study."""
+    """The settings a resumed study must match (:data:`IDENTITY_KEYS`), as stored on the study.
+    ``materials`` is the materials file's fingerprint, None for the shipped HMX/DNAN (so that
+    studies saved before materials files existed resume unchanged)."""
+    mat = settings.materials_
     lo = [settings.bounds.get(n, (0.0, 1.0))[0] for n in names]
     hi = [settings.bounds.get(n, (0.0, 1.0))[1] for n in names]
     return {"objective": settings.objective, "solids": settings.solids, "shear": settings.shear,
             "model": model.name, "convention": settings.convention, "viscosity_model": settings.viscosity_model,
             "bounds": {n: [a, b] for n, a, b in zip(names, lo, hi)}, "kappa": settings.kappa,
-            "calibration": calibration_identity(model)}
+            "calibration": calibration_identity(model),
+            "materials": None if mat.is_default else mat.fingerprint}
 
 
 def default_study_name(identity: Mapping) -> str:
@@ -174,6 +188,8 @@ def default_study_name(identity: Mapping) -> str:
             name += f"-s{solids:g}-g{shear:g}"
     if cal:
         name += f"-cal{'' if cal['form'] == 'auto' else cal['form']}-{cal['measurements']}"
+    if identity.get("materials"):
+        name += f"-mat-{identity['materials'][:8]}"
     if float(identity.get("kappa", DEFAULT_KAPPA)) != DEFAULT_KAPPA:
         name += f"-k{float(identity['kappa']):g}"
     if identity.get("convention", "mass") != "mass":
