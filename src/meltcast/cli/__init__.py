@@ -18,7 +18,7 @@ from meltcast.errors import MeltcastError, MeltcastWarning, is_interrupt
 __all__ = ["main", "optimize_main", "build_parser", "CALIBRATION_FORMS", "EXIT_USAGE", "EXIT_INTERRUPTED"]
 
 #: sub-command modules, in the order ``meltcast --help`` lists them
-_MODULES = ("optimize", "data", "dem", "report")
+_MODULES = ("optimize", "data", "dem", "report", "lab")
 
 
 def build_parser():

@@ -131,10 +131,53 @@ def _truncnorm_draw(u: np.ndarray, a: float, b: float) -> np.ndarray:
     return -z if flip else z
 
 
+def _psd_window(psd: Any, d_min_um: float | None) -> dict:
+    """Window and exact number moments of a measured volume PSD (bins with volume uniform in
+    ``ln d``, :class:`meltcast.materials.MeasuredPSD`), cut below ``d_min_um``.
+
+    In a bin ``[a, b]`` holding volume ``w`` the volume density per ``ln d`` is ``w / ln(b/a)``,
+    so the number density per ``d`` is proportional to ``d^-4`` and the bin's number is
+    ``w (a^-3 - b^-3) / (3 ln(b/a))`` (in units where a sphere's volume is ``d^3``)."""
+    e = np.asarray(psd.edges_um, float)
+    w = np.asarray(psd.fractions, float).copy()
+    a, b = e[:-1].copy(), e[1:].copy()
+    lost = 0.0
+    if d_min_um is not None:
+        cut = d_min_um > a
+        full = d_min_um >= b
+        lost = float(w[full].sum())
+        part = cut & ~full
+        keep_frac = np.log(b[part] / d_min_um) / np.log(b[part] / a[part])
+        lost += float((w[part] * (1.0 - keep_frac)).sum())
+        w[part] *= keep_frac
+        a[part] = d_min_um
+        w[full] = 0.0
+    ok = w > 0.0
+    if not ok.any():
+        return {"psd": True, "empty": True, "lo": float(e[-1]), "hi": float(e[-1]), "lost_span": 0.0,
+                "lost_dmin": 1.0, "mean_d3": math.nan}
+    num = np.where(ok, w * (a ** -3 - b ** -3) / (3.0 * np.log(b / a)), 0.0)
+    return {"psd": True, "empty": False, "a": a, "b": b, "num": num, "lo": float(a[ok].min()),
+            "hi": float(b[ok].max()), "lost_span": 0.0, "lost_dmin": lost,
+            "mean_d3": float(w[ok].sum() / num.sum())}
+
+
+def _psd_draw(w: dict, n: int, rng) -> np.ndarray:
+    """``n`` diameters (um) from :func:`_psd_window`'s number distribution: a bin by its number
+    share, then the inverse CDF of ``d^-4`` on it."""
+    p = w["num"] / w["num"].sum()
+    k = rng.choice(p.size, size=n, p=p)
+    u = rng.random(n)
+    a3, b3 = w["a"][k] ** -3, w["b"][k] ** -3
+    return np.clip((a3 - u * (a3 - b3)) ** (-1.0 / 3.0), w["a"][k], w["b"][k])
+
+
 def _class_window(cls: Any, span: float, d_min_um: float | None) -> dict:
     """Truncation window and exact moments of one class (diameters in micrometres)."""
     from scipy.special import ndtr
 
+    if getattr(cls, "psd", None) is not None:
+        return _psd_window(cls.psd, d_min_um)
     d50 = float(cls.d50_um)
     s = float(cls.sigma_ln)
     if s == 0.0:
@@ -293,7 +336,9 @@ def sample_diameters(
         nc = int(nc)
         if nc == 0:
             continue
-        if w["mono"]:
+        if w.get("psd"):
+            d_um = _psd_draw(w, nc, rng)
+        elif w["mono"]:
             d_um = np.full(nc, w["d50"])
         else:
             s = w["s"]

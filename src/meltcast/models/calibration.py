@@ -104,8 +104,8 @@ def _design(form: str, s: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.nda
         return np.ones((n, 1)), s
     if form == "affine":
         return np.column_stack([np.ones(n), s]), np.zeros(n)
-    if form == "fines":
-        return np.column_stack([np.ones(n), X[:, 2]]), s
+    if form == "fines":  # the finest class is the last in blend order (S-1 of the default)
+        return np.column_stack([np.ones(n), X[:, -1]]), s
     raise MeltcastError(f"unknown calibration form {form!r}; expected one of {', '.join(FORMS)}")
 
 
