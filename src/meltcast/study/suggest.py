@@ -9,8 +9,10 @@ Optim. 13 (1998) 455) of the objective over the best measured blend,
 ``EI(x) = E[max(0, f(Phi_m(x)) - f_best)]`` with ``Phi_m(x) ~ N(mean, std^2)`` of the calibrated
 model and ``f`` the objective: ``f = Phi_m`` for ``packing``; ``f = -mu_r`` at the given solids
 content and shear rate for ``viscosity`` (a blend that cannot flow counts as no improvement).
-The expectation is a 32-point Gauss-Hermite quadrature (exact enough for a smooth ``f``; for
-``packing`` it matches the closed form to 1e-9, a test). ``expected_gain`` is in the objective's
+Both objectives increase with Phi_m, so the improvement starts at one ``Phi*`` per blend (found
+by bisection) and the expectation is a 48-point Gauss-Legendre quadrature of the smooth part
+above it (a rule over the whole line would straddle the kink of ``max``; for ``packing`` this
+matches the closed form to 1e-9, a test). ``expected_gain`` is in the objective's
 units: Phi_m for packing, mu_r for viscosity.
 
 Batch (so that the suggestions spread out instead of clustering at one peak): the **kriging
@@ -35,8 +37,8 @@ from meltcast.errors import MeltcastError
 
 __all__ = ["Suggestion", "suggest", "expected_improvement", "calibrated_for_suggest"]
 
-_GH_X, _GH_W = np.polynomial.hermite_e.hermegauss(32)
-_GH_W = _GH_W / _GH_W.sum()
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(48)
+_Z_TOP = 10.0  # standard deviations: the normal density beyond is below 1e-22
 
 
 @dataclass(frozen=True)
@@ -51,14 +53,30 @@ class Suggestion:
 
 
 def expected_improvement(mean, std, f, best: float) -> np.ndarray:
-    """``E[max(0, f(Phi) - best)]`` for ``Phi ~ N(mean, std^2)`` (vectorised over blends);
-    ``f`` maps an array of Phi_m to objective values (``-inf`` where not allowed)."""
-    mean = np.asarray(mean, float)[:, None]
-    std = np.maximum(np.asarray(std, float), 0.0)[:, None]
-    phi = np.clip(mean + std * _GH_X[None, :], 1e-6, 1.0 - 1e-9)
-    v = f(phi)
+    """``E[max(0, f(Phi) - best)]`` for ``Phi ~ N(mean, std^2)`` (vectorised over ``n`` blends);
+    ``f`` maps an ``(n, q)`` array of Phi_m (row ``i`` for blend ``i``) to objective values,
+    non-decreasing in Phi_m (``-inf`` where not allowed)."""
+    mean = np.asarray(mean, float)
+    std = np.maximum(np.asarray(std, float), 1e-12)
+    lo, hi = np.full(mean.shape, -_Z_TOP), np.full(mean.shape, _Z_TOP)
+
+    def g(z):  # improvement at standardised z, (n,) -> (n,)
+        v = f(np.clip(mean + std * z, 1e-6, 1.0 - 1e-9)[:, None])[:, 0]
+        return np.where(np.isfinite(v), v - best, -np.inf)
+
+    below = g(lo) <= 0.0
+    for _ in range(60):  # bisection for the start of the improvement, where it lies inside
+        mid = 0.5 * (lo + hi)
+        up = g(mid) > 0.0
+        hi = np.where(below & up, mid, hi)
+        lo = np.where(below & ~up, mid, lo)
+    z0 = np.where(below, hi, -_Z_TOP)
+    z = z0[:, None] + (0.5 * (_GL_X[None, :] + 1.0)) * (_Z_TOP - z0)[:, None]  # (n, 48) nodes
+    v = f(np.clip(mean[:, None] + std[:, None] * z, 1e-6, 1.0 - 1e-9))
     gain = np.where(np.isfinite(v), np.maximum(v - best, 0.0), 0.0)
-    return gain @ _GH_W
+    dens = np.exp(-0.5 * z * z) / np.sqrt(2.0 * np.pi)
+    out = (gain * dens) @ _GL_W * 0.5 * (_Z_TOP - z0)
+    return np.where(g(np.full(mean.shape, _Z_TOP)) > 0.0, out, 0.0)
 
 
 def calibrated_for_suggest(model, X, y, source: str = ""):
