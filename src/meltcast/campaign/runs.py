@@ -106,6 +106,7 @@ def reduced_classes(classes: Sequence[ParticleClass], c: float) -> tuple[Particl
     class's d50: ``d50 -> d_ref (d50 / d_ref)^c`` and ``sigma -> c sigma``."""
     ref = classes[0].d50_um
     return tuple(dataclasses.replace(k, d50_um=ref * (k.d50_um / ref) ** c, sigma=k.sigma * c,
+                                     psd=None if k.psd is None else k.psd.scaled(ref, c),
                                      source=f"{k.source} [sizes compressed, c = {c:g}]".strip())
                  for k in classes)
 

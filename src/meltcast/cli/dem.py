@@ -9,8 +9,9 @@ import os
 import sys
 
 from meltcast import validation as V
+from meltcast.errors import MeltcastError
 
-from meltcast.cli.common import _count, _fraction, _positive
+from meltcast.cli.common import _add_materials_arg, _count, _fraction, _materials, _positive
 
 #: Seconds >= 0 (0: a checkpoint between every two kernel runs of the protocol).
 _seconds = V.argtype(V.Interval(0, None), float, "a number of seconds")
@@ -55,14 +56,29 @@ def _run_pack(a) -> int:
 
     if a.save:
         check_save_path(a.save)  # refuse before a possibly long run, not after it
+    blend, density, gamma, notes = a.blend, None, a.surface_energy, []
+    if a.materials is not None:
+        from meltcast.materials import Blend
+
+        mat = _materials(a)
+        if a.blend is None:
+            raise MeltcastError("--materials applies to --blend (its classes' size distributions), not --mono")
+        blend = Blend.parse(a.blend, mat.classes)
+        rho = sorted({c.density for c in mat.classes})
+        density = blend.density
+        if len(rho) > 1:
+            notes.append(f"the DEM gives every sphere one density: {density:.0f} kg/m^3, the blend's mean (the "
+                         f"classes range {rho[0]:g}-{rho[-1]:g}); the volume fractions use each class's own")
+        if gamma is None and a.bond_number is None and any(c.surface_energy for c in mat.classes):
+            gamma = tuple(float(c.surface_energy or 0.0) for c in mat.classes)  # the file's, per class
     try:
-        res = pack(mono_mm=a.mono, blend=a.blend, n_particles=a.n_particles, friction=a.friction,
+        res = pack(mono_mm=a.mono, blend=blend, n_particles=a.n_particles, friction=a.friction,
                    restitution=a.restitution, rolling_friction=a.rolling_friction,
                    youngs_modulus=a.youngs_modulus, law=a.law, protocol=a.protocol,
                    container=a.container, container_diameter_mm=a.container_diameter,
                    lateral_mm=a.lateral, seed=a.seed, dt_scale=a.dt_scale, max_steps=a.max_steps,
                    span=a.span, d_min_um=a.d_min, shape=a.shape, clump_rho=a.rho, clump_theta=a.theta,
-                   clump_max_spheres=a.max_spheres, surface_energy=a.surface_energy,
+                   clump_max_spheres=a.max_spheres, surface_energy=gamma, density=density,
                    bond_number=a.bond_number, size_exponent=a.size_exponent, tap_mode=a.tap_mode,
                    tap_height_mm=a.tap_height, tap_rate=a.tap_rate, tap_reads=a.tap_reads, tap_tol=a.tap_tol,
                    max_taps=a.max_taps, tap_intensity=a.tap_intensity, cylinder_mm=a.cylinder, threads=a.threads,
@@ -76,7 +92,7 @@ def _run_pack(a) -> int:
     if a.save:
         res.save(a.save)
     _note_checkpoint(a, res.checkpoint)
-    _warn(res.warnings)
+    _warn(notes + list(res.warnings))
     if a.json:
         print(json.dumps(res.to_dict(), indent=2, default=float))
         return 0
@@ -130,7 +146,9 @@ def register(sub) -> dict:
     pk = sub.add_parser("pack", help="one DEM packing run (spheres)")
     src = pk.add_mutually_exclusive_group(required=True)
     src.add_argument("--mono", type=_fraction, metavar="D_MM", help="monodisperse spheres of this diameter, mm")
-    src.add_argument("--blend", help="S-3:S-2:S-1 blend drawn from the HMX size distributions")
+    src.add_argument("--blend", help="S-3:S-2:S-1 blend drawn from the HMX size distributions (or, with "
+                                     "--materials, from that file's classes in its order)")
+    _add_materials_arg(pk)
     pk.add_argument("--n-particles", type=int, default=2000)
     pk.add_argument("--friction", type=_fraction, default=0.5)
     pk.add_argument("--restitution", type=_fraction, default=0.5)

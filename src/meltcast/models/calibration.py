@@ -64,6 +64,7 @@ def load_measured_csv(path: str | Path, names=None) -> tuple[np.ndarray, np.ndar
     path = Path(path)
     header = HEADER if names is None else (*names, "phi_m")
     k = len(header) - 1
+    count = {3: "three", 4: "four", 5: "five", 6: "six"}.get(k + 1, str(k + 1))
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -80,9 +81,9 @@ def load_measured_csv(path: str | Path, names=None) -> tuple[np.ndarray, np.ndar
         try:
             vals = [float(c) for c in r]
         except ValueError:
-            raise DataError(f"{path}, line {i}: {','.join(r)} is not {k + 1} numbers") from None
+            raise DataError(f"{path}, line {i}: {','.join(r)} is not {count} numbers") from None
         if len(vals) != k + 1 or not all(math.isfinite(v) for v in vals):
-            raise DataError(f"{path}, line {i}: expected {k + 1} finite numbers, got {','.join(r)}")
+            raise DataError(f"{path}, line {i}: expected {count} finite numbers, got {','.join(r)}")
         x = np.array(vals[:k])
         if np.any(x < 0) or abs(x.sum() - 1.0) > 1e-6:
             raise DataError(f"{path}, line {i}: mass fractions {x.tolist()} must be >= 0 and sum to 1 "
