@@ -260,3 +260,45 @@ def test_dem_draws_follow_a_measured_psd():
     assert vm[1] == pytest.approx(d50, rel=0.02) and vm[1] == pytest.approx(vm[0], rel=0.01)
     cut = sample_diameters([meas], [1.0], 2000, 0, d_min_um=40.0)
     assert cut.diameters.min() * 1e6 >= 40.0 and cut.truncation["volume_lost"][0] > 0
+
+
+def test_campaign_and_surrogate_for_a_users_materials(capsys, tmp_path):
+    """The gp path for other materials: campaign rows keyed by the file's class names and marked
+    with its fingerprint, a surrogate fitted to them, optimize through it; the HMX default refuses
+    those rows, and the shipped dataset is not offered for them."""
+    runs = tmp_path / "runs.csv"
+    out = run_json(capsys, ["campaign", "--materials", str(BEADS), "--dataset", str(runs), "--fidelity", "smoke",
+                            "--n-space", "2", "--seeds", "1,2", "--workers", "1", "--json", "--quiet"])
+    assert out["ok"] == out["submitted"] > 0 and out["failed"] == 0
+    assert runs.read_text().splitlines()[0].startswith("coarse-1mm,fine-0.1mm,fidelity,")
+    gp = tmp_path / "gp.json"
+    assert main(["surrogate", "--materials", str(BEADS), "--dataset", str(runs), "--fidelity", "smoke",
+                 "-o", str(gp), "--json"]) == 0
+    capsys.readouterr()
+    res = run_json(capsys, ["optimize", "--materials", str(BEADS), "--model", "gp", "--surrogate", str(gp),
+                            "--solids", "0.5", "--trials", "20", "--json", "--storage", f"sqlite:///{tmp_path}/g.db"])
+    assert list(res["blend"]) == ["coarse-1mm", "fine-0.1mm"]
+    fails_one_line(capsys, ["surrogate", "--dataset", str(runs), "--fidelity", "smoke"], "other materials")
+    fails_one_line(capsys, ["surrogate", "--materials", str(BEADS)], "--dataset")
+    # the HMX default cannot append to the beads dataset
+    fails_one_line(capsys, ["campaign", "--dataset", str(runs), "--fidelity", "smoke", "--n-space", "0"],
+                   "coarse-1mm, fine-0.1mm")
+
+
+def test_a_four_class_design_covers_corners_edges_and_the_interior():
+    from meltcast.campaign import design
+
+    X = design(8, 0, k=4)
+    assert X.shape[1] == 4 and np.allclose(X.sum(axis=1), 1.0)
+    assert any(np.allclose(x, np.eye(4)[3]) for x in X) and any(np.allclose(x, 0.25) for x in X)
+    assert X.shape[0] == 4 + 6 * 3 + 1 + 8
+
+
+def test_verify_packs_the_best_blend_of_a_users_classes(capsys, tmp_path):
+    ds = tmp_path / "v.csv"
+    out = run_json(capsys, ["optimize", "--materials", str(BEADS), "--model", "cpm", "--solids", "0.5", "--trials",
+                            "10", "--verify", "1", "--verify-fidelity", "smoke", "--dataset", str(ds), "--json",
+                            "--storage", f"sqlite:///{tmp_path}/v.db"])
+    v = out["verification"][0]
+    assert list(v["blend"]) == ["coarse-1mm", "fine-0.1mm"] and 0.4 < v["dem_phi_m"] < 0.9
+    assert ds.read_text().startswith("coarse-1mm,fine-0.1mm,")

@@ -26,27 +26,57 @@ import numpy as np
 from meltcast.errors import DataError, MeltcastError
 from meltcast.resources import DEFAULT_USER_DATASET, dataset_path, is_shipped
 
-__all__ = ["Dataset", "SQLDataset", "CombinedDataset", "open_dataset", "open_datasets", "FIELDS"]
+__all__ = ["Dataset", "SQLDataset", "CombinedDataset", "open_dataset", "open_datasets", "FIELDS", "fields"]
 
-
-FIELDS = ("S-3", "S-2", "S-1", "fidelity", "seed", "status", "phi_m", "phi_core", "phi_bulk",
-          "cpm_reduced", "cpm_true", "n_particles", "n_steps", "wall_s", "threads", "version",
-          "time_utc", "fidelity_settings", "classes", "error")
-_FLOATS = ("S-3", "S-2", "S-1", "phi_m", "phi_core", "phi_bulk", "cpm_reduced", "cpm_true", "wall_s")
+#: The default classes' columns (the study's S-3, S-2, S-1), then what every run records.
+CLASS_COLUMNS = ("S-3", "S-2", "S-1")
+_RUN_FIELDS = ("fidelity", "seed", "status", "phi_m", "phi_core", "phi_bulk",
+               "cpm_reduced", "cpm_true", "n_particles", "n_steps", "wall_s", "threads", "version",
+               "time_utc", "fidelity_settings", "classes", "error")
+FIELDS = (*CLASS_COLUMNS, *_RUN_FIELDS)
+_RUN_FLOATS = ("phi_m", "phi_core", "phi_bulk", "cpm_reduced", "cpm_true", "wall_s")
+_FLOATS = (*CLASS_COLUMNS, *_RUN_FLOATS)
 _INTS = ("seed", "n_particles", "n_steps", "threads")
+
+
+def fields(names: Sequence[str] = CLASS_COLUMNS) -> tuple[str, ...]:
+    """The columns of a dataset whose blends have the classes ``names`` (a materials file's)."""
+    return (*names, *_RUN_FIELDS)
 
 
 def run_key(x: Sequence[float], fidelity: str, seed: int) -> tuple:
     """The identity of a run: its blend (rounded to 1e-6), fidelity name and seed."""
-    return (round(float(x[0]), 6), round(float(x[1]), 6), round(float(x[2]), 6), fidelity, int(seed))
+    return (*(round(float(v), 6) for v in x), fidelity, int(seed))
+
+
+def row_materials(row: dict) -> str | None:
+    """The materials fingerprint a row was run for (None: the study's HMX classes, rows written
+    before fingerprints were recorded or for the default classes)."""
+    import json
+
+    try:
+        c = json.loads(row.get("classes") or "null")
+    except ValueError:
+        return None
+    return c.get("materials") if isinstance(c, dict) else None
 
 
 class Dataset:
-    """A campaign dataset: one CSV file of :data:`FIELDS`, appended crash-safely."""
+    """A campaign dataset: one CSV file of :func:`fields` (the class names, then the run's
+    record), appended crash-safely. ``names``: the classes of the blends; an existing file's
+    header says which it holds (and must agree with ``names`` if given)."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, names: Sequence[str] | None = None):
         self.path = Path(path)
         self.where = str(self.path)
+        self.names = tuple(names) if names is not None else None
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return fields(self.names or CLASS_COLUMNS)
+
+    def _floats(self) -> tuple[str, ...]:
+        return (*(self.names or CLASS_COLUMNS), *_RUN_FLOATS)
 
     def rows(self) -> list[dict]:
         """Every complete row (a torn last line is ignored), typed."""
@@ -61,12 +91,18 @@ class Dataset:
         if not text.endswith("\n"):
             text = text[: text.rfind("\n") + 1]
         rd = csv.DictReader(io.StringIO(text))
-        if rd.fieldnames is None or tuple(rd.fieldnames) != FIELDS:
+        head = tuple(rd.fieldnames or ())
+        k = len(head) - len(_RUN_FIELDS)
+        if not (2 <= k <= 5 and head[k:] == _RUN_FIELDS):
             raise DataError(f"{self.path} is not a meltcast campaign dataset (header {rd.fieldnames})")
+        if self.names is not None and head[:k] != self.names:
+            raise DataError(f"{self.path} holds blends of {', '.join(head[:k])}, not of {', '.join(self.names)} "
+                            f"(another materials file's campaign; use another --dataset)")
+        self.names = head[:k]
         out = []
         for i, row in enumerate(rd, start=2):
             try:
-                for k in _FLOATS:
+                for k in self._floats():
                     row[k] = float(row[k]) if row[k] != "" else math.nan
                 for k in _INTS:
                     row[k] = int(row[k]) if row[k] != "" else None
@@ -76,8 +112,9 @@ class Dataset:
         return out
 
     def done(self) -> set:
-        return {run_key((r["S-3"], r["S-2"], r["S-1"]), r["fidelity"], r["seed"])
-                for r in self.rows() if r["status"] == "ok"}
+        rows = self.rows()
+        names = self.names or CLASS_COLUMNS
+        return {run_key([r[n] for n in names], r["fidelity"], r["seed"]) for r in rows if r["status"] == "ok"}
 
     def check_writable(self) -> None:
         """Refuse (one line) a dataset that must not be written: the shipped one."""
@@ -96,13 +133,18 @@ class Dataset:
                 self._parse(data)  # refuses a foreign or broken file before touching it
                 if not data.endswith(b"\n"):
                     f.truncate(data.rfind(b"\n") + 1)
+        cols = self.columns
+        missing = [n for n in cols[: len(cols) - len(_RUN_FIELDS)] if n not in row]
+        if missing:
+            raise DataError(f"a run of classes {sorted(k for k in row if k not in _RUN_FIELDS)} cannot join {self.path}, "
+                            f"whose blends are of {', '.join(cols[: len(cols) - len(_RUN_FIELDS)])}")
         buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=FIELDS, extrasaction="ignore", lineterminator="\n")
+        w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
         if new:
             w.writeheader()
-        full = {k: row.get(k, "") for k in FIELDS}
+        full = {k: row.get(k, "") for k in cols}
         full["time_utc"] = full["time_utc"] or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        for k in _FLOATS:
+        for k in self._floats():
             if isinstance(full[k], (float, np.floating)):
                 full[k] = repr(float(full[k])) if math.isfinite(full[k]) else ""
         for k in _INTS:
@@ -114,16 +156,25 @@ class Dataset:
             f.flush()
             os.fsync(f.fileno())
 
-    def training_data(self, fidelity: str = "campaign") -> tuple[np.ndarray, np.ndarray]:
-        """``X (n, 3)`` mass fractions and ``y (n,)`` transferred Phi_m of the successful runs."""
+    def training_data(self, fidelity: str = "campaign", materials: str | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """``X (n, k)`` mass fractions and ``y (n,)`` transferred Phi_m of the successful runs;
+        ``materials``: the fingerprint the runs must have been made for (None: the study's HMX)."""
         if self.path is not None and not self.path.exists():
             raise DataError(f"dataset {self.path} does not exist")
-        rows = [r for r in self.rows() if r["status"] == "ok" and r["fidelity"] == fidelity
-                and math.isfinite(r["phi_m"])]
-        if not rows:
-            raise DataError(f"{self.path} holds no successful runs at fidelity {fidelity!r}")
-        X = np.array([[r["S-3"], r["S-2"], r["S-1"]] for r in rows])
-        return X, np.array([r["phi_m"] for r in rows])
+        return _training(self.rows(), self.names or CLASS_COLUMNS, fidelity, materials, self.where)
+
+
+def _training(rows, names, fidelity, materials, where):
+    rows = [r for r in rows if r["status"] == "ok" and r["fidelity"] == fidelity and math.isfinite(r["phi_m"])]
+    other = sorted({str(row_materials(r)) for r in rows if row_materials(r) != materials})
+    if other:
+        raise DataError(f"{where} holds runs of other materials (fingerprint {other[0]}) than those asked for "
+                        f"({materials or 'the study HMX'}); give --materials to match, or a dataset of one material")
+    if not rows:
+        raise DataError(f"{where} holds no successful runs at fidelity {fidelity!r}")
+    X = np.array([[r[n] for n in names] for r in rows])
+    return X, np.array([r["phi_m"] for r in rows])
 
 
 class CombinedDataset(Dataset):
@@ -133,6 +184,7 @@ class CombinedDataset(Dataset):
         self.parts = list(parts)
         self.path = None
         self.where = " + ".join(p.where for p in self.parts)
+        self.names = None
 
     def rows(self) -> list[dict]:
         return [r for p in self.parts for r in p.rows()]
@@ -143,16 +195,16 @@ class CombinedDataset(Dataset):
     def append(self, row: dict) -> None:
         self.check_writable()
 
-    def training_data(self, fidelity: str = "campaign") -> tuple[np.ndarray, np.ndarray]:
+    def training_data(self, fidelity: str = "campaign", materials: str | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
         for p in self.parts:  # a missing part is an error, not an empty one
             if p.path is not None and not p.path.exists():
                 raise DataError(f"dataset {p.path} does not exist")
-        rows = [r for r in self.rows() if r["status"] == "ok" and r["fidelity"] == fidelity
-                and math.isfinite(r["phi_m"])]
-        if not rows:
-            raise DataError(f"{self.where} hold no successful runs at fidelity {fidelity!r}")
-        X = np.array([[r["S-3"], r["S-2"], r["S-1"]] for r in rows])
-        return X, np.array([r["phi_m"] for r in rows])
+        rows = self.rows()
+        names = {p.names or CLASS_COLUMNS for p in self.parts}
+        if len(names) > 1:
+            raise DataError(f"datasets {self.where} hold blends of different classes: {sorted(names)}")
+        return _training(rows, names.pop(), fidelity, materials, self.where)
 
 
 class SQLDataset(Dataset):
@@ -167,6 +219,7 @@ class SQLDataset(Dataset):
             raise MeltcastError(f"dataset table name {table!r} must be a plain SQL identifier")
         self.url, self.table, self.where = url, table, f"{url}#{table}"
         self.path = None
+        self.names = CLASS_COLUMNS  # database tables hold the study's classes (a materials file's: CSV)
         self._engine = None
         self._table = None
 
@@ -246,9 +299,11 @@ class SQLDataset(Dataset):
             c.execute(tab.insert().values(**full))
 
 
-def open_dataset(spec: str | Path, *, write: bool = False) -> Dataset:
+def open_dataset(spec: str | Path, *, write: bool = False, names: Sequence[str] | None = None) -> Dataset:
     """A CSV file path, the word ``shipped`` (the installed shipped campaign), or a database URL
-    with an optional ``#table`` (see :class:`SQLDataset`).
+    with an optional ``#table`` (see :class:`SQLDataset`). ``names``: the class names of the
+    blends (a materials file's; default the study's S-3, S-2, S-1); database tables take only
+    the default classes.
 
     ``write=True``: the caller will append runs, so the shipped dataset is refused here, before
     any work (:class:`~meltcast.errors.DataError`, one line).
@@ -256,9 +311,12 @@ def open_dataset(spec: str | Path, *, write: bool = False) -> Dataset:
     s = dataset_path(spec)
     if "://" in s:
         url, _, table = s.partition("#")
+        if names is not None and tuple(names) != CLASS_COLUMNS:
+            raise MeltcastError(f"a database dataset ({url}) holds the study's classes only; give a CSV "
+                                f"--dataset for the classes {', '.join(names)}")
         ds = SQLDataset(url, table or "meltcast_campaign")
     else:
-        ds = Dataset(s)
+        ds = Dataset(s, names)
     if write:
         ds.check_writable()
     return ds

@@ -112,9 +112,11 @@ def reduced_classes(classes: Sequence[ParticleClass], c: float) -> tuple[Particl
 
 
 def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads: int = 1,
-              version: str | None = None) -> dict:
-    """Pack one blend (mass fractions in HMX class order) at a fidelity level; a dataset row.
-    ``version``: the code version to record (the driver's, at launch; default this process's)."""
+              version: str | None = None, classes: Sequence[ParticleClass] | None = None) -> dict:
+    """Pack one blend (mass fractions in class order: the HMX classes, or ``classes``, a materials
+    file's) at a fidelity level; a dataset row keyed by the class names. ``version``: the code
+    version to record (the driver's, at launch; default this process's). Rows of other classes
+    than the HMX ones record the classes' fingerprint in their ``classes`` column."""
     from meltcast.dem import pack as P
     from meltcast.models import CPMModel
 
@@ -124,11 +126,12 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
         before = numba.get_num_threads()
         numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
         try:  # a run in the caller's own process must not change its thread count
-            return run_blend(fractions, fidelity, seed, 0, version)
+            return run_blend(fractions, fidelity, seed, 0, version, classes)
         finally:
             numba.set_num_threads(before)
     x = np.asarray(fractions, dtype=float)
-    cls = fidelity.classes()
+    true = HMX_CLASSES if classes is None else tuple(classes)
+    cls = fidelity.classes(true)
     blend = Blend(x, classes=cls)
     t0 = time.perf_counter()
     r = P.pack(blend=blend, n_particles=fidelity.n_particles, friction=fidelity.friction,
@@ -144,40 +147,48 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "
                             f"measurement (use more particles than {fidelity.n_particles})")
     cpm_red = float(CPMModel(classes=cls).predict(x[None, :])[0])
-    cpm_true = float(CPMModel().predict(x[None, :])[0])
-    return {"S-3": float(x[0]), "S-2": float(x[1]), "S-1": float(x[2]), "fidelity": fidelity.name,
+    cpm_true = float(CPMModel(classes=true).predict(x[None, :])[0])
+    reduced = [{"name": k.name, "d50_um": k.d50_um, "sigma": k.sigma, "log_base": k.log_base, "shape": k.shape}
+               for k in cls]
+    if true != HMX_CLASSES:
+        from meltcast.materials_file import materials_fingerprint
+
+        recorded = json.dumps({"materials": materials_fingerprint(true), "reduced": reduced})
+    else:
+        recorded = json.dumps(reduced)
+    return {**{k.name: float(v) for k, v in zip(true, x)}, "fidelity": fidelity.name,
             "fidelity_settings": json.dumps(fidelity.as_dict(), sort_keys=True),
-            "classes": json.dumps([{"name": k.name, "d50_um": k.d50_um, "sigma": k.sigma,
-                                    "log_base": k.log_base, "shape": k.shape} for k in cls]),
+            "classes": recorded,
             "seed": int(seed), "phi_core": r.phi_core, "phi_bulk": r.phi_bulk,
             "cpm_reduced": cpm_red, "cpm_true": cpm_true, "phi_m": cpm_true + float(r.phi_core) - cpm_red,
             "n_particles": r.n_particles, "n_steps": r.n_steps, "wall_s": wall,
             "threads": r.settings.get("threads"), "version": version or code_version(), "status": "ok", "error": ""}
 
 
-def design(n_space: int = 28, seed: int = 0, *, references: bool = True) -> np.ndarray:
-    """Blends of a campaign: the 3 corners, the 3 edge midpoints and the 6 edge thirds, the
-    centroid, the nine reference blends, and ``n_space`` space-filling interior points
-    (scrambled Sobol points mapped uniformly onto the simplex, :class:`SimplexMap`)."""
+def design(n_space: int = 28, seed: int = 0, *, references: bool = True, k: int = 3) -> np.ndarray:
+    """Blends of a campaign of ``k`` classes: the corners, the midpoint and thirds of every edge,
+    the centroid, the nine reference blends (the study's three classes only), and ``n_space``
+    space-filling interior points (scrambled Sobol points mapped uniformly onto the simplex,
+    :class:`SimplexMap`)."""
     from scipy.stats import qmc
 
     from meltcast.simplex import SimplexMap
 
-    pts = [np.eye(3)[i] for i in range(3)]
-    for i in range(3):
-        for j in range(i + 1, 3):
+    pts = [np.eye(k)[i] for i in range(k)]
+    for i in range(k):
+        for j in range(i + 1, k):
             for t in (1 / 3, 0.5, 2 / 3):
-                p = np.zeros(3)
+                p = np.zeros(k)
                 p[i], p[j] = t, 1 - t
                 pts.append(p)
-    pts.append(np.full(3, 1 / 3))
-    if references:
+    pts.append(np.full(k, 1 / k))
+    if references and k == 3:
         pts += [b.mass_fractions for b in Blend.references()]
     if n_space > 0:
         m = int(math.ceil(math.log2(max(n_space, 2))))
-        u = qmc.Sobol(2, scramble=True, seed=seed).random_base2(m)[:n_space]
-        smap = SimplexMap()
-        pts += [smap(a, b) for a, b in u]
+        u = qmc.Sobol(k - 1, scramble=True, seed=seed).random_base2(m)[:n_space]
+        smap = SimplexMap(names=tuple(f"c{i}" for i in range(k)))
+        pts += list(smap.map(u))
     X = np.array(pts)
     X = np.where(np.abs(X) < 1e-12, 0.0, X)
     X = X / X.sum(axis=1, keepdims=True)
@@ -186,9 +197,11 @@ def design(n_space: int = 28, seed: int = 0, *, references: bool = True) -> np.n
 
 
 def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Sequence[int],
-                 fidelity: Fidelity, executor, *, quiet: bool = True, threads_per_run: int = 1) -> dict:
+                 fidelity: Fidelity, executor, *, quiet: bool = True, threads_per_run: int = 1,
+                 classes: Sequence[ParticleClass] | None = None) -> dict:
     """Run every (blend, seed) not yet in ``dataset`` through ``executor``; rows are appended as
-    runs finish (failures too, with the reason). Returns counts."""
+    runs finish (failures too, with the reason). ``classes``: a materials file's (default the
+    study's HMX). Returns counts."""
     from meltcast.campaign.executor import drive
 
     done = dataset.done()
@@ -199,9 +212,12 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
         for s in seeds:
             k = run_key(x, fidelity.name, s)
             if k not in done:
-                tasks.append((k, run_blend, (x.tolist(), fidelity, int(s), threads_per_run, version)))
+                tasks.append((k, run_blend, (x.tolist(), fidelity, int(s), threads_per_run, version,
+                                             None if classes is None else tuple(classes))))
+    names = [c.name for c in (HMX_CLASSES if classes is None else classes)]
+
     def failed(key, err):
-        return {"S-3": key[0], "S-2": key[1], "S-1": key[2], "fidelity": key[3], "seed": key[4],
+        return {**dict(zip(names, key[:-2])), "fidelity": key[-2], "seed": key[-1],
                 "status": "failed", "error": err, "version": version,
                 "fidelity_settings": json.dumps(fidelity.as_dict(), sort_keys=True)}
 

@@ -55,10 +55,23 @@ def _run_surrogate(a) -> int:
     from meltcast.campaign.dataset import open_datasets
     from meltcast.models.surrogate import select_surrogate
 
+    from meltcast.cli.common import _materials
+    from meltcast.errors import DataError
+
+    mat = _materials(a)
+    if not mat.is_default and not a.dataset:
+        raise DataError("the shipped campaign holds the study's HMX runs; give --dataset with the runs of "
+                        f"meltcast campaign --materials {mat.path}")
     specs = a.dataset or [SHIPPED]  # default: the shipped campaign, wherever meltcast is installed
-    ds = open_datasets(specs)
-    X, y = ds.training_data(a.fidelity)
-    model, table = select_surrogate(X, y, seed=a.seed)
+    if mat.is_default:
+        ds = open_datasets(specs)
+    else:
+        from meltcast.campaign.dataset import CombinedDataset, open_dataset
+
+        parts = [open_dataset(s, names=mat.names) for s in specs]
+        ds = parts[0] if len(parts) == 1 else CombinedDataset(parts)
+    X, y = ds.training_data(a.fidelity, None if mat.is_default else mat.classes_fingerprint)
+    model, table = select_surrogate(X, y, seed=a.seed, classes=mat.classes)
     model.meta_.update(dataset=" + ".join(str(s) for s in specs), fidelity=a.fidelity, n_runs=int(y.size))
     from meltcast._version import code_version
 
@@ -90,22 +103,28 @@ def _run_campaign(a) -> int:
     if a.fidelity not in FIDELITIES:
         raise MeltcastError(f"unknown fidelity {a.fidelity!r}; expected one of {', '.join(FIDELITIES)}")
     fid = FIDELITIES[a.fidelity]
-    ds = open_dataset(a.dataset, write=True)  # the shipped dataset is read-only: refused here
-    ds.rows()  # refuse a foreign or broken file before any run
+    from meltcast.cli.common import _materials
+
+    mat = _materials(a)
+    names = None if mat.is_default else mat.names
+    ds = open_dataset(a.dataset, write=True, names=names)  # the shipped dataset is read-only: refused here
+    ds.rows()  # refuse a foreign or broken file (or one of other classes) before any run
     ex = get_executor(a.scheduler, a.workers)
     quiet = a.quiet or a.json
     out = {"dataset": ds.where, "fidelity": fid.as_dict(), **ex.describe()}
     if a.adaptive:
         from meltcast.models.surrogate import adaptive_blends
 
-        # what the shipped surrogate learned from plus the runs added since
-        X, y = open_datasets([SHIPPED, a.dataset]).training_data(fid.name)
-        blends = adaptive_blends(X, y, a.adaptive, seed=a.design_seed)
+        if mat.is_default:  # what the shipped surrogate learned from plus the runs added since
+            X, y = open_datasets([SHIPPED, a.dataset]).training_data(fid.name)
+        else:
+            X, y = ds.training_data(fid.name, mat.classes_fingerprint)
+        blends = adaptive_blends(X, y, a.adaptive, seed=a.design_seed, classes=mat.classes)
         seeds = a.seeds[:1]
     else:
         if a.n_space < 0:
             raise MeltcastError(f"--n-space {a.n_space} must be >= 0")
-        blends = design(a.n_space, a.design_seed)
+        blends = design(a.n_space, a.design_seed, k=len(mat.classes))
         seeds = a.seeds
     out["blends"] = int(len(blends))
     import signal
@@ -115,7 +134,8 @@ def _run_campaign(a) -> int:
         # Ctrl-C stops the campaign even where the shell started it with SIGINT ignored
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads))
+        out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads,
+                                classes=None if mat.is_default else mat.classes))
     except KeyboardInterrupt:
         print(f"meltcast: interrupted; every finished run is saved in {ds.where}", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -226,6 +246,7 @@ def register(sub) -> dict:
                     help="campaign dataset to fit to (repeat to combine; 'shipped': the dataset installed with "
                          "meltcast, the default; e.g. --dataset shipped --dataset " + DEFAULT_USER_DATASET + ")")
     ps.add_argument("--fidelity", default="campaign")
+    _add_materials_arg(ps)
     ps.add_argument("-o", "--output", default=None, metavar="FILE.json", help="save the fitted surrogate")
     ps.add_argument("--seed", type=int, default=0)
     ps.add_argument("--json", action="store_true")
@@ -235,6 +256,7 @@ def register(sub) -> dict:
                          "directory; the shipped dataset is read-only), or a database URL with the table after '#' "
                          "(e.g. postgresql://host/db#campaign; default table meltcast_campaign)")
     pg.add_argument("--fidelity", default="campaign", help="fidelity level (default campaign)")
+    _add_materials_arg(pg)
     pg.add_argument("--n-space", type=int, default=28, help="space-filling interior blends (default 28)")
     pg.add_argument("--design-seed", type=int, default=0, help="seed of the Sobol design (default 0)")
     pg.add_argument("--seeds", type=_seeds, default=[1, 2], help="DEM seeds per blend (default 1,2)")

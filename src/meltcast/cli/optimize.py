@@ -171,7 +171,8 @@ def _print_result(res) -> None:
     if res.verification:
         print(f"Verification by direct DEM ({res.verification[0].get('dem_fidelity', 'campaign')} fidelity; "
               f"+- the surrogate's std and the DEM replicate std):")
-        print(f"  {'trial':>5} {'S-3:S-2:S-1':<16} {'predicted':>17} {'DEM':>17} {'z':>6}")
+        order = ":".join(res.verification[0]["blend"])
+        print(f"  {'trial':>5} {order:<16} {'predicted':>17} {'DEM':>17} {'z':>6}")
         for v in res.verification:
             x = v["blend"]
             lab = ":".join(f"{100 * x[k]:.1f}" for k in x)

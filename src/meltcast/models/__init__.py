@@ -44,9 +44,8 @@ MODEL_NAMES = tuple(_FACTORIES)
 
 #: How to build a fitted model of each kind for other materials (the refusal's second half).
 _HOW_TO_BUILD = {
-    "gp": "the size-compressed campaign behind gp exists for the study's HMX classes only (campaigns of other "
-          "materials are not built yet); use --model dem after meltcast calibrate --materials {file} --measured "
-          "MEASURED.csv --runs shipped -o FILE.json (then --surrogate FILE.json)",
+    "gp": "build one for them: meltcast campaign --materials {file} --dataset RUNS.csv, then meltcast surrogate "
+          "--materials {file} --dataset RUNS.csv -o FILE.json, and --surrogate FILE.json",
     "dem": "calibrate one for them: meltcast calibrate --materials {file} --measured MEASURED.csv --runs shipped "
            "-o FILE.json, then --surrogate FILE.json",
 }

@@ -143,7 +143,8 @@ class GPSurrogate(PhiModel):
     def _kernel(self, noise_lo: float, theta: np.ndarray | None = None):
         from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
 
-        k = (ConstantKernel(1e-4, (1e-8, 1e-1)) * Matern([0.3, 0.3], (0.03, 10.0), nu=self.nu)
+        dim = max(len(self.classes) - 1, 1)  # one length scale per composition feature
+        k = (ConstantKernel(1e-4, (1e-8, 1e-1)) * Matern([0.3] * dim, (0.03, 10.0), nu=self.nu)
              + WhiteKernel(max(noise_lo, 1e-8), (max(noise_lo, 1e-8), max(10 * noise_lo, 1e-6))))
         if theta is not None:
             k = k.clone_with_theta(np.asarray(theta, float))
@@ -205,8 +206,11 @@ class GPSurrogate(PhiModel):
 
     # -- persistence -------------------------------------------------------------------------
     def to_dict(self) -> dict:
+        from meltcast.materials_file import _class_record
+
         return {"format": "meltcast-gp-surrogate/1", "params": self.get_params(),
                 "classes": [c.name for c in self.classes], "materials_fingerprint": _fingerprint(self.classes),
+                "class_records": [_class_record(c) for c in self.classes],
                 "theta": self.gp_.kernel_.theta.tolist(),
                 "X": self.X_train_.tolist(), "y": self.y_train_.tolist(),
                 "noise_floor_used": float(np.exp(self.gp_.kernel_.k2.bounds[0, 0])),
@@ -219,12 +223,17 @@ class GPSurrogate(PhiModel):
     def from_dict(cls, d: dict) -> "GPSurrogate":
         if d.get("format") != "meltcast-gp-surrogate/1":
             raise DataError(f"not a meltcast GP surrogate (format {d.get('format')!r})")
-        names = [c.name for c in HMX_CLASSES]
-        if d.get("classes") != names:
-            raise DataError(f"surrogate classes {d.get('classes')} do not match {names}")
+        classes = HMX_CLASSES
+        if d.get("materials_fingerprint", _fingerprint(HMX_CLASSES)) != _fingerprint(HMX_CLASSES):
+            from meltcast.materials_file import Materials  # fitted for a user's materials: classes in the file
+
+            classes = Materials.from_dict({"matrix": {"name": "?", "density": 1.0},
+                                           "classes": d["class_records"]}).classes
+        elif d.get("classes") != [c.name for c in HMX_CLASSES]:
+            raise DataError(f"surrogate classes {d.get('classes')} do not match {[c.name for c in HMX_CLASSES]}")
         p = dict(d["params"])
         p["noise_floor"] = d.get("noise_floor_used", p.get("noise_floor"))
-        m = cls(**p)
+        m = cls(**p, classes=classes)
         m.fit(np.array(d["X"]), np.array(d["y"]), theta=np.array(d["theta"]))
         m.meta_ = dict(d.get("meta", {}))
         # files written before fingerprints were recorded were fitted on the HMX classes (the
@@ -253,7 +262,7 @@ def _groups(X: np.ndarray, decimals: int = 6) -> np.ndarray:
     return inv.ravel()
 
 
-def cross_validate(X, y, *, n_splits: int = 5, seed: int = 0, **params: Any) -> dict:
+def cross_validate(X, y, *, n_splits: int = 5, seed: int = 0, classes=HMX_CLASSES, **params: Any) -> dict:
     """Grouped K-fold cross-validation (replicates of a blend stay in one fold): RMSE and mean
     standardised error of the surrogate against held-out DEM runs."""
     from sklearn.model_selection import GroupKFold
@@ -265,7 +274,7 @@ def cross_validate(X, y, *, n_splits: int = 5, seed: int = 0, **params: Any) -> 
     pred = np.empty_like(y)
     sd = np.empty_like(y)
     for tr, te in GroupKFold(n_splits=n_splits).split(X, y, g):
-        m = GPSurrogate(seed=seed, **params).fit(X[tr], y[tr])
+        m = GPSurrogate(seed=seed, classes=classes, **params).fit(X[tr], y[tr])
         pred[te], sd[te] = m.predict(X[te], return_std=True)
         sd[te] = np.sqrt(sd[te] ** 2 + m.noise_var_)  # a held-out run carries its own noise
     err = pred - y
@@ -275,16 +284,18 @@ def cross_validate(X, y, *, n_splits: int = 5, seed: int = 0, **params: Any) -> 
             "pred": pred.tolist(), "std": sd.tolist()}
 
 
-def select_surrogate(X, y, *, seed: int = 0, n_splits: int = 5) -> tuple[GPSurrogate, list[dict]]:
-    """Cross-validate every transform and prior mean; fit the best (lowest RMSE) on all data."""
+def select_surrogate(X, y, *, seed: int = 0, n_splits: int = 5, classes=HMX_CLASSES) -> tuple[GPSurrogate, list[dict]]:
+    """Cross-validate every transform and prior mean; fit the best (lowest RMSE) on all data
+    (``classes``: those of the runs, a materials file's; default the study's HMX)."""
     table = []
     for transform in TRANSFORMS:
         for prior in PRIORS:
-            cv = cross_validate(X, y, n_splits=n_splits, seed=seed, transform=transform, prior=prior)
+            cv = cross_validate(X, y, n_splits=n_splits, seed=seed, transform=transform, prior=prior,
+                                classes=classes)
             table.append({"transform": transform, "prior": prior,
                           **{k: cv[k] for k in ("rmse", "mae", "max_abs", "z_rms", "n", "n_blends")}})
     best = min(table, key=lambda r: r["rmse"])
-    model = GPSurrogate(transform=best["transform"], prior=best["prior"], seed=seed).fit(X, y)
+    model = GPSurrogate(transform=best["transform"], prior=best["prior"], seed=seed, classes=classes).fit(X, y)
     model.meta_ = {"cv": table, "cv_rmse": best["rmse"]}
     return model, table
 
@@ -307,7 +318,8 @@ def load_surrogate(path: str | Path | None = None) -> GPSurrogate:
     return _LOADED[key]
 
 
-def adaptive_blends(X, y, k: int, *, seed: int = 0, grid: int = 61, kappa: float = 2.0) -> np.ndarray:
+def adaptive_blends(X, y, k: int, *, seed: int = 0, grid: int = 61, kappa: float = 2.0,
+                    classes=HMX_CLASSES) -> np.ndarray:
     """``k`` new blends for a campaign: alternately where the surrogate is least certain (largest
     predictive std) and where the optimum is most likely (largest upper confidence bound
     ``mean + kappa std``, Srinivas et al., ICML 2010). The batch is chosen greedily with the
@@ -319,9 +331,9 @@ def adaptive_blends(X, y, k: int, *, seed: int = 0, grid: int = 61, kappa: float
         raise MeltcastError(f"adaptive runs {k!r} must be a whole number >= 1")
     X = np.asarray(X, float)
     y = np.asarray(y, float)
-    model = GPSurrogate(seed=seed).fit(X, y)
+    model = GPSurrogate(seed=seed, classes=classes).fit(X, y)
     theta = model.gp_.kernel_.theta
-    cand = SimplexMap().grid(grid)
+    cand = SimplexMap(names=[c.name for c in classes]).grid(grid)
     chosen = []
     for i in range(int(k)):
         mu, sd = model.predict(cand, return_std=True)
@@ -331,6 +343,6 @@ def adaptive_blends(X, y, k: int, *, seed: int = 0, grid: int = 61, kappa: float
         X = np.vstack([X, cand[j]])
         y = np.append(y, mu[j])
         model = GPSurrogate(transform=model.transform, prior=model.prior, noise_floor=model.noise_var_,
-                            seed=seed).fit(X, y, theta=theta)
+                            seed=seed, classes=classes).fit(X, y, theta=theta)
         cand = np.delete(cand, j, axis=0)
     return np.array(chosen)

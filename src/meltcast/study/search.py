@@ -297,9 +297,6 @@ def run_study(s: OptimizeSettings) -> OptimizeResult:
     names = [c.name for c in model.classes]
     smap = _simplex_map(s, names)
     mat = s.materials_
-    if s.verify and not mat.is_default:
-        raise MeltcastError("--verify runs the HMX campaign scene; DEM verification of other materials is not "
-                            "available yet (run meltcast pack on the blend instead)")
     ev = _Evaluator(model, s.solids, s.shear, s.kappa, s.convention, s.viscosity_model, mat.matrix.density)
     max_phi = _feasibility_scan(ev, smap, s)
     dataset = _verify_dataset(s)  # a dataset that cannot take the runs is refused before any trial
@@ -379,8 +376,9 @@ def _verify_dataset(s: OptimizeSettings):
         return None
     from meltcast.campaign.dataset import open_dataset
 
-    ds = open_dataset(s.dataset, write=True)
-    ds.rows()  # a foreign or broken file fails here
+    mat = s.materials_
+    ds = open_dataset(s.dataset, write=True, names=None if mat.is_default else mat.names)
+    ds.rows()  # a foreign or broken file (or one of other classes) fails here
     return ds
 
 
@@ -527,7 +525,9 @@ def _verify(st, s: OptimizeSettings, phi_model: PhiModel, names, ds, save) -> li
     ex = s.executor or get_executor(None, min(k, 2))
     picks = _distinct_best(st, k, s.objective, names)
     dem_seed = 1000 + s.seed
-    tasks = [(i, run_blend, (x.tolist(), fid, dem_seed, 1)) for i, (_, x) in enumerate(picks)]
+    mat = s.materials_
+    classes = None if mat.is_default else mat.classes
+    tasks = [(i, run_blend, (x.tolist(), fid, dem_seed, 1, None, classes)) for i, (_, x) in enumerate(picks)]
     base = getattr(phi_model, "base", None)  # a calibrated model: the DEM compares with its base
     pred_model = base if base is not None else phi_model
     out = []
