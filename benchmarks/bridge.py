@@ -265,7 +265,8 @@ def ceiling() -> int:
             print(f"{base_name:5s} K {K:5.2f}: curvature {curv.min():+.3f}..{curv.max():+.3f}  slope "
                   f"{slope.min():+.3f}..{slope.max():+.3f}  LOO {loo['loo_rmse']:.4f}")
     print(f"measured: curvature {meas['curvature']:+.4f}  slope {meas['slope']:+.4f}")
-    out = {"measured": meas, "cases": cases, "grid": {"log10_gamma": [float(lg.min()), float(lg.max())],
+    loosen = _loosening_scan(b, V)
+    out = {"measured": meas, "cases": cases, "cohesive_loosening": loosen, "grid": {"log10_gamma": [float(lg.min()), float(lg.max())],
                                                       "friction": [float(mu.min()), float(mu.max())]}}
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_ceiling.json").write_text(json.dumps(out, indent=1))
@@ -284,6 +285,45 @@ def ceiling() -> int:
     FIGS.mkdir(parents=True, exist_ok=True)
     fig.savefig(FIGS / "dem_bridge_ceiling.png", dpi=120)
     return 0
+
+
+def _loosening_scan(b, V) -> list[dict]:
+    """A flexible extra physics the bridge lacks, tried on the same line: cohesive fines loosen a
+    coarser bin as if they were its size, ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j + B0)`` in the
+    CPM's loosening effect (the cohesive binaries above loosen 2-3 times faster than the CPM).
+    Over log10 gamma, B0 and K: the largest curvature with the measured slope (|slope| < 0.01)."""
+    from meltcast.materials import HMX_CLASSES
+    from meltcast.models.bridge import G, BridgeGrid
+    from meltcast.models.cpm import cpm_packing_density_many
+
+    out = []
+    for base_name, base in (("log10", 10.0), ("ln", math.e)):
+        classes = tuple(c.with_(log_base=base) for c in HMX_CLASSES)
+        for K in (4.75, 9.0):
+            g = BridgeGrid(b.response, classes, K)
+            d = g.d
+            di, dj = d[:, None], d[None, :]
+            finer, coarser = dj < di, dj > di
+            a0 = np.sqrt(1 - (1 - np.where(finer, dj / di, 1.0)) ** 1.02)
+            w0 = 1 - (1 - np.where(coarser, di / dj, 1.0)) ** 1.5
+            best = {"spread": base_name, "K": K, "curvature": -1.0}
+            for lg in np.linspace(-6, -2, 17):
+                B = g.betas([10**lg], [0.37])[0]
+                bo = 9 * 10**lg / (2 * g.rho * G * (d * 1e-6) ** 2)
+                for B0 in (1, 3, 10, 30, 100, 300, 1000, 1e4):
+                    a = a0 + (1 - a0) * (bo / (bo + B0))[None, :]
+                    bi, bj = B[:, None], B[None, :]
+                    M = np.where(coarser, 1 - bi + w0 * bi * (1 - 1 / bj), 1 - a * bi / bj)
+                    np.fill_diagonal(M, 0.0)
+                    P = cpm_packing_density_many(V @ g.W, B[None], M[None], K)[:, 0]
+                    c, sl = float(P[1] - (P[0] + P[2]) / 2), float(P[2] - P[0])
+                    if abs(sl) < 0.01 and c > best["curvature"]:
+                        best.update(curvature=c, slope=sl, log10_gamma=float(lg), B0=B0, G5=float(P[1]))
+            out.append(best)
+            print(f"cohesive loosening, {base_name:5s} K {K:4.2f}: largest curvature with |slope| < 0.01: "
+                  f"{best['curvature']:+.4f} (log10 gamma {best.get('log10_gamma', float('nan')):.2f}, "
+                  f"B0 {best.get('B0', float('nan')):g})")
+    return out
 
 
 def main() -> int:
