@@ -5,6 +5,7 @@ S-3/S-2 size ratio.
     python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes)
     python benchmarks/bridge.py report                               # numbers + chart
     python benchmarks/bridge.py ceiling                              # what shapes the bridge can make
+    python benchmarks/bridge.py ladder [--levels 0.4,0.55,0.7]        # DEM on the G-1/G-5/G-9 line vs c
 
 ``report`` reads the shipped calibration runs (``surrogate/hmx_calibration_runs.jsonl``, made by
 ``meltcast calibrate``) and the binary runs (``benchmarks/results/bridge_binary.jsonl``); writes
@@ -27,6 +28,14 @@ curvature that the physics lacks, so the leave-one-out error of G-5 is about the
 missing. It maps both over every surface energy and friction of the prior, for compaction indices
 4.1-20 and both readings of the paper's spreads (log10, ln), writes
 ``benchmarks/results/bridge_ceiling.json`` and ``docs/figures/dem_bridge_ceiling.png``.
+
+``ladder`` asks the DEM itself, with the size ratios less compressed (design (b) of issue 14):
+the three measured blends packed at size exponents ``c`` up to 0.7 (ratios S-3/S-1 of 42^c, the
+fines percolating through the coarse windows from c ~ 0.5), spheres, no adhesion, the
+campaign's pour. Each level has enough spheres for ~20 coarse particles. Rows go to
+``benchmarks/results/bridge_ladder.csv`` (a campaign dataset: resumable, crash-safe); the
+report compares the DEM's curvature and slope along the line with the CPM's at the same
+compressed sizes.
 """
 
 from __future__ import annotations
@@ -326,6 +335,63 @@ def _loosening_scan(b, V) -> list[dict]:
     return out
 
 
+#: size exponent -> spheres (enough for ~20 coarse particles at G-5, from the blend's number ratios)
+LADDER_N = {0.25: 2500, 0.4: 5000, 0.55: 12000, 0.7: 30000}
+LADDER = RES / "bridge_ladder.csv"
+LINE = ((0.4, 0.5, 0.1), (0.5, 0.3, 0.2), (0.6, 0.1, 0.3))
+
+
+def ladder(levels, seeds, workers) -> int:
+    from meltcast.campaign import Fidelity, run_campaign
+    from meltcast.campaign.dataset import Dataset
+    from meltcast.campaign.executor import get_executor
+
+    ds = Dataset(LADDER)
+    ex = get_executor("local", workers)
+    try:
+        for c in levels:
+            n = LADDER_N.get(c) or int(2500 * (c / 0.25) ** 3)
+            fid = Fidelity(f"ladder-c{c:g}", size_exponent=c, n_particles=n)
+            out = run_campaign(ds, [np.array(b) for b in LINE], seeds, fid, ex, quiet=False)
+            print(f"c = {c:g}: {out}")
+    finally:
+        ex.close()
+    return ladder_report()
+
+
+def ladder_report() -> int:
+    from meltcast.campaign.dataset import Dataset
+
+    rows = [r for r in Dataset(LADDER).rows() if r["status"] == "ok"] if LADDER.exists() else []
+    from meltcast.resources import SHIPPED_DATASET, shipped_path
+
+    rows += [dict(r, fidelity="ladder-c0.25") for r in Dataset(shipped_path(SHIPPED_DATASET)).rows()
+             if r["status"] == "ok" and r["fidelity"] == "campaign"]
+    table = []
+    for fid in sorted({r["fidelity"] for r in rows}, key=lambda f: float(f.split("-c")[1])):
+        per = []
+        for b in LINE:
+            rr = [r for r in rows if r["fidelity"] == fid and all(abs(r[k] - v) < 1e-6
+                                                                  for k, v in zip(("S-3", "S-2", "S-1"), b))]
+            per.append(rr)
+        if not all(per):
+            continue
+        d = [float(np.mean([r["phi_core"] for r in rr])) for rr in per]
+        c = [float(np.mean([r["cpm_reduced"] for r in rr])) for rr in per]
+        t = [float(np.mean([r["phi_m"] for r in rr])) for rr in per]
+        table.append({"c": float(fid.split("-c")[1]), "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
+                      "transferred": t, "dem_curvature": d[1] - (d[0] + d[2]) / 2, "dem_slope": d[2] - d[0],
+                      "cpm_curvature": c[1] - (c[0] + c[2]) / 2, "cpm_slope": c[2] - c[0],
+                      "wall_s": float(np.mean([r["wall_s"] for rr in per for r in rr])),
+                      "n_particles": int(per[0][0]["n_particles"])})
+        r = table[-1]
+        print(f"c {r['c']:.2f} (N {r['n_particles']}, seeds {r['n_seeds']}): DEM {np.round(d, 4)} curvature "
+              f"{r['dem_curvature']:+.4f} slope {r['dem_slope']:+.4f} | CPM same sizes curvature "
+              f"{r['cpm_curvature']:+.4f} slope {r['cpm_slope']:+.4f} | {r['wall_s']:.0f} s a run")
+    (RES / "bridge_ladder.json").write_text(json.dumps(table, indent=1))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="what", required=True)
@@ -339,6 +405,11 @@ def main() -> int:
     b.add_argument("--bond-number", type=float, default=None, help="the fines' Bond number (default: no adhesion)")
     b.add_argument("--rolling-friction", type=float, default=None, help="default 0.1 with adhesion, else 0")
     sub.add_parser("ceiling")
+    lad = sub.add_parser("ladder")
+    lad.add_argument("--levels", default="0.4,0.55,0.7")
+    lad.add_argument("--seeds", default="1")
+    lad.add_argument("--workers", type=int, default=2)
+    lad.add_argument("--report", action="store_true", help="only the table of the runs so far")
     r = sub.add_parser("report")
     r.add_argument("--runs", type=Path, default=ROOT / "surrogate" / "hmx_calibration_runs.jsonl")
     a = ap.parse_args()
@@ -352,6 +423,10 @@ def main() -> int:
         return 0
     if a.what == "ceiling":
         return ceiling()
+    if a.what == "ladder":
+        if a.report:
+            return ladder_report()
+        return ladder([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")], a.workers)
     return report(a.runs)
 
 

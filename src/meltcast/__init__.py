@@ -9,6 +9,9 @@ Public API (heavy modules are imported lazily, so ``import meltcast`` stays fast
 - :func:`max_packing_density` -- Phi_m of a blend (:mod:`meltcast.models`)
 - :func:`relative_viscosity` -- mu_r of a suspension (:mod:`meltcast.rheology`)
 - :func:`optimize` -- an Optuna study for the best blend (:mod:`meltcast.study`)
+- :func:`load_materials` -- a user's matrix and 2-5 classes from a TOML file
+  (:mod:`meltcast.materials_file`); ``optimize(materials=...)``, ``get_model(name, materials=...)``
+- :func:`suggest` -- the next blends to measure (:mod:`meltcast.study.suggest`)
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ _LAZY = {
     "relative_viscosity": ("rheology", "relative_viscosity"),
     "ModifiedModelFit": ("rheology", "ModifiedModelFit"),
     "optimize": ("study", "optimize"),
+    "load_materials": ("materials_file", "load_materials"),
+    "suggest": ("study.suggest", "suggest"),
     "OptimizeResult": ("study", "OptimizeResult"),
     "MeltcastError": ("errors", "MeltcastError"),
     "InfeasibleSolidsError": ("errors", "InfeasibleSolidsError"),

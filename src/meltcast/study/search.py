@@ -280,6 +280,10 @@ def optimize(solids: float = 0.7, shear: float = 10.0, **settings) -> OptimizeRe
         Executor for the verification runs (default: local processes).
     verify_fidelity : str or Fidelity
         DEM level of the verification runs (default ``campaign``, that of the shipped dataset).
+    materials : path or Materials, optional
+        A materials file (:mod:`meltcast.materials_file`): the matrix and the 2-5 classes the
+        blends are made of (default: the shipped HMX/DNAN). Bounds and the result's blend are
+        keyed by its class names; a fitted model must have been fitted for its classes.
 
     Raises
     ------
