@@ -32,7 +32,9 @@ missing. It maps both over every surface energy and friction of the prior, for c
 ``ladder`` asks the DEM itself, with the size ratios less compressed (design (b) of issue 14):
 the three measured blends packed at size exponents ``c`` up to 0.7 (ratios S-3/S-1 of 42^c, the
 fines percolating through the coarse windows from c ~ 0.5), spheres, no adhesion, the
-campaign's pour. Each level has enough spheres for ~20 coarse particles. Rows go to
+campaign's pour with a 50 MPa contact (at 5 MPa a coarse sphere landing on fines sinks past the
+overlap guard at c = 0.4; the calibration design's stiffness, under which the packing moved by
+less than 0.011). Each level has enough spheres for ~20 coarse particles. Rows go to
 ``benchmarks/results/bridge_ladder.csv`` (a campaign dataset: resumable, crash-safe); the
 report compares the DEM's curvature and slope along the line with the CPM's at the same
 compressed sizes.
@@ -336,7 +338,7 @@ def _loosening_scan(b, V) -> list[dict]:
 
 
 #: size exponent -> spheres (enough for ~20 coarse particles at G-5, from the blend's number ratios)
-LADDER_N = {0.25: 2500, 0.4: 5000, 0.55: 12000, 0.7: 30000}
+LADDER_N = {0.25: 2500, 0.4: 6000, 0.55: 12000, 0.7: 30000}
 LADDER = RES / "bridge_ladder.csv"
 LINE = ((0.4, 0.5, 0.1), (0.5, 0.3, 0.2), (0.6, 0.1, 0.3))
 
@@ -351,7 +353,9 @@ def ladder(levels, seeds, workers) -> int:
     try:
         for c in levels:
             n = LADDER_N.get(c) or int(2500 * (c / 0.25) ** 3)
-            fid = Fidelity(f"ladder-c{c:g}", size_exponent=c, n_particles=n)
+            # a narrower periodic box (3 coarse diameters) for a deeper bed: at 4, G-9 (30 % fines,
+            # the fewest coarse spheres) was too shallow for a core at c = 0.4 with 5,000 spheres
+            fid = Fidelity(f"ladder-c{c:g}", size_exponent=c, n_particles=n, youngs_modulus=5e7, lateral_dmax=3.0)
             out = run_campaign(ds, [np.array(b) for b in LINE], seeds, fid, ex, quiet=False)
             print(f"c = {c:g}: {out}")
     finally:

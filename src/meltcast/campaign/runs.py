@@ -73,6 +73,9 @@ class Fidelity:
     #: ``tap`` protocol: the USP read schedule (``RunSettings.tap_reads``) and the most taps
     tap_reads: tuple = (10, 500, 1250, 2500)
     max_taps: int = 10_000
+    #: contact modulus, Pa; None: pack's default (5 MPa, softened). Scenes of larger size ratios
+    #: need a stiffer contact: a coarse sphere landing on fines must not sink past the overlap guard
+    youngs_modulus: float | None = None
 
     def __post_init__(self):
         if not (0.0 < self.size_exponent <= 1.0):
@@ -141,6 +144,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                dt_scale=fidelity.dt_scale, size_exponent=fidelity.size_exponent,
                bond_number=fidelity.bond_number, surface_energy=fidelity.surface_energy,
                tap_reads=tuple(fidelity.tap_reads), max_taps=fidelity.max_taps,
+               **({} if fidelity.youngs_modulus is None else {"youngs_modulus": fidelity.youngs_modulus}),
                threads=P.current_threads())  # pack's own default is 1
     wall = time.perf_counter() - t0
     if not math.isfinite(r.phi_core):
