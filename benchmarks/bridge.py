@@ -369,8 +369,9 @@ def ladder_report() -> int:
     rows = [r for r in Dataset(LADDER).rows() if r["status"] == "ok"] if LADDER.exists() else []
     from meltcast.resources import SHIPPED_DATASET, shipped_path
 
-    rows += [dict(r, fidelity="ladder-c0.25") for r in Dataset(shipped_path(SHIPPED_DATASET)).rows()
-             if r["status"] == "ok" and r["fidelity"] == "campaign"]
+    if not any(r["fidelity"] == "ladder-c0.25" for r in rows):  # the shipped campaign level (5 MPa, 4 dmax)
+        rows += [dict(r, fidelity="ladder-c0.25") for r in Dataset(shipped_path(SHIPPED_DATASET)).rows()
+                 if r["status"] == "ok" and r["fidelity"] == "campaign"]
     table = []
     for fid in sorted({r["fidelity"] for r in rows}, key=lambda f: float(f.split("-c")[1])):
         per = []
@@ -393,7 +394,45 @@ def ladder_report() -> int:
               f"{r['dem_curvature']:+.4f} slope {r['dem_slope']:+.4f} | CPM same sizes curvature "
               f"{r['cpm_curvature']:+.4f} slope {r['cpm_slope']:+.4f} | {r['wall_s']:.0f} s a run")
     (RES / "bridge_ladder.json").write_text(json.dumps(table, indent=1))
+    if len(table) >= 2:
+        _ladder_chart(table)
     return 0
+
+
+def _ladder_chart(table) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meltcast.models import CPMModel
+
+    t = CPMModel().predict(np.array(LINE))
+    meas = [MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]]
+    c = [r["c"] for r in table]
+    fig, axs = plt.subplots(1, 3, figsize=(14, 4.2))
+    for ax, key, lab, m, tr in ((axs[0], "curvature", "curvature  Phi(G-5) - mean(G-1, G-9)",
+                                 meas[1] - (meas[0] + meas[2]) / 2, t[1] - (t[0] + t[2]) / 2),
+                                (axs[1], "slope", "slope  Phi(G-9) - Phi(G-1)", meas[2] - meas[0], t[2] - t[0])):
+        ax.plot(c, [r[f"dem_{key}"] for r in table], "o-", label="DEM pour (spheres, no adhesion)")
+        ax.plot(c, [r[f"cpm_{key}"] for r in table], "s--", label="CPM at the same compressed sizes")
+        ax.plot([1.0], [tr], "D", color="C1", label="CPM at the true sizes (c = 1)")
+        ax.axhline(m, color="k", lw=1, ls=":", label="measured (tapped)")
+        ax.set_xlabel("size exponent c (S-3/S-1 ratio 42^c)")
+        ax.set_ylabel(lab)
+        ax.set_xlim(0.2, 1.05)
+        ax.legend(fontsize=7)
+    for i, (name, col) in enumerate(zip(("G-1", "G-5", "G-9"), ("C0", "C3", "C2"))):
+        axs[2].plot(c, [r["dem"][i] for r in table], "o-", color=col, label=f"{name} DEM")
+        axs[2].plot(c, [r["cpm"][i] for r in table], "s--", color=col, alpha=0.6, label=f"{name} CPM")
+    axs[2].set_xlabel("size exponent c")
+    axs[2].set_ylabel("phi (core)")
+    axs[2].legend(fontsize=7, ncol=2)
+    axs[2].set_title("the three blends", fontsize=9)
+    fig.suptitle("The measured line at less compressed sizes: does the DEM's peak sharpen faster than the CPM's?",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(FIGS / "dem_bridge_ladder.png", dpi=120)
 
 
 def main() -> int:
