@@ -302,3 +302,22 @@ def test_verify_packs_the_best_blend_of_a_users_classes(capsys, tmp_path):
     v = out["verification"][0]
     assert list(v["blend"]) == ["coarse-1mm", "fine-0.1mm"] and 0.4 < v["dem_phi_m"] < 0.9
     assert ds.read_text().startswith("coarse-1mm,fine-0.1mm,")
+
+
+def test_a_database_dataset_refuses_other_classes_in_one_line():
+    from meltcast.campaign.dataset import open_dataset
+    from meltcast.errors import MeltcastError
+
+    with pytest.raises(MeltcastError, match="holds the study's classes only"):
+        open_dataset("sqlite:///x.db#t", names=["coarse-1mm", "fine-0.1mm"])
+    assert open_dataset("sqlite:///x.db#t", names=["S-3", "S-2", "S-1"]).names == ("S-3", "S-2", "S-1")
+
+
+def test_a_fidelity_contact_modulus_reaches_the_dem():
+    from meltcast.campaign import FIDELITIES, run_blend
+    from dataclasses import replace
+
+    fid = replace(FIDELITIES["smoke"], youngs_modulus=5e7)
+    row = run_blend([0.5, 0.3, 0.2], fid, 1, 1)
+    assert json.loads(row["fidelity_settings"])["youngs_modulus"] == 5e7 and row["status"] == "ok"
+    assert row["phi_core"] != run_blend([0.5, 0.3, 0.2], FIDELITIES["smoke"], 1, 1)["phi_core"]
