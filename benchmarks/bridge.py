@@ -5,7 +5,7 @@ S-3/S-2 size ratio.
     python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes)
     python benchmarks/bridge.py report                               # numbers + chart
     python benchmarks/bridge.py ceiling                              # what shapes the bridge can make
-    python benchmarks/bridge.py ladder [--levels 0.4,0.55,0.7]        # DEM on the G-1/G-5/G-9 line vs c
+    python benchmarks/bridge.py ladder [--levels 0.25,0.4,0.45]       # DEM on the G-1/G-5/G-9 line vs c
 
 ``report`` reads the shipped calibration runs (``surrogate/hmx_calibration_runs.jsonl``, made by
 ``meltcast calibrate``) and the binary runs (``benchmarks/results/bridge_binary.jsonl``); writes
@@ -30,11 +30,12 @@ missing. It maps both over every surface energy and friction of the prior, for c
 ``benchmarks/results/bridge_ceiling.json`` and ``docs/figures/dem_bridge_ceiling.png``.
 
 ``ladder`` asks the DEM itself, with the size ratios less compressed (design (b) of issue 14):
-the three measured blends packed at size exponents ``c`` up to 0.7 (ratios S-3/S-1 of 42^c, the
-fines percolating through the coarse windows from c ~ 0.5), spheres, no adhesion, the
-campaign's pour with a 50 MPa contact (at 5 MPa a coarse sphere landing on fines sinks past the
+the three measured blends packed at size exponents ``c`` of 0.25-0.45 (ratios S-3/S-1 of 42^c;
+the fines would percolate through the coarse windows from c ~ 0.5, which needs some 22,000
+spheres a run to keep ~40 coarse ones in G-9, beyond this machine's session), spheres, no adhesion, the
+campaign's pour with a 50 MPa contact in a periodic box 3 coarse diameters wide (at 5 MPa a coarse sphere landing on fines sinks past the
 overlap guard at c = 0.4; the calibration design's stiffness, under which the packing moved by
-less than 0.011). Each level has enough spheres for ~20 coarse particles. Rows go to
+less than 0.011). Each level has enough spheres for 50-200 coarse ones (:data:`LADDER_N`). Rows go to
 ``benchmarks/results/bridge_ladder.csv`` (a campaign dataset: resumable, crash-safe); the
 report compares the DEM's curvature and slope along the line with the CPM's at the same
 compressed sizes.
@@ -337,8 +338,9 @@ def _loosening_scan(b, V) -> list[dict]:
     return out
 
 
-#: size exponent -> spheres (enough for ~20 coarse particles at G-5, from the blend's number ratios)
-LADDER_N = {0.25: 2500, 0.4: 6000, 0.55: 12000, 0.7: 30000}
+#: size exponent -> spheres a run: G-9 (the fewest coarse spheres) keeps 200 / 68 / 50 / ~40 coarse
+#: ones at c = 0.25 / 0.4 / 0.45 / 0.5 (``insert.sample_diameters`` counts)
+LADDER_N = {0.25: 2500, 0.4: 6000, 0.45: 9000, 0.5: 22000, 0.55: 30000}
 LADDER = RES / "bridge_ladder.csv"
 LINE = ((0.4, 0.5, 0.1), (0.5, 0.3, 0.2), (0.6, 0.1, 0.3))
 
@@ -449,7 +451,7 @@ def main() -> int:
     b.add_argument("--rolling-friction", type=float, default=None, help="default 0.1 with adhesion, else 0")
     sub.add_parser("ceiling")
     lad = sub.add_parser("ladder")
-    lad.add_argument("--levels", default="0.4,0.55,0.7")
+    lad.add_argument("--levels", default="0.25,0.4,0.45")
     lad.add_argument("--seeds", default="1")
     lad.add_argument("--workers", type=int, default=2)
     lad.add_argument("--report", action="store_true", help="only the table of the runs so far")
