@@ -54,14 +54,15 @@ import json
 import math
 import tomllib
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 from meltcast.errors import DataError
 from meltcast.materials import DNAN, HMX_CLASSES, Matrix, MeasuredPSD, ParticleClass
 
 __all__ = ["Materials", "MaterialsError", "load_materials", "default_materials", "read_psd_csv",
-           "materials_fingerprint", "DEFAULT_MATERIALS_FILE", "MIN_CLASSES", "MAX_CLASSES"]
+           "materials_fingerprint", "classes_record", "classes_from_record", "DEFAULT_MATERIALS_FILE",
+           "MIN_CLASSES", "MAX_CLASSES"]
 
 DEFAULT_MATERIALS_FILE = "hmx_dnan.toml"
 MIN_CLASSES, MAX_CLASSES = 2, 5
@@ -87,12 +88,12 @@ class Materials:
     def names(self) -> list[str]:
         return [c.name for c in self.classes]
 
-    @property
+    @cached_property
     def fingerprint(self) -> str:
         """Of the whole file (classes and matrix density): what a study records."""
         return materials_fingerprint(self.classes, self.matrix)
 
-    @property
+    @cached_property
     def classes_fingerprint(self) -> str:
         """Of the classes alone: what a fitted Phi_m model records and is checked against."""
         return materials_fingerprint(self.classes)
@@ -111,13 +112,39 @@ class Materials:
     def from_dict(cls, d: dict) -> "Materials":
         """The materials a study recorded (:meth:`to_dict`), rebuilt without the original files."""
         m = d["matrix"]
-        classes = []
-        for r in d["classes"]:
-            psd = MeasuredPSD(tuple(r["psd"]["edges_um"]), tuple(r["psd"]["fractions"])) if r.get("psd") else None
-            classes.append(ParticleClass(r["name"], r["role"], d50_um=r["d50_um"], sigma=r["sigma"],
-                                         log_base=r["log_base"], density=r["density"], shape=r["shape"],
-                                         phi_mono=r["phi_mono"], psd=psd, surface_energy=r.get("surface_energy")))
-        return cls(Matrix(m["name"], density=m["density"]), tuple(classes), d.get("path"))
+        return cls(Matrix(m["name"], density=m["density"]), _classes_from_records(d["classes"]), d.get("path"))
+
+
+def _classes_from_records(records) -> tuple[ParticleClass, ...]:
+    """The classes of :func:`_class_record` records, rebuilt without the original files."""
+    out = []
+    for r in records:
+        psd = MeasuredPSD(tuple(r["psd"]["edges_um"]), tuple(r["psd"]["fractions"])) if r.get("psd") else None
+        out.append(ParticleClass(r["name"], r["role"], d50_um=r["d50_um"], sigma=r["sigma"], log_base=r["log_base"],
+                                 density=r["density"], shape=r["shape"], phi_mono=r["phi_mono"], psd=psd,
+                                 surface_energy=r.get("surface_energy")))
+    return tuple(out)
+
+
+def classes_record(classes) -> dict:
+    """What a fitted model's file says about the classes it was fitted on: their names, their
+    fingerprint and their full records (:func:`classes_from_record` reads it back)."""
+    return {"classes": [c.name for c in classes], "materials_fingerprint": materials_fingerprint(classes),
+            "class_records": [_class_record(c) for c in classes]}
+
+
+def classes_from_record(d: dict, what: str) -> tuple[tuple[ParticleClass, ...], str]:
+    """``(classes, fingerprint)`` of a saved model's :func:`classes_record` fields. Files written
+    before fingerprints were recorded hold the study's HMX classes, whose names must match;
+    ``what`` names the file's kind in that message."""
+    hmx = materials_fingerprint(HMX_CLASSES)
+    fp = d.get("materials_fingerprint") or hmx
+    if fp != hmx:  # fitted for a user's materials: their classes are in the file
+        return _classes_from_records(d["class_records"]), fp
+    names = [c.name for c in HMX_CLASSES]
+    if d.get("classes") != names:
+        raise DataError(f"{what} classes {d.get('classes')} do not match {names}")
+    return HMX_CLASSES, fp
 
 
 def _class_record(c: ParticleClass) -> dict:

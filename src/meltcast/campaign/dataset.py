@@ -133,11 +133,11 @@ class Dataset:
                 self._parse(data)  # refuses a foreign or broken file before touching it
                 if not data.endswith(b"\n"):
                     f.truncate(data.rfind(b"\n") + 1)
-        cols = self.columns
-        missing = [n for n in cols[: len(cols) - len(_RUN_FIELDS)] if n not in row]
-        if missing:
+        names = self.names or CLASS_COLUMNS
+        if any(n not in row for n in names):
             raise DataError(f"a run of classes {sorted(k for k in row if k not in _RUN_FIELDS)} cannot join {self.path}, "
-                            f"whose blends are of {', '.join(cols[: len(cols) - len(_RUN_FIELDS)])}")
+                            f"whose blends are of {', '.join(names)}")
+        cols = self.columns
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
         if new:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -23,8 +24,9 @@ def _run_suggest(a) -> int:
         raise MeltcastError(f"-n {a.n} must be >= 1")
     mat = _materials(a)
     X, y = load_measured_csv(a.calibration, mat.names)
-    a.calibration_form, cal, a.calibration = "auto", a.calibration, None  # the model is refitted below
-    model = _phi_model(a, mat)
+    cal = a.calibration
+    # the model is refitted to the measurements by suggest(), not wrapped in a calibration here
+    model = _phi_model(argparse.Namespace(**{**vars(a), "calibration": None, "calibration_form": "auto"}), mat)
     if a.objective == "viscosity":
         V.check("solids content", a.solids, V.Interval(0, 1, closed="neither"))
     V.check("shear rate", a.shear, V.Interval(0, None, closed="neither"))

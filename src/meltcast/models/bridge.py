@@ -387,11 +387,9 @@ class BridgeCalibration(PhiModel):
 
     # -- persistence -------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        from meltcast.materials_file import _class_record, materials_fingerprint
+        from meltcast.materials_file import classes_record
 
-        return {"format": FORMAT, "classes": [c.name for c in self.classes],
-                "materials_fingerprint": materials_fingerprint(self.classes),
-                "class_records": [_class_record(c) for c in self.classes], "K": self.K, "n_bins": self.n_bins,
+        return {"format": FORMAT, **classes_record(self.classes), "K": self.K, "n_bins": self.n_bins,
                 "span": self.span, "prior": asdict(self.prior), "response": self.response.to_dict(),
                 "measured": {"X": self.X_.tolist(), "y": self.y_.tolist(), "source": self.source_},
                 "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
@@ -405,21 +403,16 @@ class BridgeCalibration(PhiModel):
     def from_dict(cls, d: dict) -> "BridgeCalibration":
         if d.get("format") != FORMAT:
             raise DataError(f"not a meltcast DEM bridge (format {d.get('format')!r})")
-        from meltcast.materials_file import Materials, materials_fingerprint
+        from meltcast.materials_file import classes_from_record
 
-        classes = HMX_CLASSES
-        if d.get("materials_fingerprint", materials_fingerprint(HMX_CLASSES)) != materials_fingerprint(HMX_CLASSES):
-            # a bridge calibrated for a user's materials: its classes are in the file
-            classes = Materials.from_dict({"matrix": {"name": "?", "density": 1.0},
-                                           "classes": d["class_records"]}).classes
-        elif d.get("classes") != [c.name for c in HMX_CLASSES]:
-            raise DataError(f"bridge classes {d.get('classes')} do not match {[c.name for c in HMX_CLASSES]}")
+        classes, fingerprint = classes_from_record(d, "bridge")
         pr = dict(d["prior"])
         pr["log_gamma"], pr["friction"] = tuple(pr["log_gamma"]), tuple(pr["friction"])
         m = cls(MonoResponse.from_dict(d["response"]), K=d["K"], prior=DiscrepancyPrior(**pr),
                 classes=classes, n_bins=d["n_bins"], span=d["span"])
         m.fit(np.array(d["measured"]["X"]), np.array(d["measured"]["y"]), source=d["measured"].get("source", ""))
         m.meta_ = dict(d.get("meta", {}))
+        m.materials_fingerprint_ = fingerprint
         return m
 
 

@@ -206,11 +206,9 @@ class GPSurrogate(PhiModel):
 
     # -- persistence -------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        from meltcast.materials_file import _class_record
+        from meltcast.materials_file import classes_record
 
-        return {"format": "meltcast-gp-surrogate/1", "params": self.get_params(),
-                "classes": [c.name for c in self.classes], "materials_fingerprint": _fingerprint(self.classes),
-                "class_records": [_class_record(c) for c in self.classes],
+        return {"format": "meltcast-gp-surrogate/1", "params": self.get_params(), **classes_record(self.classes),
                 "theta": self.gp_.kernel_.theta.tolist(),
                 "X": self.X_train_.tolist(), "y": self.y_train_.tolist(),
                 "noise_floor_used": float(np.exp(self.gp_.kernel_.k2.bounds[0, 0])),
@@ -223,22 +221,15 @@ class GPSurrogate(PhiModel):
     def from_dict(cls, d: dict) -> "GPSurrogate":
         if d.get("format") != "meltcast-gp-surrogate/1":
             raise DataError(f"not a meltcast GP surrogate (format {d.get('format')!r})")
-        classes = HMX_CLASSES
-        if d.get("materials_fingerprint", _fingerprint(HMX_CLASSES)) != _fingerprint(HMX_CLASSES):
-            from meltcast.materials_file import Materials  # fitted for a user's materials: classes in the file
+        from meltcast.materials_file import classes_from_record
 
-            classes = Materials.from_dict({"matrix": {"name": "?", "density": 1.0},
-                                           "classes": d["class_records"]}).classes
-        elif d.get("classes") != [c.name for c in HMX_CLASSES]:
-            raise DataError(f"surrogate classes {d.get('classes')} do not match {[c.name for c in HMX_CLASSES]}")
+        classes, fingerprint = classes_from_record(d, "surrogate")
         p = dict(d["params"])
         p["noise_floor"] = d.get("noise_floor_used", p.get("noise_floor"))
         m = cls(**p, classes=classes)
         m.fit(np.array(d["X"]), np.array(d["y"]), theta=np.array(d["theta"]))
         m.meta_ = dict(d.get("meta", {}))
-        # files written before fingerprints were recorded were fitted on the HMX classes (the
-        # names were checked above)
-        m.materials_fingerprint_ = d.get("materials_fingerprint") or _fingerprint(HMX_CLASSES)
+        m.materials_fingerprint_ = fingerprint
         return m
 
 
@@ -249,12 +240,6 @@ class GPSurrogate(PhiModel):
             return cls.from_dict(d)
         except (KeyError, TypeError, ValueError) as exc:
             raise DataError(f"surrogate {path} is malformed: {exc}") from None
-
-
-def _fingerprint(classes) -> str:
-    from meltcast.materials_file import materials_fingerprint
-
-    return materials_fingerprint(classes)
 
 
 def _groups(X: np.ndarray, decimals: int = 6) -> np.ndarray:

@@ -362,8 +362,7 @@ def _feasibility_scan(ev: _Evaluator, smap: SimplexMap, s: OptimizeSettings) -> 
     solids content no allowed blend can carry."""
     G = smap.grid(61)
     phis = ev.phi(G)[2]
-    j = int(np.argmax(phis))
-    max_phi = float(phis[j])
+    max_phi = float(np.max(phis))
     w_max = float(np.max(max_feasible_solids(phis, s.convention, ev.rho_p(G), ev.rho_m)))
     if s.objective == "viscosity" and s.solids >= w_max:
         raise InfeasibleSolidsError(
