@@ -321,3 +321,8 @@ def test_a_fidelity_contact_modulus_reaches_the_dem():
     row = run_blend([0.5, 0.3, 0.2], fid, 1, 1)
     assert json.loads(row["fidelity_settings"])["youngs_modulus"] == 5e7 and row["status"] == "ok"
     assert row["phi_core"] != run_blend([0.5, 0.3, 0.2], FIDELITIES["smoke"], 1, 1)["phi_core"]
+
+
+def test_suggest_for_viscosity_asks_for_the_solids_content(capsys):
+    fails_one_line(capsys, ["suggest", "--calibration", str(HMX_MEASURED), "--objective", "viscosity",
+                            "--model", "cpm"], "needs --solids")

@@ -28,6 +28,8 @@ def _run_suggest(a) -> int:
     # the model is refitted to the measurements by suggest(), not wrapped in a calibration here
     model = _phi_model(argparse.Namespace(**{**vars(a), "calibration": None, "calibration_form": "auto"}), mat)
     if a.objective == "viscosity":
+        if a.solids is None:
+            raise MeltcastError("--objective viscosity needs --solids W (the solids mass fraction)")
         V.check("solids content", a.solids, V.Interval(0, 1, closed="neither"))
     V.check("shear rate", a.shear, V.Interval(0, None, closed="neither"))
     picks = suggest(model, X, y, n=a.n, objective=a.objective, solids=a.solids, shear=a.shear,
