@@ -109,10 +109,39 @@ def test_forces_do_not_depend_on_which_sphere_owns_a_pair():
 def test_force_work_is_the_transpose_of_the_list():
     start = np.array([0, 2, 3, 3, 4], np.int64)  # 0: 1, 3; 1: 2; 2: -; 3: 2
     nbr = np.array([1, 3, 2, 2], np.int64)
-    rstart, rpair, pbuf, touch, sov = K.force_work(start, nbr)
+    rstart, rpair, pbuf, touch, sov, racc = K.force_work(start, nbr)
     assert rstart.tolist() == [0, 0, 1, 3, 4]
     assert rpair.tolist() == [0, 2, 3, 1]  # partner 1: pair 0; partner 2: pairs 2, 3; partner 3: pair 1
     assert pbuf.shape == (4, K.PAIR_SLOTS) and touch.all() and sov.shape == (4,)
+    assert racc.shape == (4, K.PAIR_SLOTS) and not racc.any()
+
+
+def test_one_thread_pass_and_buffered_pass_give_the_same_bits():
+    """The contact loop's two ways of delivering reactions (added at once on one thread, or
+    buffered per pair and gathered): the same forces, torques and springs, bit for bit, over
+    several calls on a bed with sliding, sticking and separating contacts; the one-thread
+    sums are left at zero for the next call."""
+    sim = frictional_bed(3000)
+    start, nbr, hist, _ = sim._nl
+    out = {}
+    for threads in (1.0, 0.0):
+        h = hist.copy()
+        w = K.force_work(start, nbr)
+        F = np.zeros((sim.srad.size, 3))
+        T = np.zeros_like(F)
+        seen = []
+        for call in range(3):  # the springs advance each call: later calls see the earlier ones
+            st = K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.sadh, sim.vel, sim.omega, sim.mass,
+                                  start, nbr, h, w, sim.walls, sim.whist.copy(), sim.params._replace(threads=threads),
+                                  sim.t, F, T, np.zeros(3))
+            assert st == K.ST_OK
+            seen.append((F.copy(), T.copy(), h.copy()))
+        assert not w[5].any()
+        out[threads] = seen
+    assert np.abs(out[1.0][0][0]).max() > 0 and np.abs(out[1.0][0][1]).max() > 0
+    for a, b in zip(out[1.0], out[0.0]):
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
 
 
 def test_the_governor_keeps_the_cheaper_thread_count_and_probes_the_other():

@@ -772,12 +772,13 @@ class Simulation:
                 if nth != numba.get_num_threads():
                     numba.set_num_threads(nth)
                 tc = time.perf_counter()
+                p = self.params._replace(threads=float(nth))  # the contact loop's one-thread pass
                 try:
                     with interrupt.held():
                         start, nbr, hist, status, did, rb, t = K.run_steps(
                             k, self.pos, self.vel, self.omega, self.quat, self.angmom, self.rigid, self.mass,
                             self.inertia, self.sbody, self.soff, self.srad, self.sadh, self.spos, self.sarm, start, nbr,
-                            hist, ref, self.walls, self.whist, self.params, self.t, self.force, self.torque,
+                            hist, ref, self.walls, self.whist, p, self.t, self.force, self.torque,
                             info, self.fire)
                 except SystemError as exc:
                     # off the main thread a Ctrl-C inside compiled code can still surface as

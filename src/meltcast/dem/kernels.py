@@ -129,6 +129,10 @@ class Params(NamedTuple):
     # FIRE energy minimisation (:func:`fire_mix`; used by the ``compress`` protocol)
     fire: float  #: 1.0: FIRE velocity mixing and time-step adaptation in run_steps; 0.0: plain dynamics
     fire_dt_max: float  #: largest FIRE time step, s (the step falls to 0.02 dt, never below)
+    #: Numba threads the call runs on, as set by the engine for each kernel call (1.0: the
+    #: contact loop adds each reaction to the partner at once, which only one thread may do;
+    #: anything else: the per-pair buffer). Never changes a result.
+    threads: float
 
 
 # Wall rows: type (0 plane, 1 inner cylinder along z), point (3), normal (3), radius.
@@ -361,17 +365,151 @@ def force_work(start, nbr):
     """Work arrays of :func:`compute_forces` for one neighbour list, built once per list build.
 
     Returns ``(rstart (ns+1,) int64, rpair (n_pairs,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
-    touch (n_pairs,) uint8, sov (ns,) float)``: the transpose of the CSR list
-    (``rpair[rstart[j]:rstart[j+1]]`` are the pairs whose partner is sphere ``j``, in
-    increasing pair order), the per-pair reaction buffer, whether each pair touched at the last
-    call (a pair apart whose rows are already zero is not written again), and the per-sphere
-    worst overlap. O(n_pairs) (a counting sort).
+    touch (n_pairs,) uint8, sov (ns,) float, racc (ns, PAIR_SLOTS) float)``: the transpose of
+    the CSR list (``rpair[rstart[j]:rstart[j+1]]`` are the pairs whose partner is sphere ``j``,
+    in increasing pair order), the per-pair reaction buffer of the parallel pass, whether each
+    pair touched at the last call (only those rows of ``pbuf`` are read), the per-sphere worst
+    overlap, and the per-sphere reaction sums of the one-thread pass (zero between calls).
+    O(n_pairs) (a counting sort).
     """
     ns = start.size - 1
     npairs = nbr.size
     rstart, rpair = counting_sort(nbr, npairs, ns)  # stable: a sphere's reverse pairs in pair order
-    # touch = 1 everywhere: the first call clears the rows of every pair not in contact
-    return rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns)
+    # touch = 1 everywhere: the first call clears the spring of every pair not in contact
+    return (rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns),
+            np.zeros((ns, PAIR_SLOTS)))
+
+
+@njit(cache=True, inline="always")
+def _reaction(serial, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz):
+    """The reaction of pair ``q`` on its partner ``j``: minus the force ``(fx, fy, fz)`` on the
+    owner, and the torque ``(jx, jy, jz)`` about ``j``'s centre. One thread adds it to ``j``'s
+    sums at once (pairs come in increasing order, the order of the reverse list); many threads
+    store it in the pair's row for :func:`compute_forces`' second pass, which adds the rows in
+    the same order: the same additions either way, so the same bits."""
+    if serial:
+        racc[j, 0] += fx
+        racc[j, 1] += fy
+        racc[j, 2] += fz
+        racc[j, 3] += jx
+        racc[j, 4] += jy
+        racc[j, 5] += jz
+    else:
+        pbuf[q, 0] = fx
+        pbuf[q, 1] = fy
+        pbuf[q, 2] = fz
+        pbuf[q, 3] = jx
+        pbuf[q, 4] = jy
+        pbuf[q, 5] = jz
+
+
+@njit(cache=True, inline="always", fastmath=FAST_MATH)
+def _owner_pairs(i, serial, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch,
+                 racc, p, hertz, cA, cB, cC, ct, adh):
+    """Every pair stored under sphere ``i``: the force and torque on ``i`` (summed in registers
+    and returned with its worst overlap ratio, ``inf`` for coincident centres) and each
+    partner's reaction (:func:`_reaction`)."""
+    L0, L1, L2 = p.lx, p.ly, p.lz
+    p0, p1, p2 = p.per_x, p.per_y, p.per_z
+    mu = p.mu
+    muroll = p.mu_roll
+    dt = p.dt
+    reach = p.adh_reach
+    ri = srad[i]
+    bi = sbody[i]
+    sai = sadh[i]
+    xi, yi, zi = spos[i, 0], spos[i, 1], spos[i, 2]
+    aix, aiy, aiz = sarm[i, 0], sarm[i, 1], sarm[i, 2]
+    mi = bmass[bi]
+    fxi = fyi = fzi = 0.0
+    txi = tyi = tzi = 0.0
+    worst = 0.0
+    for q in range(start[i], start[i + 1]):
+        j = nbr[q]
+        rj = srad[j]
+        dx = _min_image(xi - spos[j, 0], L0, p0)
+        dy = _min_image(yi - spos[j, 1], L1, p1)
+        dz = _min_image(zi - spos[j, 2], L2, p2)
+        r2 = dx * dx + dy * dy + dz * dz
+        rs = ri + rj
+        if not (r2 < rs * rs):
+            g = sai * sadh[j] if adh else 0.0
+            if g > 0.0 and r2 < (rs + reach) * (rs + reach):
+                # apart but within reach: the attraction along the centre line
+                dist = math.sqrt(r2)
+                fa = adhesive_tail(rs - dist, g, ri * rj / rs, hertz, cA)
+                if fa > 0.0:
+                    fa = -fa / dist  # times (dx, dy, dz): along n
+                    touch[q] = 1
+                    hist[q, 0] = 0.0
+                    hist[q, 1] = 0.0
+                    hist[q, 2] = 0.0
+                    fx = fa * dx
+                    fy = fa * dy
+                    fz = fa * dz
+                    fxi += fx
+                    fyi += fy
+                    fzi += fz
+                    _reaction(serial, racc, pbuf, q, j, fx, fy, fz, 0.0, 0.0, 0.0)
+                    continue
+            # apart (about half the list): no square root, and no store unless the pair
+            # touched at the last call (stores, not arithmetic, dominate this branch)
+            if touch[q] != 0:
+                touch[q] = 0
+                hist[q, 0] = 0.0
+                hist[q, 1] = 0.0
+                hist[q, 2] = 0.0
+            continue
+        if touch[q] == 0:
+            touch[q] = 1
+        dist = math.sqrt(r2)
+        if dist <= 0.0:  # coincident centres: no normal; flagged by the caller
+            worst = math.inf
+            _reaction(serial, racc, pbuf, q, j, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            continue
+        d = rs - dist
+        inv = 1.0 / dist
+        nx, ny, nz = dx * inv, dy * inv, dz * inv
+        rmin = min(ri, rj)
+        if d > worst * rmin:  # a new worst overlap (rare): only then divide
+            worst = d / rmin
+        bj = sbody[j]
+        # contact point arms from each body's centre of mass
+        ai = ri - 0.5 * d
+        aj = rj - 0.5 * d
+        uix, uiy, uiz = point_velocity(bvel, bomega, bi, aix - ai * nx, aiy - ai * ny, aiz - ai * nz)
+        ujx, ujy, ujz = point_velocity(bvel, bomega, bj, sarm[j, 0] + aj * nx, sarm[j, 1] + aj * ny,
+                                       sarm[j, 2] + aj * nz)
+        R = ri * rj / rs
+        mj = bmass[bj]
+        m = mi * mj / (mi + mj)
+        fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix - ujx, uiy - ujy, uiz - ujz, R, m, hist, q,
+                                        dt, hertz, cA, cB, cC, ct, mu)
+        fa = fn - pull_off(sai * sadh[j], R) if adh else fn  # constant pull-off while in contact
+        fx = fa * nx + ftx
+        fy = fa * ny + fty
+        fz = fa * nz + ftz
+        fxi += fx
+        fyi += fy
+        fzi += fz
+        # torque about each sphere's centre (arm_i = -ai n, arm_j = +aj n): only the
+        # tangential force has a moment about a member's own centre
+        mx, my, mz = arm_torque(ai, nx, ny, nz, ftx, fty, ftz)
+        txi += mx
+        tyi += my
+        tzi += mz
+        jx, jy, jz = arm_torque(aj, nx, ny, nz, ftx, fty, ftz)
+        if muroll > 0.0:
+            mx, my, mz = rolling_torque(bomega[bi, 0] - bomega[bj, 0], bomega[bi, 1] - bomega[bj, 1],
+                                        bomega[bi, 2] - bomega[bj, 2], R, fn, muroll)
+            txi += mx
+            tyi += my
+            tzi += mz
+            jx -= mx
+            jy -= my
+            jz -= mz
+        _reaction(serial, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz)
+    return fxi, fyi, fzi, txi, tyi, tzi, worst
 
 
 @njit(cache=True, parallel=True, fastmath=FAST_MATH)
@@ -387,131 +525,25 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     :func:`arm_torque` and :func:`rolling_torque`. Returns a status (bit set) with details in
     ``info``: ``info[0]`` sphere index, ``info[1]`` overlap / smaller radius.
 
-    Two passes, each parallel over spheres and each writing only its own rows: (1) every pair
-    under its owner sphere ``i`` (the list stores each pair once, under either sphere): the
-    force and torque on ``i`` summed in registers, the reaction on the partner ``j`` stored in
-    the pair's row of ``pbuf``; (2) every sphere adds the reactions of the pairs it is partner
-    of (the reverse list, in pair order) and its wall contacts. The summation order of every
-    sphere is fixed by the list alone, so the result does not depend on the thread count.
+    Two passes, each writing only its own rows: (1) every pair under its owner sphere ``i``
+    (the list stores each pair once, under either sphere; :func:`_owner_pairs`): the force and
+    torque on ``i`` summed in registers, the reaction on the partner ``j`` either stored in the
+    pair's row of ``pbuf`` (parallel over spheres) or, on one thread, added at once to ``j``'s
+    row of ``racc`` (no buffer to write and gather back); (2) every sphere (in parallel) takes
+    the reactions of the pairs it is partner of (summed from ``pbuf`` over the reverse list in
+    pair order, or read from ``racc``: the same additions in the same order), then its wall
+    contacts. The summation order of every sphere is fixed by the list alone, so the result
+    does not depend on the thread count.
     """
-    rstart, rpair, pbuf, touch, sov = work
+    rstart, rpair, pbuf, touch, sov, racc = work
     ns = srad.size
-    L0, L1, L2 = p.lx, p.ly, p.lz
-    p0, p1, p2 = p.per_x, p.per_y, p.per_z
-    mu = p.mu
-    muroll = p.mu_roll
-    dt = p.dt
     hertz, cA, cB, cC, ct = law_coefficients(p)
     adh = p.adh != 0.0
-    reach = p.adh_reach
+    serial = p.threads == 1.0
     for i in prange(ns):
-        ri = srad[i]
-        bi = sbody[i]
-        sai = sadh[i]
-        xi, yi, zi = spos[i, 0], spos[i, 1], spos[i, 2]
-        aix, aiy, aiz = sarm[i, 0], sarm[i, 1], sarm[i, 2]
-        mi = bmass[bi]
-        fxi = fyi = fzi = 0.0
-        txi = tyi = tzi = 0.0
-        worst = 0.0
-        for q in range(start[i], start[i + 1]):
-            j = nbr[q]
-            rj = srad[j]
-            dx = _min_image(xi - spos[j, 0], L0, p0)
-            dy = _min_image(yi - spos[j, 1], L1, p1)
-            dz = _min_image(zi - spos[j, 2], L2, p2)
-            r2 = dx * dx + dy * dy + dz * dz
-            rs = ri + rj
-            if not (r2 < rs * rs):
-                g = sai * sadh[j] if adh else 0.0
-                if g > 0.0 and r2 < (rs + reach) * (rs + reach):
-                    # apart but within reach: the attraction along the centre line
-                    dist = math.sqrt(r2)
-                    fa = adhesive_tail(rs - dist, g, ri * rj / rs, hertz, cA)
-                    if fa > 0.0:
-                        fa = -fa / dist  # times (dx, dy, dz): along n
-                        touch[q] = 1
-                        hist[q, 0] = 0.0
-                        hist[q, 1] = 0.0
-                        hist[q, 2] = 0.0
-                        fx = fa * dx
-                        fy = fa * dy
-                        fz = fa * dz
-                        fxi += fx
-                        fyi += fy
-                        fzi += fz
-                        pbuf[q, 0] = fx
-                        pbuf[q, 1] = fy
-                        pbuf[q, 2] = fz
-                        pbuf[q, 3] = 0.0
-                        pbuf[q, 4] = 0.0
-                        pbuf[q, 5] = 0.0
-                        continue
-                # apart (about half the list): no square root, and no store unless the pair
-                # touched at the last call (stores, not arithmetic, dominate this branch)
-                if touch[q] != 0:
-                    touch[q] = 0
-                    hist[q, 0] = 0.0
-                    hist[q, 1] = 0.0
-                    hist[q, 2] = 0.0
-                    for k in range(PAIR_SLOTS):
-                        pbuf[q, k] = 0.0
-                continue
-            if touch[q] == 0:
-                touch[q] = 1
-            dist = math.sqrt(r2)
-            if dist <= 0.0:  # coincident centres: no normal; flagged below
-                worst = math.inf
-                for k in range(PAIR_SLOTS):
-                    pbuf[q, k] = 0.0
-                continue
-            d = rs - dist
-            inv = 1.0 / dist
-            nx, ny, nz = dx * inv, dy * inv, dz * inv
-            rmin = min(ri, rj)
-            if d > worst * rmin:  # a new worst overlap (rare): only then divide
-                worst = d / rmin
-            bj = sbody[j]
-            # contact point arms from each body's centre of mass
-            ai = ri - 0.5 * d
-            aj = rj - 0.5 * d
-            uix, uiy, uiz = point_velocity(bvel, bomega, bi, aix - ai * nx, aiy - ai * ny, aiz - ai * nz)
-            ujx, ujy, ujz = point_velocity(bvel, bomega, bj, sarm[j, 0] + aj * nx, sarm[j, 1] + aj * ny,
-                                           sarm[j, 2] + aj * nz)
-            R = ri * rj / rs
-            mj = bmass[bj]
-            m = mi * mj / (mi + mj)
-            fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix - ujx, uiy - ujy, uiz - ujz, R, m, hist, q,
-                                            dt, hertz, cA, cB, cC, ct, mu)
-            fa = fn - pull_off(sai * sadh[j], R) if adh else fn  # constant pull-off while in contact
-            fx = fa * nx + ftx
-            fy = fa * ny + fty
-            fz = fa * nz + ftz
-            fxi += fx
-            fyi += fy
-            fzi += fz
-            # torque about each sphere's centre (arm_i = -ai n, arm_j = +aj n): only the
-            # tangential force has a moment about a member's own centre
-            mx, my, mz = arm_torque(ai, nx, ny, nz, ftx, fty, ftz)
-            txi += mx
-            tyi += my
-            tzi += mz
-            jx, jy, jz = arm_torque(aj, nx, ny, nz, ftx, fty, ftz)
-            if muroll > 0.0:
-                mx, my, mz = rolling_torque(bomega[bi, 0] - bomega[bj, 0], bomega[bi, 1] - bomega[bj, 1],
-                                            bomega[bi, 2] - bomega[bj, 2], R, fn, muroll)
-                txi += mx
-                tyi += my
-                tzi += mz
-                jx -= mx
-                jy -= my
-                jz -= mz
-            pbuf[q, 0] = fx
-            pbuf[q, 1] = fy
-            pbuf[q, 2] = fz
-            pbuf[q, 3] = jx
-            pbuf[q, 4] = jy
-            pbuf[q, 5] = jz
+        fxi, fyi, fzi, txi, tyi, tzi, worst = _owner_pairs(
+            i, serial, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch, racc,
+            p, hertz, cA, cB, cC, ct, adh)
         sforce[i, 0] = fxi
         sforce[i, 1] = fyi
         sforce[i, 2] = fzi
@@ -527,17 +559,31 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     wz = amp * math.sin(ph)
     wvz = amp * om * math.cos(ph)
     muw = p.mu_wall
+    muroll = p.mu_roll
+    dt = p.dt
     for i in prange(ns):
-        fxi, fyi, fzi = sforce[i, 0], sforce[i, 1], sforce[i, 2]
-        txi, tyi, tzi = storque[i, 0], storque[i, 1], storque[i, 2]
-        for k in range(rstart[i], rstart[i + 1]):
-            q = rpair[k]
-            fxi -= pbuf[q, 0]
-            fyi -= pbuf[q, 1]
-            fzi -= pbuf[q, 2]
-            txi += pbuf[q, 3]
-            tyi += pbuf[q, 4]
-            tzi += pbuf[q, 5]
+        if serial:  # read and clear: racc is zero again for the next one-thread call
+            rx, ry, rz = racc[i, 0], racc[i, 1], racc[i, 2]
+            rtx, rty, rtz = racc[i, 3], racc[i, 4], racc[i, 5]
+            for k in range(PAIR_SLOTS):
+                racc[i, k] = 0.0
+        else:
+            rx = ry = rz = rtx = rty = rtz = 0.0
+            for k in range(rstart[i], rstart[i + 1]):
+                q = rpair[k]
+                if touch[q] != 0:  # rows of pairs apart are stale: not read
+                    rx += pbuf[q, 0]
+                    ry += pbuf[q, 1]
+                    rz += pbuf[q, 2]
+                    rtx += pbuf[q, 3]
+                    rty += pbuf[q, 4]
+                    rtz += pbuf[q, 5]
+        fxi = sforce[i, 0] - rx
+        fyi = sforce[i, 1] - ry
+        fzi = sforce[i, 2] - rz
+        txi = storque[i, 0] + rtx
+        tyi = storque[i, 1] + rty
+        tzi = storque[i, 2] + rtz
         ri = srad[i]
         bi = sbody[i]
         worst = sov[i]
