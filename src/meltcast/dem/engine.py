@@ -158,19 +158,26 @@ class ThreadGovernor:
     """
 
     probe_every = 8
+    #: a probe call runs this fraction of a normal call's steps, so that probing the slower
+    #: count costs about 1/64 of the run rather than 1/8 (measured: a full-length probe every
+    #: 8th call took 11 % off two threads on a quiet machine)
+    probe_fraction = 0.125
 
     def __init__(self, threads: int):
         self.threads = int(threads)
         self.current = self.threads
         self.calls = 0
+        self.probing = False
         self.cost: dict[int, float] = {}
 
     def next_threads(self) -> int:
-        """Thread count for the next kernel call."""
+        """Thread count for the next kernel call (:attr:`probing` says whether it is a probe)."""
+        self.probing = False
         if self.threads <= 1:
             return 1
         self.calls += 1
         if self.calls % self.probe_every == 2:  # probe the count not in use (first on call 2)
+            self.probing = True
             return 1 if self.current == self.threads else self.threads
         return self.current
 
@@ -194,12 +201,13 @@ def _threads_restored(n: int):
 
 
 @contextlib.contextmanager
-def _parallel_chunks(ns: int):
-    """Dynamic scheduling of the kernels' parallel loops over ``ns`` spheres while inside
-    (:data:`~meltcast.dem.kernels.PAR_CHUNKS`); the caller's chunk size comes back after."""
+def _parallel_chunks():
+    """Dynamic scheduling of the contact loop's fixed chunks while inside: each claim a thread
+    makes is one chunk (:data:`~meltcast.dem.kernels.PAR_CHUNKS`); the caller's Numba chunk size
+    comes back after (set inside a kernel, it would keep the kernel from being cached)."""
     import numba
 
-    prev = numba.set_parallel_chunksize(max(K.PAR_CHUNK_MIN, ns // K.PAR_CHUNKS))
+    prev = numba.set_parallel_chunksize(1)
     try:
         yield
     finally:
@@ -765,20 +773,21 @@ class Simulation:
         if self._governor is None or self._governor.threads != requested:
             self._governor = ThreadGovernor(requested)
         gov = self._governor
-        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size), _threads_restored(requested):
+        with _DeferredInterrupt() as interrupt, _parallel_chunks(), _threads_restored(requested):
             while done < n_steps:
                 k = min(chunk, n_steps - done, self._steps_per_call)
                 nth = gov.next_threads()
+                if gov.probing:
+                    k = max(1, int(k * gov.probe_fraction))
                 if nth != numba.get_num_threads():
                     numba.set_num_threads(nth)
                 tc = time.perf_counter()
-                p = self.params._replace(threads=float(nth))  # the contact loop's one-thread pass
                 try:
                     with interrupt.held():
                         start, nbr, hist, status, did, rb, t = K.run_steps(
                             k, self.pos, self.vel, self.omega, self.quat, self.angmom, self.rigid, self.mass,
                             self.inertia, self.sbody, self.soff, self.srad, self.sadh, self.spos, self.sarm, start, nbr,
-                            hist, ref, self.walls, self.whist, p, self.t, self.force, self.torque,
+                            hist, ref, self.walls, self.whist, self.params, self.t, self.force, self.torque,
                             info, self.fire)
                 except SystemError as exc:
                     # off the main thread a Ctrl-C inside compiled code can still surface as

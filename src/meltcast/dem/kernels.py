@@ -63,12 +63,14 @@ Neighbours: a Verlet list with skin (:mod:`meltcast.dem.neighbours`), rebuilt on
 sphere has moved more than half the skin since the last build; each pair is stored once, under
 either of its spheres.
 
-Threads: :func:`compute_forces` is parallel over spheres with no shared accumulator: each pair is
-evaluated by the thread of its owner sphere, which keeps its own force in registers and writes
-the partner's reaction to the pair's row of a per-pair buffer; then every sphere gathers the
-reactions of the pairs it is partner of through the transposed list (:func:`force_work`, built
-once per list) and its walls, in a fixed order. Results are bit-identical for any thread count
-and any scheduling (the engine schedules the loops dynamically, in chunks).
+Threads: :func:`compute_forces` is parallel over fixed chunks of spheres (:func:`chunk_size`,
+set by the sphere count, never by the thread count) with no shared accumulator: each pair is
+evaluated by the thread of its owner sphere's chunk, which keeps the owner's force in registers;
+a partner in the same chunk gets its reaction added to its sums at once, a partner in another
+chunk through the pair's row of a per-pair buffer, gathered afterwards over the transposed list
+of those pairs (:func:`force_work`, built once per list) in pair order. Every sphere's sums
+therefore run in an order fixed by the list and the chunks alone: results are bit-identical for
+any thread count and any scheduling (threads claim chunks dynamically).
 """
 
 from __future__ import annotations
@@ -129,10 +131,6 @@ class Params(NamedTuple):
     # FIRE energy minimisation (:func:`fire_mix`; used by the ``compress`` protocol)
     fire: float  #: 1.0: FIRE velocity mixing and time-step adaptation in run_steps; 0.0: plain dynamics
     fire_dt_max: float  #: largest FIRE time step, s (the step falls to 0.02 dt, never below)
-    #: Numba threads the call runs on, as set by the engine for each kernel call (1.0: the
-    #: contact loop adds each reaction to the partner at once, which only one thread may do;
-    #: anything else: the per-pair buffer). Never changes a result.
-    threads: float
 
 
 # Wall rows: type (0 plane, 1 inner cylinder along z), point (3), normal (3), radius.
@@ -170,30 +168,37 @@ def rolling_torque(rx, ry, rz, R, fn, mu_roll):
     return 0.0, 0.0, 0.0
 
 
+@njit(cache=True, inline="always")
+def _place_sphere(s, bpos, bquat, sbody, soff, spos, sarm):
+    """Sphere ``s``'s world position and world-frame offset from its body's centre of mass
+    (rotation by the unit quaternion w, x, y, z)."""
+    b = sbody[s]
+    ox, oy, oz = soff[s, 0], soff[s, 1], soff[s, 2]
+    if ox == 0.0 and oy == 0.0 and oz == 0.0:
+        ax = ay = az = 0.0
+    else:
+        w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
+        # v' = v + 2 w (q x v) + 2 q x (q x v)
+        cx = y * oz - z * oy
+        cy = z * ox - x * oz
+        cz = x * oy - y * ox
+        ax = ox + 2.0 * (w * cx + y * cz - z * cy)
+        ay = oy + 2.0 * (w * cy + z * cx - x * cz)
+        az = oz + 2.0 * (w * cz + x * cy - y * cx)
+    sarm[s, 0] = ax
+    sarm[s, 1] = ay
+    sarm[s, 2] = az
+    spos[s, 0] = bpos[b, 0] + ax
+    spos[s, 1] = bpos[b, 1] + ay
+    spos[s, 2] = bpos[b, 2] + az
+
+
 @njit(cache=True)
 def sphere_positions(bpos, bquat, sbody, soff, spos, sarm):
     """World positions of member spheres, and their world-frame offsets ``sarm`` from the
-    body's centre of mass (rotation by the unit quaternion w, x, y, z)."""
+    body's centre of mass (:func:`_place_sphere`)."""
     for s in range(sbody.size):
-        b = sbody[s]
-        ox, oy, oz = soff[s, 0], soff[s, 1], soff[s, 2]
-        if ox == 0.0 and oy == 0.0 and oz == 0.0:
-            ax = ay = az = 0.0
-        else:
-            w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
-            # v' = v + 2 w (q x v) + 2 q x (q x v)
-            cx = y * oz - z * oy
-            cy = z * ox - x * oz
-            cz = x * oy - y * ox
-            ax = ox + 2.0 * (w * cx + y * cz - z * cy)
-            ay = oy + 2.0 * (w * cy + z * cx - x * cz)
-            az = oz + 2.0 * (w * cz + x * cy - y * cx)
-        sarm[s, 0] = ax
-        sarm[s, 1] = ay
-        sarm[s, 2] = az
-        spos[s, 0] = bpos[b, 0] + ax
-        spos[s, 1] = bpos[b, 1] + ay
-        spos[s, 2] = bpos[b, 2] + az
+        _place_sphere(s, bpos, bquat, sbody, soff, spos, sarm)
 
 
 # Work arrays of the contact loop (:func:`force_work`): the reverse (transposed) pair list, the
@@ -209,14 +214,25 @@ PAIR_SLOTS = 6  #: per pair: force on the owner (3), torque on the partner (3)
 #: loop, whatever the thread count.
 FAST_MATH = {"contract", "arcp", "nsz"}
 
-#: Dynamic scheduling of the parallel loops (set by the engine around a kernel call with
-#: ``numba.set_parallel_chunksize``; inside a kernel it would keep the kernel from being
-#: cached): spheres go to threads in chunks of ``max(PAR_CHUNK_MIN, ns // PAR_CHUNKS)``, claimed
-#: as threads come free, so a thread the OS has put aside (another process on its core) holds
-#: up one chunk, not half the loop. Which thread takes which chunk never changes a result
-#: (every row is written by one thread).
-PAR_CHUNKS = 64
-PAR_CHUNK_MIN = 32
+#: Fixed chunks of the contact loop: spheres ``[c cs, (c + 1) cs)`` with ``cs =
+#: max(PAR_CHUNK_MIN, ceil(ns / PAR_CHUNKS))`` (:func:`chunk_size`), set by the sphere count
+#: alone, never by the thread count. A pair whose two spheres share a chunk delivers its
+#: reaction straight to the partner's sums (one thread owns the chunk); a pair across two
+#: chunks stores it in a per-pair row, gathered afterwards in pair order. Spheres are sorted
+#: along a space-filling curve, so most pairs stay inside a chunk: on the peers' settled mono
+#: bed of 10,000 spheres, 33 / 21 / 7 % of the pairs cross chunks of 512 / 1,250 / 2,500 spheres,
+#: and the loop costs 1.11 / 1.07 / 1 (one thread) and 1.13 / 1.05 / 1 (two threads), measured
+#: in one process. Eight chunks keep up to eight threads busy. Threads claim chunks dynamically
+#: (the engine sets Numba's parallel chunk size to one iteration); which thread takes which
+#: chunk never changes a result.
+PAR_CHUNKS = 8
+PAR_CHUNK_MIN = 512
+
+
+@njit(cache=True, inline="always")
+def chunk_size(ns):
+    """Spheres per chunk of the contact loop (:data:`PAR_CHUNKS`), a function of ``ns`` only."""
+    return max(PAR_CHUNK_MIN, (ns + PAR_CHUNKS - 1) // PAR_CHUNKS)
 
 
 @njit(cache=True, inline="always")
@@ -364,30 +380,45 @@ def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, dt, hertz, A, B, C, 
 def force_work(start, nbr):
     """Work arrays of :func:`compute_forces` for one neighbour list, built once per list build.
 
-    Returns ``(rstart (ns+1,) int64, rpair (n_pairs,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
-    touch (n_pairs,) uint8, sov (ns,) float, racc (ns, PAIR_SLOTS) float)``: the transpose of
-    the CSR list (``rpair[rstart[j]:rstart[j+1]]`` are the pairs whose partner is sphere ``j``,
-    in increasing pair order), the per-pair reaction buffer of the parallel pass, whether each
-    pair touched at the last call (only those rows of ``pbuf`` are read), the per-sphere worst
-    overlap, and the per-sphere reaction sums of the one-thread pass (zero between calls).
-    O(n_pairs) (a counting sort).
+    Returns ``(rstart (ns+1,) int64, rpair (n_cross,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
+    touch (n_pairs,) uint8, sov (ns,) float, racc (ns, PAIR_SLOTS) float)``: the reverse list
+    of the pairs across two chunks (:func:`chunk_size`; ``rpair[rstart[j]:rstart[j+1]]`` are
+    those whose partner is sphere ``j``, in increasing pair order), the per-pair reaction rows
+    they fill, whether each pair touched at the last call (only those rows are read), the
+    per-sphere worst overlap, and the per-sphere sums of the reactions from inside the chunk
+    (zero between calls). O(n_pairs) (a counting sort).
     """
     ns = start.size - 1
     npairs = nbr.size
-    rstart, rpair = counting_sort(nbr, npairs, ns)  # stable: a sphere's reverse pairs in pair order
+    cs = chunk_size(ns)
+    cross = np.empty(npairs, np.int64)
+    n = 0
+    for i in range(ns):
+        ci = i // cs
+        for q in range(start[i], start[i + 1]):
+            if nbr[q] // cs != ci:
+                cross[n] = q
+                n += 1
+    keys = np.empty(n, np.int64)
+    for k in range(n):
+        keys[k] = nbr[cross[k]]
+    rstart, perm = counting_sort(keys, n, ns)  # stable: a sphere's reverse pairs in pair order
+    rpair = np.empty(n, np.int64)
+    for k in range(n):
+        rpair[k] = cross[perm[k]]
     # touch = 1 everywhere: the first call clears the spring of every pair not in contact
     return (rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns),
             np.zeros((ns, PAIR_SLOTS)))
 
 
 @njit(cache=True, inline="always")
-def _reaction(serial, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz):
+def _reaction(lo, hi, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz):
     """The reaction of pair ``q`` on its partner ``j``: minus the force ``(fx, fy, fz)`` on the
-    owner, and the torque ``(jx, jy, jz)`` about ``j``'s centre. One thread adds it to ``j``'s
-    sums at once (pairs come in increasing order, the order of the reverse list); many threads
-    store it in the pair's row for :func:`compute_forces`' second pass, which adds the rows in
-    the same order: the same additions either way, so the same bits."""
-    if serial:
+    owner, and the torque ``(jx, jy, jz)`` about ``j``'s centre. A partner inside the owner's
+    chunk ``[lo, hi)`` gets it added to its sums at once (the chunk's thread is the only one
+    writing them; pairs come in increasing order); one outside gets it through the pair's row,
+    which :func:`compute_forces`' second pass adds in pair order."""
+    if lo <= j and j < hi:
         racc[j, 0] += fx
         racc[j, 1] += fy
         racc[j, 2] += fz
@@ -404,11 +435,11 @@ def _reaction(serial, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz):
 
 
 @njit(cache=True, inline="always", fastmath=FAST_MATH)
-def _owner_pairs(i, serial, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch,
+def _owner_pairs(i, lo, hi, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch,
                  racc, p, hertz, cA, cB, cC, ct, adh):
-    """Every pair stored under sphere ``i``: the force and torque on ``i`` (summed in registers
-    and returned with its worst overlap ratio, ``inf`` for coincident centres) and each
-    partner's reaction (:func:`_reaction`)."""
+    """Every pair stored under sphere ``i`` (in the chunk ``[lo, hi)``): the force and torque on
+    ``i`` (summed in registers and returned with its worst overlap ratio, ``inf`` for coincident
+    centres) and each partner's reaction (:func:`_reaction`)."""
     L0, L1, L2 = p.lx, p.ly, p.lz
     p0, p1, p2 = p.per_x, p.per_y, p.per_z
     mu = p.mu
@@ -450,7 +481,7 @@ def _owner_pairs(i, serial, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, 
                     fxi += fx
                     fyi += fy
                     fzi += fz
-                    _reaction(serial, racc, pbuf, q, j, fx, fy, fz, 0.0, 0.0, 0.0)
+                    _reaction(lo, hi, racc, pbuf, q, j, fx, fy, fz, 0.0, 0.0, 0.0)
                     continue
             # apart (about half the list): no square root, and no store unless the pair
             # touched at the last call (stores, not arithmetic, dominate this branch)
@@ -465,7 +496,7 @@ def _owner_pairs(i, serial, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, 
         dist = math.sqrt(r2)
         if dist <= 0.0:  # coincident centres: no normal; flagged by the caller
             worst = math.inf
-            _reaction(serial, racc, pbuf, q, j, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            _reaction(lo, hi, racc, pbuf, q, j, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             continue
         d = rs - dist
         inv = 1.0 / dist
@@ -508,7 +539,7 @@ def _owner_pairs(i, serial, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, 
             jx -= mx
             jy -= my
             jz -= mz
-        _reaction(serial, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz)
+        _reaction(lo, hi, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz)
     return fxi, fyi, fzi, txi, tyi, tzi, worst
 
 
@@ -525,32 +556,35 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     :func:`arm_torque` and :func:`rolling_torque`. Returns a status (bit set) with details in
     ``info``: ``info[0]`` sphere index, ``info[1]`` overlap / smaller radius.
 
-    Two passes, each writing only its own rows: (1) every pair under its owner sphere ``i``
-    (the list stores each pair once, under either sphere; :func:`_owner_pairs`): the force and
-    torque on ``i`` summed in registers, the reaction on the partner ``j`` either stored in the
-    pair's row of ``pbuf`` (parallel over spheres) or, on one thread, added at once to ``j``'s
-    row of ``racc`` (no buffer to write and gather back); (2) every sphere (in parallel) takes
-    the reactions of the pairs it is partner of (summed from ``pbuf`` over the reverse list in
-    pair order, or read from ``racc``: the same additions in the same order), then its wall
-    contacts. The summation order of every sphere is fixed by the list alone, so the result
-    does not depend on the thread count.
+    Two passes over the fixed chunks (:func:`chunk_size`), each chunk's rows written by the
+    thread that claimed it: (1) every pair under its owner sphere ``i`` (the list stores each
+    pair once, under either sphere; :func:`_owner_pairs`): the force and torque on ``i`` summed
+    in registers, the reaction on the partner ``j`` added to ``j``'s row of ``racc`` when ``j``
+    is in ``i``'s chunk, else stored in the pair's row of ``pbuf``; (2) every sphere takes its
+    ``racc`` row (and clears it), adds the rows of the cross-chunk pairs it is partner of (the
+    reverse list, in pair order) and then its wall contacts. The order of every sum is fixed by
+    the list and the chunks alone, so the result does not depend on the thread count.
     """
     rstart, rpair, pbuf, touch, sov, racc = work
     ns = srad.size
     hertz, cA, cB, cC, ct = law_coefficients(p)
     adh = p.adh != 0.0
-    serial = p.threads == 1.0
-    for i in prange(ns):
-        fxi, fyi, fzi, txi, tyi, tzi, worst = _owner_pairs(
-            i, serial, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch, racc,
-            p, hertz, cA, cB, cC, ct, adh)
-        sforce[i, 0] = fxi
-        sforce[i, 1] = fyi
-        sforce[i, 2] = fzi
-        storque[i, 0] = txi
-        storque[i, 1] = tyi
-        storque[i, 2] = tzi
-        sov[i] = worst
+    cs = chunk_size(ns)
+    nch = (ns + cs - 1) // cs
+    for c in prange(nch):
+        lo = c * cs
+        hi = min(ns, lo + cs)
+        for i in range(lo, hi):
+            fxi, fyi, fzi, txi, tyi, tzi, worst = _owner_pairs(
+                i, lo, hi, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch, racc,
+                p, hertz, cA, cB, cC, ct, adh)
+            sforce[i, 0] = fxi
+            sforce[i, 1] = fyi
+            sforce[i, 2] = fzi
+            storque[i, 0] = txi
+            storque[i, 1] = tyi
+            storque[i, 2] = tzi
+            sov[i] = worst
     # pass 2: reactions from the reverse list, then walls (each sphere touches few)
     nw = walls.shape[0]
     amp = p.vib_amp
@@ -561,14 +595,14 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     muw = p.mu_wall
     muroll = p.mu_roll
     dt = p.dt
-    for i in prange(ns):
-        if serial:  # read and clear: racc is zero again for the next one-thread call
+    for c in prange(nch):
+        for i in range(c * cs, min(ns, (c + 1) * cs)):
+            # reactions from inside the chunk (read and cleared: zero again for the next call),
+            # then those across chunks, in pair order
             rx, ry, rz = racc[i, 0], racc[i, 1], racc[i, 2]
             rtx, rty, rtz = racc[i, 3], racc[i, 4], racc[i, 5]
             for k in range(PAIR_SLOTS):
                 racc[i, k] = 0.0
-        else:
-            rx = ry = rz = rtx = rty = rtz = 0.0
             for k in range(rstart[i], rstart[i + 1]):
                 q = rpair[k]
                 if touch[q] != 0:  # rows of pairs apart are stale: not read
@@ -578,65 +612,65 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                     rtx += pbuf[q, 3]
                     rty += pbuf[q, 4]
                     rtz += pbuf[q, 5]
-        fxi = sforce[i, 0] - rx
-        fyi = sforce[i, 1] - ry
-        fzi = sforce[i, 2] - rz
-        txi = storque[i, 0] + rtx
-        tyi = storque[i, 1] + rty
-        tzi = storque[i, 2] + rtz
-        ri = srad[i]
-        bi = sbody[i]
-        worst = sov[i]
-        gw = sadh[i] * sadh[i] if adh else 0.0  # walls adhere with the sphere's own gamma
-        for w in range(nw):
-            d, nx, ny, nz, R = wall_contact(spos, i, ri, walls, w, wz)
-            row = i * nw + w
-            if d <= 0.0:
-                whist[row, 0] = 0.0
-                whist[row, 1] = 0.0
-                whist[row, 2] = 0.0
-                if gw > 0.0:  # within the adhesive range of the wall: pulled towards it
-                    fa = -adhesive_tail(d, gw, R, hertz, cA)
-                    fxi += fa * nx
-                    fyi += fa * ny
-                    fzi += fa * nz
-                continue
-            ratio = d / ri
-            if ratio > worst:
-                worst = ratio
-            a = ri - 0.5 * d
-            cx = sarm[i, 0] - a * nx
-            cy = sarm[i, 1] - a * ny
-            cz = sarm[i, 2] - a * nz
-            # the wall: a body of infinite mass that translates along z at wvz and does not spin
-            uix, uiy, uiz = point_velocity(bvel, bomega, bi, cx, cy, cz)
-            fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix, uiy, uiz - wvz, R, bmass[bi], whist, row,
-                                            dt, hertz, cA, cB, cC, ct, muw)
-            fa = fn - pull_off(gw, R) if adh else fn
-            fx = fa * nx + ftx
-            fy = fa * ny + fty
-            fz = fa * nz + ftz
-            fxi += fx
-            fyi += fy
-            fzi += fz
-            # n x (Fn n) is zero but for round-off; the wall loop takes the moment of the whole
-            # force, as it always has
-            mx, my, mz = arm_torque(a, nx, ny, nz, fx, fy, fz)
-            txi += mx
-            tyi += my
-            tzi += mz
-            if muroll > 0.0:
-                mx, my, mz = rolling_torque(bomega[bi, 0], bomega[bi, 1], bomega[bi, 2], R, fn, muroll)
+            fxi = sforce[i, 0] - rx
+            fyi = sforce[i, 1] - ry
+            fzi = sforce[i, 2] - rz
+            txi = storque[i, 0] + rtx
+            tyi = storque[i, 1] + rty
+            tzi = storque[i, 2] + rtz
+            ri = srad[i]
+            bi = sbody[i]
+            worst = sov[i]
+            gw = sadh[i] * sadh[i] if adh else 0.0  # walls adhere with the sphere's own gamma
+            for w in range(nw):
+                d, nx, ny, nz, R = wall_contact(spos, i, ri, walls, w, wz)
+                row = i * nw + w
+                if d <= 0.0:
+                    whist[row, 0] = 0.0
+                    whist[row, 1] = 0.0
+                    whist[row, 2] = 0.0
+                    if gw > 0.0:  # within the adhesive range of the wall: pulled towards it
+                        fa = -adhesive_tail(d, gw, R, hertz, cA)
+                        fxi += fa * nx
+                        fyi += fa * ny
+                        fzi += fa * nz
+                    continue
+                ratio = d / ri
+                if ratio > worst:
+                    worst = ratio
+                a = ri - 0.5 * d
+                cx = sarm[i, 0] - a * nx
+                cy = sarm[i, 1] - a * ny
+                cz = sarm[i, 2] - a * nz
+                # the wall: a body of infinite mass that translates along z at wvz and does not spin
+                uix, uiy, uiz = point_velocity(bvel, bomega, bi, cx, cy, cz)
+                fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix, uiy, uiz - wvz, R, bmass[bi], whist, row,
+                                                dt, hertz, cA, cB, cC, ct, muw)
+                fa = fn - pull_off(gw, R) if adh else fn
+                fx = fa * nx + ftx
+                fy = fa * ny + fty
+                fz = fa * nz + ftz
+                fxi += fx
+                fyi += fy
+                fzi += fz
+                # n x (Fn n) is zero but for round-off; the wall loop takes the moment of the whole
+                # force, as it always has
+                mx, my, mz = arm_torque(a, nx, ny, nz, fx, fy, fz)
                 txi += mx
                 tyi += my
                 tzi += mz
-        sforce[i, 0] = fxi
-        sforce[i, 1] = fyi
-        sforce[i, 2] = fzi
-        storque[i, 0] = txi
-        storque[i, 1] = tyi
-        storque[i, 2] = tzi
-        sov[i] = worst
+                if muroll > 0.0:
+                    mx, my, mz = rolling_torque(bomega[bi, 0], bomega[bi, 1], bomega[bi, 2], R, fn, muroll)
+                    txi += mx
+                    tyi += my
+                    tzi += mz
+            sforce[i, 0] = fxi
+            sforce[i, 1] = fyi
+            sforce[i, 2] = fzi
+            storque[i, 0] = txi
+            storque[i, 1] = tyi
+            storque[i, 2] = tzi
+            sov[i] = worst
     # the worst overlap, scanned in sphere order (the first sphere wins a tie: reproducible)
     status = ST_OK
     wmax = 0.0
@@ -965,15 +999,16 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
                     if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
                         x -= L[a] * math.floor(x / L[a])
                 bpos[b, a] = x
-        sphere_positions(bpos, bquat, sbody, soff, spos, sarm)
-        # Verlet list: rebuild when any sphere moved more than half the skin
+        # member spheres placed, and the Verlet list rebuilt when any moved more than half the
+        # skin since the last build
         dmax2 = 0.0
         for s in range(ns):
+            _place_sphere(s, bpos, bquat, sbody, soff, spos, sarm)
             dx = _min_image(spos[s, 0] - ref[s, 0], L[0], per[0])
             dy = _min_image(spos[s, 1] - ref[s, 1], L[1], per[1])
             dz = _min_image(spos[s, 2] - ref[s, 2], L[2], per[2])
             d2 = dx * dx + dy * dy + dz * dz
-            if d2 > dmax2:
+            if d2 > dmax2:  # (a NaN is not: the checks below flag it)
                 dmax2 = d2
         if math.sqrt(dmax2) > 0.5 * skin:
             start, nbr, hist = build_neighbours(spos, srad, sbody, p, start, nbr, hist)
@@ -988,6 +1023,7 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
                             whist, p, t, sforce, storque, info)
         body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque)
         # kick (half), damping, checks
+        n_bad = 0
         for b in range(nb):
             im = inv_m[b]
             ii = inv_i[b]
@@ -1004,12 +1040,17 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
             if rigid:
                 _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, half)
             if not (v2 < vmax2):  # also catches nan
-                if math.isfinite(v2):
-                    st |= ST_SPEED
-                else:
-                    st |= ST_NONFINITE
-                info[0] = b
-                info[2] = math.sqrt(v2) if math.isfinite(v2) else v2
+                n_bad += 1
+        if n_bad > 0:  # the last offending body, as the serial scan reported it
+            for b in range(nb):
+                v2 = bvel[b, 0] * bvel[b, 0] + bvel[b, 1] * bvel[b, 1] + bvel[b, 2] * bvel[b, 2]
+                if not (v2 < vmax2):
+                    if math.isfinite(v2):
+                        st |= ST_SPEED
+                    else:
+                        st |= ST_NONFINITE
+                    info[0] = b
+                    info[2] = math.sqrt(v2) if math.isfinite(v2) else v2
         if st != ST_OK:
             status = st
             return start, nbr, hist, status, step + 1, rebuilds, t
