@@ -173,6 +173,7 @@ def test_the_governor_keeps_the_cheaper_thread_count_and_probes_the_other():
         for _ in range(calls):
             n = g.next_threads()
             seq.append(n)
+            assert g.probing == (len(seq) % g.probe_every == 2)  # a probe: the engine shortens the call
             g.record(n, cost_one if n == 1 else cost_two)
         return seq
 
