@@ -16,14 +16,13 @@ from meltcast.dem.engine import Container, Material, Simulation
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def frictional_bed(steps=6000, layers=9):
-    """36 x ``layers`` polydisperse spheres (radii 0.3-0.5 mm; 324 by default) thrown onto a
-    floor, mu = 0.5, rolling friction 0.05: a bed with many sliding and sticking contacts after
-    ``steps`` steps."""
+def frictional_bed(steps=6000):
+    """324 polydisperse spheres (radii 0.3-0.5 mm) thrown onto a floor, mu = 0.5, rolling
+    friction 0.05: a bed with many sliding and sticking contacts after ``steps`` steps."""
     rng = np.random.default_rng(12)
     L = 0.006
     g = (np.arange(6) + 0.5) * 1.0e-3  # a 6 x 6 x 9 lattice of 1.0 mm cells, jittered
-    pos = np.array([(x, y, z) for z in np.arange(layers) * 1.0e-3 + 0.55e-3 for y in g for x in g])
+    pos = np.array([(x, y, z) for z in np.arange(9) * 1.0e-3 + 0.55e-3 for y in g for x in g])
     n = pos.shape[0]
     pos[:, :2] += rng.uniform(-0.04e-3, 0.04e-3, (n, 2))
     rad = rng.uniform(0.3e-3, 0.5e-3, n)
@@ -107,62 +106,13 @@ def test_forces_do_not_depend_on_which_sphere_owns_a_pair():
     assert s1 == s2 and i1[1] == i2[1]  # the worst overlap is the same whoever owns the pair
 
 
-def test_force_work_lists_the_pairs_across_chunks_by_partner():
-    ns = 1200
-    cs = K.chunk_size(ns)
-    assert cs == K.PAR_CHUNK_MIN == 512  # chunks [0, 512), [512, 1024), [1024, 1200)
-    pairs = [(0, 1), (0, 600), (3, 1100), (513, 3), (700, 600), (1100, 5)]  # (owner, partner), owner order
-    start = np.zeros(ns + 1, np.int64)
-    for i, _ in pairs:
-        start[i + 1:] += 1
-    nbr = np.array([j for _, j in pairs], np.int64)
-    rstart, rpair, pbuf, touch, sov, racc = K.force_work(start, nbr)
-    by_partner = {j: rpair[rstart[j]:rstart[j + 1]].tolist() for j in range(ns) if rstart[j + 1] > rstart[j]}
-    # pair 0 (0 -> 1) and pair 4 (700 -> 600) stay inside their chunks: not listed
-    assert by_partner == {3: [3], 5: [5], 600: [1], 1100: [2]}
-    assert pbuf.shape == (6, K.PAIR_SLOTS) and touch.all() and sov.shape == (ns,)
-    assert racc.shape == (ns, K.PAIR_SLOTS) and not racc.any()
-
-
-def test_reactions_inside_and_across_chunks_sum_to_the_same_bits_on_any_thread_count():
-    """The contact loop's two ways of delivering a reaction (added at once inside a chunk, or
-    through the pair's row across chunks) on a bed that has both: one and two threads give the
-    same forces, torques and springs bit for bit over several calls (springs advance each
-    call), momentum is conserved pair by pair, and the in-chunk sums are left at zero."""
-    before = numba.get_num_threads()
-    sim = frictional_bed(3000, layers=20)  # 720 spheres: two chunks
-    start, nbr, hist, _ = sim._nl
-    out = {}
-    try:
-        for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
-            numba.set_num_threads(threads)
-            h = hist.copy()
-            w = K.force_work(start, nbr)
-            assert 0 < w[1].size < nbr.size  # pairs across chunks, and pairs inside one
-            F = np.zeros((sim.srad.size, 3))
-            T = np.zeros_like(F)
-            seen = []
-            for call in range(3):
-                st = K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.sadh, sim.vel, sim.omega,
-                                      sim.mass, start, nbr, h, w, sim.walls, sim.whist.copy(), sim.params, sim.t,
-                                      F, T, np.zeros(3))
-                assert st == K.ST_OK
-                seen.append((F.copy(), T.copy(), h.copy()))
-            assert not w[5].any()
-            out[threads] = seen
-    finally:
-        numba.set_num_threads(before)
-    one, two = out.values()
-    assert np.abs(one[0][0]).max() > 0 and np.abs(one[0][1]).max() > 0
-    # without the floor, pair forces cancel: every reaction reached its partner exactly once
-    F = np.zeros((sim.srad.size, 3))
-    K.compute_forces(sim.spos, sim.sarm, sim.srad, sim.sbody, sim.sadh, sim.vel, sim.omega, sim.mass, start, nbr,
-                     hist.copy(), K.force_work(start, nbr), np.zeros((0, 8)), np.zeros((0, 3)), sim.params, sim.t,
-                     F, np.zeros_like(F), np.zeros(3))
-    np.testing.assert_allclose(F.sum(axis=0), 0.0, atol=1e-12 * np.abs(F).sum())
-    for a, b in zip(one, two):
-        for x, y in zip(a, b):
-            np.testing.assert_array_equal(x, y)
+def test_force_work_is_the_transpose_of_the_list():
+    start = np.array([0, 2, 3, 3, 4], np.int64)  # 0: 1, 3; 1: 2; 2: -; 3: 2
+    nbr = np.array([1, 3, 2, 2], np.int64)
+    rstart, rpair, pbuf, touch, sov = K.force_work(start, nbr)
+    assert rstart.tolist() == [0, 0, 1, 3, 4]
+    assert rpair.tolist() == [0, 2, 3, 1]  # partner 1: pair 0; partner 2: pairs 2, 3; partner 3: pair 1
+    assert pbuf.shape == (4, K.PAIR_SLOTS) and touch.all() and sov.shape == (4,)
 
 
 def test_the_governor_keeps_the_cheaper_thread_count_and_probes_the_other():

@@ -159,8 +159,8 @@ class ThreadGovernor:
 
     probe_every = 8
     #: a probe call runs this fraction of a normal call's steps, so that probing the slower
-    #: count costs about 1/64 of the run rather than 1/8 (measured: a full-length probe every
-    #: 8th call took 11 % off two threads on a quiet machine)
+    #: count costs about 1/64 of the run rather than 1/8 (estimated: with one thread at half
+    #: the speed of two, full-length probes every 8th call cost two threads about 11 %)
     probe_fraction = 0.125
 
     def __init__(self, threads: int):
@@ -201,13 +201,12 @@ def _threads_restored(n: int):
 
 
 @contextlib.contextmanager
-def _parallel_chunks():
-    """Dynamic scheduling of the contact loop's fixed chunks while inside: each claim a thread
-    makes is one chunk (:data:`~meltcast.dem.kernels.PAR_CHUNKS`); the caller's Numba chunk size
-    comes back after (set inside a kernel, it would keep the kernel from being cached)."""
+def _parallel_chunks(ns: int):
+    """Dynamic scheduling of the kernels' parallel loops over ``ns`` spheres while inside
+    (:data:`~meltcast.dem.kernels.PAR_CHUNKS`); the caller's chunk size comes back after."""
     import numba
 
-    prev = numba.set_parallel_chunksize(1)
+    prev = numba.set_parallel_chunksize(max(K.PAR_CHUNK_MIN, ns // K.PAR_CHUNKS))
     try:
         yield
     finally:
@@ -773,7 +772,7 @@ class Simulation:
         if self._governor is None or self._governor.threads != requested:
             self._governor = ThreadGovernor(requested)
         gov = self._governor
-        with _DeferredInterrupt() as interrupt, _parallel_chunks(), _threads_restored(requested):
+        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size), _threads_restored(requested):
             while done < n_steps:
                 k = min(chunk, n_steps - done, self._steps_per_call)
                 nth = gov.next_threads()

@@ -63,14 +63,12 @@ Neighbours: a Verlet list with skin (:mod:`meltcast.dem.neighbours`), rebuilt on
 sphere has moved more than half the skin since the last build; each pair is stored once, under
 either of its spheres.
 
-Threads: :func:`compute_forces` is parallel over fixed chunks of spheres (:func:`chunk_size`,
-set by the sphere count, never by the thread count) with no shared accumulator: each pair is
-evaluated by the thread of its owner sphere's chunk, which keeps the owner's force in registers;
-a partner in the same chunk gets its reaction added to its sums at once, a partner in another
-chunk through the pair's row of a per-pair buffer, gathered afterwards over the transposed list
-of those pairs (:func:`force_work`, built once per list) in pair order. Every sphere's sums
-therefore run in an order fixed by the list and the chunks alone: results are bit-identical for
-any thread count and any scheduling (threads claim chunks dynamically).
+Threads: :func:`compute_forces` is parallel over spheres with no shared accumulator: each pair is
+evaluated by the thread of its owner sphere, which keeps its own force in registers and writes
+the partner's reaction to the pair's row of a per-pair buffer; then every sphere gathers the
+reactions of the pairs it is partner of through the transposed list (:func:`force_work`, built
+once per list) and its walls, in a fixed order. Results are bit-identical for any thread count
+and any scheduling (the engine schedules the loops dynamically, in chunks).
 """
 
 from __future__ import annotations
@@ -168,37 +166,30 @@ def rolling_torque(rx, ry, rz, R, fn, mu_roll):
     return 0.0, 0.0, 0.0
 
 
-@njit(cache=True, inline="always")
-def _place_sphere(s, bpos, bquat, sbody, soff, spos, sarm):
-    """Sphere ``s``'s world position and world-frame offset from its body's centre of mass
-    (rotation by the unit quaternion w, x, y, z)."""
-    b = sbody[s]
-    ox, oy, oz = soff[s, 0], soff[s, 1], soff[s, 2]
-    if ox == 0.0 and oy == 0.0 and oz == 0.0:
-        ax = ay = az = 0.0
-    else:
-        w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
-        # v' = v + 2 w (q x v) + 2 q x (q x v)
-        cx = y * oz - z * oy
-        cy = z * ox - x * oz
-        cz = x * oy - y * ox
-        ax = ox + 2.0 * (w * cx + y * cz - z * cy)
-        ay = oy + 2.0 * (w * cy + z * cx - x * cz)
-        az = oz + 2.0 * (w * cz + x * cy - y * cx)
-    sarm[s, 0] = ax
-    sarm[s, 1] = ay
-    sarm[s, 2] = az
-    spos[s, 0] = bpos[b, 0] + ax
-    spos[s, 1] = bpos[b, 1] + ay
-    spos[s, 2] = bpos[b, 2] + az
-
-
 @njit(cache=True)
 def sphere_positions(bpos, bquat, sbody, soff, spos, sarm):
     """World positions of member spheres, and their world-frame offsets ``sarm`` from the
-    body's centre of mass (:func:`_place_sphere`)."""
+    body's centre of mass (rotation by the unit quaternion w, x, y, z)."""
     for s in range(sbody.size):
-        _place_sphere(s, bpos, bquat, sbody, soff, spos, sarm)
+        b = sbody[s]
+        ox, oy, oz = soff[s, 0], soff[s, 1], soff[s, 2]
+        if ox == 0.0 and oy == 0.0 and oz == 0.0:
+            ax = ay = az = 0.0
+        else:
+            w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
+            # v' = v + 2 w (q x v) + 2 q x (q x v)
+            cx = y * oz - z * oy
+            cy = z * ox - x * oz
+            cz = x * oy - y * ox
+            ax = ox + 2.0 * (w * cx + y * cz - z * cy)
+            ay = oy + 2.0 * (w * cy + z * cx - x * cz)
+            az = oz + 2.0 * (w * cz + x * cy - y * cx)
+        sarm[s, 0] = ax
+        sarm[s, 1] = ay
+        sarm[s, 2] = az
+        spos[s, 0] = bpos[b, 0] + ax
+        spos[s, 1] = bpos[b, 1] + ay
+        spos[s, 2] = bpos[b, 2] + az
 
 
 # Work arrays of the contact loop (:func:`force_work`): the reverse (transposed) pair list, the
@@ -214,25 +205,14 @@ PAIR_SLOTS = 6  #: per pair: force on the owner (3), torque on the partner (3)
 #: loop, whatever the thread count.
 FAST_MATH = {"contract", "arcp", "nsz"}
 
-#: Fixed chunks of the contact loop: spheres ``[c cs, (c + 1) cs)`` with ``cs =
-#: max(PAR_CHUNK_MIN, ceil(ns / PAR_CHUNKS))`` (:func:`chunk_size`), set by the sphere count
-#: alone, never by the thread count. A pair whose two spheres share a chunk delivers its
-#: reaction straight to the partner's sums (one thread owns the chunk); a pair across two
-#: chunks stores it in a per-pair row, gathered afterwards in pair order. Spheres are sorted
-#: along a space-filling curve, so most pairs stay inside a chunk: on the peers' settled mono
-#: bed of 10,000 spheres, 33 / 21 / 7 % of the pairs cross chunks of 512 / 1,250 / 2,500 spheres,
-#: and the loop costs 1.11 / 1.07 / 1 (one thread) and 1.13 / 1.05 / 1 (two threads), measured
-#: in one process. Eight chunks keep up to eight threads busy. Threads claim chunks dynamically
-#: (the engine sets Numba's parallel chunk size to one iteration); which thread takes which
-#: chunk never changes a result.
-PAR_CHUNKS = 8
-PAR_CHUNK_MIN = 512
-
-
-@njit(cache=True, inline="always")
-def chunk_size(ns):
-    """Spheres per chunk of the contact loop (:data:`PAR_CHUNKS`), a function of ``ns`` only."""
-    return max(PAR_CHUNK_MIN, (ns + PAR_CHUNKS - 1) // PAR_CHUNKS)
+#: Dynamic scheduling of the parallel loops (set by the engine around a kernel call with
+#: ``numba.set_parallel_chunksize``; inside a kernel it would keep the kernel from being
+#: cached): spheres go to threads in chunks of ``max(PAR_CHUNK_MIN, ns // PAR_CHUNKS)``, claimed
+#: as threads come free, so a thread the OS has put aside (another process on its core) holds
+#: up one chunk, not half the loop. Which thread takes which chunk never changes a result
+#: (every row is written by one thread).
+PAR_CHUNKS = 64
+PAR_CHUNK_MIN = 32
 
 
 @njit(cache=True, inline="always")
@@ -380,167 +360,18 @@ def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, dt, hertz, A, B, C, 
 def force_work(start, nbr):
     """Work arrays of :func:`compute_forces` for one neighbour list, built once per list build.
 
-    Returns ``(rstart (ns+1,) int64, rpair (n_cross,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
-    touch (n_pairs,) uint8, sov (ns,) float, racc (ns, PAIR_SLOTS) float)``: the reverse list
-    of the pairs across two chunks (:func:`chunk_size`; ``rpair[rstart[j]:rstart[j+1]]`` are
-    those whose partner is sphere ``j``, in increasing pair order), the per-pair reaction rows
-    they fill, whether each pair touched at the last call (only those rows are read), the
-    per-sphere worst overlap, and the per-sphere sums of the reactions from inside the chunk
-    (zero between calls). O(n_pairs) (a counting sort).
+    Returns ``(rstart (ns+1,) int64, rpair (n_pairs,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
+    touch (n_pairs,) uint8, sov (ns,) float)``: the transpose of the CSR list
+    (``rpair[rstart[j]:rstart[j+1]]`` are the pairs whose partner is sphere ``j``, in
+    increasing pair order), the per-pair reaction buffer, whether each pair touched at the last
+    call (a pair apart whose rows are already zero is not written again), and the per-sphere
+    worst overlap. O(n_pairs) (a counting sort).
     """
     ns = start.size - 1
     npairs = nbr.size
-    cs = chunk_size(ns)
-    cross = np.empty(npairs, np.int64)
-    n = 0
-    for i in range(ns):
-        ci = i // cs
-        for q in range(start[i], start[i + 1]):
-            if nbr[q] // cs != ci:
-                cross[n] = q
-                n += 1
-    keys = np.empty(n, np.int64)
-    for k in range(n):
-        keys[k] = nbr[cross[k]]
-    rstart, perm = counting_sort(keys, n, ns)  # stable: a sphere's reverse pairs in pair order
-    rpair = np.empty(n, np.int64)
-    for k in range(n):
-        rpair[k] = cross[perm[k]]
-    # touch = 1 everywhere: the first call clears the spring of every pair not in contact
-    return (rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns),
-            np.zeros((ns, PAIR_SLOTS)))
-
-
-@njit(cache=True, inline="always")
-def _reaction(lo, hi, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz):
-    """The reaction of pair ``q`` on its partner ``j``: minus the force ``(fx, fy, fz)`` on the
-    owner, and the torque ``(jx, jy, jz)`` about ``j``'s centre. A partner inside the owner's
-    chunk ``[lo, hi)`` gets it added to its sums at once (the chunk's thread is the only one
-    writing them; pairs come in increasing order); one outside gets it through the pair's row,
-    which :func:`compute_forces`' second pass adds in pair order."""
-    if lo <= j and j < hi:
-        racc[j, 0] += fx
-        racc[j, 1] += fy
-        racc[j, 2] += fz
-        racc[j, 3] += jx
-        racc[j, 4] += jy
-        racc[j, 5] += jz
-    else:
-        pbuf[q, 0] = fx
-        pbuf[q, 1] = fy
-        pbuf[q, 2] = fz
-        pbuf[q, 3] = jx
-        pbuf[q, 4] = jy
-        pbuf[q, 5] = jz
-
-
-@njit(cache=True, inline="always", fastmath=FAST_MATH)
-def _owner_pairs(i, lo, hi, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch,
-                 racc, p, hertz, cA, cB, cC, ct, adh):
-    """Every pair stored under sphere ``i`` (in the chunk ``[lo, hi)``): the force and torque on
-    ``i`` (summed in registers and returned with its worst overlap ratio, ``inf`` for coincident
-    centres) and each partner's reaction (:func:`_reaction`)."""
-    L0, L1, L2 = p.lx, p.ly, p.lz
-    p0, p1, p2 = p.per_x, p.per_y, p.per_z
-    mu = p.mu
-    muroll = p.mu_roll
-    dt = p.dt
-    reach = p.adh_reach
-    ri = srad[i]
-    bi = sbody[i]
-    sai = sadh[i]
-    xi, yi, zi = spos[i, 0], spos[i, 1], spos[i, 2]
-    aix, aiy, aiz = sarm[i, 0], sarm[i, 1], sarm[i, 2]
-    mi = bmass[bi]
-    fxi = fyi = fzi = 0.0
-    txi = tyi = tzi = 0.0
-    worst = 0.0
-    for q in range(start[i], start[i + 1]):
-        j = nbr[q]
-        rj = srad[j]
-        dx = _min_image(xi - spos[j, 0], L0, p0)
-        dy = _min_image(yi - spos[j, 1], L1, p1)
-        dz = _min_image(zi - spos[j, 2], L2, p2)
-        r2 = dx * dx + dy * dy + dz * dz
-        rs = ri + rj
-        if not (r2 < rs * rs):
-            g = sai * sadh[j] if adh else 0.0
-            if g > 0.0 and r2 < (rs + reach) * (rs + reach):
-                # apart but within reach: the attraction along the centre line
-                dist = math.sqrt(r2)
-                fa = adhesive_tail(rs - dist, g, ri * rj / rs, hertz, cA)
-                if fa > 0.0:
-                    fa = -fa / dist  # times (dx, dy, dz): along n
-                    touch[q] = 1
-                    hist[q, 0] = 0.0
-                    hist[q, 1] = 0.0
-                    hist[q, 2] = 0.0
-                    fx = fa * dx
-                    fy = fa * dy
-                    fz = fa * dz
-                    fxi += fx
-                    fyi += fy
-                    fzi += fz
-                    _reaction(lo, hi, racc, pbuf, q, j, fx, fy, fz, 0.0, 0.0, 0.0)
-                    continue
-            # apart (about half the list): no square root, and no store unless the pair
-            # touched at the last call (stores, not arithmetic, dominate this branch)
-            if touch[q] != 0:
-                touch[q] = 0
-                hist[q, 0] = 0.0
-                hist[q, 1] = 0.0
-                hist[q, 2] = 0.0
-            continue
-        if touch[q] == 0:
-            touch[q] = 1
-        dist = math.sqrt(r2)
-        if dist <= 0.0:  # coincident centres: no normal; flagged by the caller
-            worst = math.inf
-            _reaction(lo, hi, racc, pbuf, q, j, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-            continue
-        d = rs - dist
-        inv = 1.0 / dist
-        nx, ny, nz = dx * inv, dy * inv, dz * inv
-        rmin = min(ri, rj)
-        if d > worst * rmin:  # a new worst overlap (rare): only then divide
-            worst = d / rmin
-        bj = sbody[j]
-        # contact point arms from each body's centre of mass
-        ai = ri - 0.5 * d
-        aj = rj - 0.5 * d
-        uix, uiy, uiz = point_velocity(bvel, bomega, bi, aix - ai * nx, aiy - ai * ny, aiz - ai * nz)
-        ujx, ujy, ujz = point_velocity(bvel, bomega, bj, sarm[j, 0] + aj * nx, sarm[j, 1] + aj * ny,
-                                       sarm[j, 2] + aj * nz)
-        R = ri * rj / rs
-        mj = bmass[bj]
-        m = mi * mj / (mi + mj)
-        fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix - ujx, uiy - ujy, uiz - ujz, R, m, hist, q,
-                                        dt, hertz, cA, cB, cC, ct, mu)
-        fa = fn - pull_off(sai * sadh[j], R) if adh else fn  # constant pull-off while in contact
-        fx = fa * nx + ftx
-        fy = fa * ny + fty
-        fz = fa * nz + ftz
-        fxi += fx
-        fyi += fy
-        fzi += fz
-        # torque about each sphere's centre (arm_i = -ai n, arm_j = +aj n): only the
-        # tangential force has a moment about a member's own centre
-        mx, my, mz = arm_torque(ai, nx, ny, nz, ftx, fty, ftz)
-        txi += mx
-        tyi += my
-        tzi += mz
-        jx, jy, jz = arm_torque(aj, nx, ny, nz, ftx, fty, ftz)
-        if muroll > 0.0:
-            mx, my, mz = rolling_torque(bomega[bi, 0] - bomega[bj, 0], bomega[bi, 1] - bomega[bj, 1],
-                                        bomega[bi, 2] - bomega[bj, 2], R, fn, muroll)
-            txi += mx
-            tyi += my
-            tzi += mz
-            jx -= mx
-            jy -= my
-            jz -= mz
-        _reaction(lo, hi, racc, pbuf, q, j, fx, fy, fz, jx, jy, jz)
-    return fxi, fyi, fzi, txi, tyi, tzi, worst
+    rstart, rpair = counting_sort(nbr, npairs, ns)  # stable: a sphere's reverse pairs in pair order
+    # touch = 1 everywhere: the first call clears the rows of every pair not in contact
+    return rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns)
 
 
 @njit(cache=True, parallel=True, fastmath=FAST_MATH)
@@ -556,35 +387,138 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     :func:`arm_torque` and :func:`rolling_torque`. Returns a status (bit set) with details in
     ``info``: ``info[0]`` sphere index, ``info[1]`` overlap / smaller radius.
 
-    Two passes over the fixed chunks (:func:`chunk_size`), each chunk's rows written by the
-    thread that claimed it: (1) every pair under its owner sphere ``i`` (the list stores each
-    pair once, under either sphere; :func:`_owner_pairs`): the force and torque on ``i`` summed
-    in registers, the reaction on the partner ``j`` added to ``j``'s row of ``racc`` when ``j``
-    is in ``i``'s chunk, else stored in the pair's row of ``pbuf``; (2) every sphere takes its
-    ``racc`` row (and clears it), adds the rows of the cross-chunk pairs it is partner of (the
-    reverse list, in pair order) and then its wall contacts. The order of every sum is fixed by
-    the list and the chunks alone, so the result does not depend on the thread count.
+    Two passes, each parallel over spheres and each writing only its own rows: (1) every pair
+    under its owner sphere ``i`` (the list stores each pair once, under either sphere): the
+    force and torque on ``i`` summed in registers, the reaction on the partner ``j`` stored in
+    the pair's row of ``pbuf``; (2) every sphere adds the reactions of the pairs it is partner
+    of (the reverse list, in pair order) and its wall contacts. The summation order of every
+    sphere is fixed by the list alone, so the result does not depend on the thread count.
     """
-    rstart, rpair, pbuf, touch, sov, racc = work
+    rstart, rpair, pbuf, touch, sov = work
     ns = srad.size
+    L0, L1, L2 = p.lx, p.ly, p.lz
+    p0, p1, p2 = p.per_x, p.per_y, p.per_z
+    mu = p.mu
+    muroll = p.mu_roll
+    dt = p.dt
     hertz, cA, cB, cC, ct = law_coefficients(p)
     adh = p.adh != 0.0
-    cs = chunk_size(ns)
-    nch = (ns + cs - 1) // cs
-    for c in prange(nch):
-        lo = c * cs
-        hi = min(ns, lo + cs)
-        for i in range(lo, hi):
-            fxi, fyi, fzi, txi, tyi, tzi, worst = _owner_pairs(
-                i, lo, hi, spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, pbuf, touch, racc,
-                p, hertz, cA, cB, cC, ct, adh)
-            sforce[i, 0] = fxi
-            sforce[i, 1] = fyi
-            sforce[i, 2] = fzi
-            storque[i, 0] = txi
-            storque[i, 1] = tyi
-            storque[i, 2] = tzi
-            sov[i] = worst
+    reach = p.adh_reach
+    for i in prange(ns):
+        ri = srad[i]
+        bi = sbody[i]
+        sai = sadh[i]
+        xi, yi, zi = spos[i, 0], spos[i, 1], spos[i, 2]
+        aix, aiy, aiz = sarm[i, 0], sarm[i, 1], sarm[i, 2]
+        mi = bmass[bi]
+        fxi = fyi = fzi = 0.0
+        txi = tyi = tzi = 0.0
+        worst = 0.0
+        for q in range(start[i], start[i + 1]):
+            j = nbr[q]
+            rj = srad[j]
+            dx = _min_image(xi - spos[j, 0], L0, p0)
+            dy = _min_image(yi - spos[j, 1], L1, p1)
+            dz = _min_image(zi - spos[j, 2], L2, p2)
+            r2 = dx * dx + dy * dy + dz * dz
+            rs = ri + rj
+            if not (r2 < rs * rs):
+                g = sai * sadh[j] if adh else 0.0
+                if g > 0.0 and r2 < (rs + reach) * (rs + reach):
+                    # apart but within reach: the attraction along the centre line
+                    dist = math.sqrt(r2)
+                    fa = adhesive_tail(rs - dist, g, ri * rj / rs, hertz, cA)
+                    if fa > 0.0:
+                        fa = -fa / dist  # times (dx, dy, dz): along n
+                        touch[q] = 1
+                        hist[q, 0] = 0.0
+                        hist[q, 1] = 0.0
+                        hist[q, 2] = 0.0
+                        fx = fa * dx
+                        fy = fa * dy
+                        fz = fa * dz
+                        fxi += fx
+                        fyi += fy
+                        fzi += fz
+                        pbuf[q, 0] = fx
+                        pbuf[q, 1] = fy
+                        pbuf[q, 2] = fz
+                        pbuf[q, 3] = 0.0
+                        pbuf[q, 4] = 0.0
+                        pbuf[q, 5] = 0.0
+                        continue
+                # apart (about half the list): no square root, and no store unless the pair
+                # touched at the last call (stores, not arithmetic, dominate this branch)
+                if touch[q] != 0:
+                    touch[q] = 0
+                    hist[q, 0] = 0.0
+                    hist[q, 1] = 0.0
+                    hist[q, 2] = 0.0
+                    for k in range(PAIR_SLOTS):
+                        pbuf[q, k] = 0.0
+                continue
+            if touch[q] == 0:
+                touch[q] = 1
+            dist = math.sqrt(r2)
+            if dist <= 0.0:  # coincident centres: no normal; flagged below
+                worst = math.inf
+                for k in range(PAIR_SLOTS):
+                    pbuf[q, k] = 0.0
+                continue
+            d = rs - dist
+            inv = 1.0 / dist
+            nx, ny, nz = dx * inv, dy * inv, dz * inv
+            rmin = min(ri, rj)
+            if d > worst * rmin:  # a new worst overlap (rare): only then divide
+                worst = d / rmin
+            bj = sbody[j]
+            # contact point arms from each body's centre of mass
+            ai = ri - 0.5 * d
+            aj = rj - 0.5 * d
+            uix, uiy, uiz = point_velocity(bvel, bomega, bi, aix - ai * nx, aiy - ai * ny, aiz - ai * nz)
+            ujx, ujy, ujz = point_velocity(bvel, bomega, bj, sarm[j, 0] + aj * nx, sarm[j, 1] + aj * ny,
+                                           sarm[j, 2] + aj * nz)
+            R = ri * rj / rs
+            mj = bmass[bj]
+            m = mi * mj / (mi + mj)
+            fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix - ujx, uiy - ujy, uiz - ujz, R, m, hist, q,
+                                            dt, hertz, cA, cB, cC, ct, mu)
+            fa = fn - pull_off(sai * sadh[j], R) if adh else fn  # constant pull-off while in contact
+            fx = fa * nx + ftx
+            fy = fa * ny + fty
+            fz = fa * nz + ftz
+            fxi += fx
+            fyi += fy
+            fzi += fz
+            # torque about each sphere's centre (arm_i = -ai n, arm_j = +aj n): only the
+            # tangential force has a moment about a member's own centre
+            mx, my, mz = arm_torque(ai, nx, ny, nz, ftx, fty, ftz)
+            txi += mx
+            tyi += my
+            tzi += mz
+            jx, jy, jz = arm_torque(aj, nx, ny, nz, ftx, fty, ftz)
+            if muroll > 0.0:
+                mx, my, mz = rolling_torque(bomega[bi, 0] - bomega[bj, 0], bomega[bi, 1] - bomega[bj, 1],
+                                            bomega[bi, 2] - bomega[bj, 2], R, fn, muroll)
+                txi += mx
+                tyi += my
+                tzi += mz
+                jx -= mx
+                jy -= my
+                jz -= mz
+            pbuf[q, 0] = fx
+            pbuf[q, 1] = fy
+            pbuf[q, 2] = fz
+            pbuf[q, 3] = jx
+            pbuf[q, 4] = jy
+            pbuf[q, 5] = jz
+        sforce[i, 0] = fxi
+        sforce[i, 1] = fyi
+        sforce[i, 2] = fzi
+        storque[i, 0] = txi
+        storque[i, 1] = tyi
+        storque[i, 2] = tzi
+        sov[i] = worst
     # pass 2: reactions from the reverse list, then walls (each sphere touches few)
     nw = walls.shape[0]
     amp = p.vib_amp
@@ -593,84 +527,70 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     wz = amp * math.sin(ph)
     wvz = amp * om * math.cos(ph)
     muw = p.mu_wall
-    muroll = p.mu_roll
-    dt = p.dt
-    for c in prange(nch):
-        for i in range(c * cs, min(ns, (c + 1) * cs)):
-            # reactions from inside the chunk (read and cleared: zero again for the next call),
-            # then those across chunks, in pair order
-            rx, ry, rz = racc[i, 0], racc[i, 1], racc[i, 2]
-            rtx, rty, rtz = racc[i, 3], racc[i, 4], racc[i, 5]
-            for k in range(PAIR_SLOTS):
-                racc[i, k] = 0.0
-            for k in range(rstart[i], rstart[i + 1]):
-                q = rpair[k]
-                if touch[q] != 0:  # rows of pairs apart are stale: not read
-                    rx += pbuf[q, 0]
-                    ry += pbuf[q, 1]
-                    rz += pbuf[q, 2]
-                    rtx += pbuf[q, 3]
-                    rty += pbuf[q, 4]
-                    rtz += pbuf[q, 5]
-            fxi = sforce[i, 0] - rx
-            fyi = sforce[i, 1] - ry
-            fzi = sforce[i, 2] - rz
-            txi = storque[i, 0] + rtx
-            tyi = storque[i, 1] + rty
-            tzi = storque[i, 2] + rtz
-            ri = srad[i]
-            bi = sbody[i]
-            worst = sov[i]
-            gw = sadh[i] * sadh[i] if adh else 0.0  # walls adhere with the sphere's own gamma
-            for w in range(nw):
-                d, nx, ny, nz, R = wall_contact(spos, i, ri, walls, w, wz)
-                row = i * nw + w
-                if d <= 0.0:
-                    whist[row, 0] = 0.0
-                    whist[row, 1] = 0.0
-                    whist[row, 2] = 0.0
-                    if gw > 0.0:  # within the adhesive range of the wall: pulled towards it
-                        fa = -adhesive_tail(d, gw, R, hertz, cA)
-                        fxi += fa * nx
-                        fyi += fa * ny
-                        fzi += fa * nz
-                    continue
-                ratio = d / ri
-                if ratio > worst:
-                    worst = ratio
-                a = ri - 0.5 * d
-                cx = sarm[i, 0] - a * nx
-                cy = sarm[i, 1] - a * ny
-                cz = sarm[i, 2] - a * nz
-                # the wall: a body of infinite mass that translates along z at wvz and does not spin
-                uix, uiy, uiz = point_velocity(bvel, bomega, bi, cx, cy, cz)
-                fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix, uiy, uiz - wvz, R, bmass[bi], whist, row,
-                                                dt, hertz, cA, cB, cC, ct, muw)
-                fa = fn - pull_off(gw, R) if adh else fn
-                fx = fa * nx + ftx
-                fy = fa * ny + fty
-                fz = fa * nz + ftz
-                fxi += fx
-                fyi += fy
-                fzi += fz
-                # n x (Fn n) is zero but for round-off; the wall loop takes the moment of the whole
-                # force, as it always has
-                mx, my, mz = arm_torque(a, nx, ny, nz, fx, fy, fz)
+    for i in prange(ns):
+        fxi, fyi, fzi = sforce[i, 0], sforce[i, 1], sforce[i, 2]
+        txi, tyi, tzi = storque[i, 0], storque[i, 1], storque[i, 2]
+        for k in range(rstart[i], rstart[i + 1]):
+            q = rpair[k]
+            fxi -= pbuf[q, 0]
+            fyi -= pbuf[q, 1]
+            fzi -= pbuf[q, 2]
+            txi += pbuf[q, 3]
+            tyi += pbuf[q, 4]
+            tzi += pbuf[q, 5]
+        ri = srad[i]
+        bi = sbody[i]
+        worst = sov[i]
+        gw = sadh[i] * sadh[i] if adh else 0.0  # walls adhere with the sphere's own gamma
+        for w in range(nw):
+            d, nx, ny, nz, R = wall_contact(spos, i, ri, walls, w, wz)
+            row = i * nw + w
+            if d <= 0.0:
+                whist[row, 0] = 0.0
+                whist[row, 1] = 0.0
+                whist[row, 2] = 0.0
+                if gw > 0.0:  # within the adhesive range of the wall: pulled towards it
+                    fa = -adhesive_tail(d, gw, R, hertz, cA)
+                    fxi += fa * nx
+                    fyi += fa * ny
+                    fzi += fa * nz
+                continue
+            ratio = d / ri
+            if ratio > worst:
+                worst = ratio
+            a = ri - 0.5 * d
+            cx = sarm[i, 0] - a * nx
+            cy = sarm[i, 1] - a * ny
+            cz = sarm[i, 2] - a * nz
+            # the wall: a body of infinite mass that translates along z at wvz and does not spin
+            uix, uiy, uiz = point_velocity(bvel, bomega, bi, cx, cy, cz)
+            fn, ftx, fty, ftz = contact_law(d, nx, ny, nz, uix, uiy, uiz - wvz, R, bmass[bi], whist, row,
+                                            dt, hertz, cA, cB, cC, ct, muw)
+            fa = fn - pull_off(gw, R) if adh else fn
+            fx = fa * nx + ftx
+            fy = fa * ny + fty
+            fz = fa * nz + ftz
+            fxi += fx
+            fyi += fy
+            fzi += fz
+            # n x (Fn n) is zero but for round-off; the wall loop takes the moment of the whole
+            # force, as it always has
+            mx, my, mz = arm_torque(a, nx, ny, nz, fx, fy, fz)
+            txi += mx
+            tyi += my
+            tzi += mz
+            if muroll > 0.0:
+                mx, my, mz = rolling_torque(bomega[bi, 0], bomega[bi, 1], bomega[bi, 2], R, fn, muroll)
                 txi += mx
                 tyi += my
                 tzi += mz
-                if muroll > 0.0:
-                    mx, my, mz = rolling_torque(bomega[bi, 0], bomega[bi, 1], bomega[bi, 2], R, fn, muroll)
-                    txi += mx
-                    tyi += my
-                    tzi += mz
-            sforce[i, 0] = fxi
-            sforce[i, 1] = fyi
-            sforce[i, 2] = fzi
-            storque[i, 0] = txi
-            storque[i, 1] = tyi
-            storque[i, 2] = tzi
-            sov[i] = worst
+        sforce[i, 0] = fxi
+        sforce[i, 1] = fyi
+        sforce[i, 2] = fzi
+        storque[i, 0] = txi
+        storque[i, 1] = tyi
+        storque[i, 2] = tzi
+        sov[i] = worst
     # the worst overlap, scanned in sphere order (the first sphere wins a tie: reproducible)
     status = ST_OK
     wmax = 0.0
@@ -999,16 +919,15 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
                     if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
                         x -= L[a] * math.floor(x / L[a])
                 bpos[b, a] = x
-        # member spheres placed, and the Verlet list rebuilt when any moved more than half the
-        # skin since the last build
+        sphere_positions(bpos, bquat, sbody, soff, spos, sarm)
+        # Verlet list: rebuild when any sphere moved more than half the skin
         dmax2 = 0.0
         for s in range(ns):
-            _place_sphere(s, bpos, bquat, sbody, soff, spos, sarm)
             dx = _min_image(spos[s, 0] - ref[s, 0], L[0], per[0])
             dy = _min_image(spos[s, 1] - ref[s, 1], L[1], per[1])
             dz = _min_image(spos[s, 2] - ref[s, 2], L[2], per[2])
             d2 = dx * dx + dy * dy + dz * dz
-            if d2 > dmax2:  # (a NaN is not: the checks below flag it)
+            if d2 > dmax2:
                 dmax2 = d2
         if math.sqrt(dmax2) > 0.5 * skin:
             start, nbr, hist = build_neighbours(spos, srad, sbody, p, start, nbr, hist)
@@ -1023,7 +942,6 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
                             whist, p, t, sforce, storque, info)
         body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque)
         # kick (half), damping, checks
-        n_bad = 0
         for b in range(nb):
             im = inv_m[b]
             ii = inv_i[b]
@@ -1040,17 +958,12 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
             if rigid:
                 _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, half)
             if not (v2 < vmax2):  # also catches nan
-                n_bad += 1
-        if n_bad > 0:  # the last offending body, as the serial scan reported it
-            for b in range(nb):
-                v2 = bvel[b, 0] * bvel[b, 0] + bvel[b, 1] * bvel[b, 1] + bvel[b, 2] * bvel[b, 2]
-                if not (v2 < vmax2):
-                    if math.isfinite(v2):
-                        st |= ST_SPEED
-                    else:
-                        st |= ST_NONFINITE
-                    info[0] = b
-                    info[2] = math.sqrt(v2) if math.isfinite(v2) else v2
+                if math.isfinite(v2):
+                    st |= ST_SPEED
+                else:
+                    st |= ST_NONFINITE
+                info[0] = b
+                info[2] = math.sqrt(v2) if math.isfinite(v2) else v2
         if st != ST_OK:
             status = st
             return start, nbr, hist, status, step + 1, rebuilds, t
