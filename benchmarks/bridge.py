@@ -32,7 +32,9 @@ missing. It maps both over every surface energy and friction of the prior, for c
 ``ladder`` asks the DEM itself, with the size ratios less compressed (design (b) of issue 14):
 the three measured blends packed at size exponents ``c`` of 0.25-0.45 (ratios S-3/S-1 of 42^c;
 the fines would percolate through the coarse windows from c ~ 0.5, which needs some 22,000
-spheres a run to keep ~40 coarse ones in G-9, beyond this machine's session), spheres, no adhesion, the
+spheres a run to keep ~40 coarse ones in G-9; at 50 MPa that scene failed the overlap guard,
+see docs/validation.md: ``--youngs-modulus`` runs a stiffer contact as its own fidelity,
+``--blends`` a subset, ``--checkpoint-dir`` keeps each run resumable), spheres, no adhesion, the
 campaign's pour with a 50 MPa contact in a periodic box 3 coarse diameters wide (at 5 MPa a coarse sphere landing on fines sinks past the
 overlap guard at c = 0.4; the calibration design's stiffness, under which the packing moved by
 less than 0.011). Each level has enough spheres for 50-200 coarse ones (:data:`LADDER_N`). Rows go to
@@ -46,6 +48,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -345,20 +348,34 @@ LADDER = RES / "bridge_ladder.csv"
 LINE = ((0.4, 0.5, 0.1), (0.5, 0.3, 0.2), (0.6, 0.1, 0.3))
 
 
-def ladder(levels, seeds, workers) -> int:
-    from meltcast.campaign import Fidelity, run_campaign
+def ladder_fidelity(c: float, youngs_modulus: float = 5e7):
+    """The ladder's level ``c``: named ``ladder-c<c>``, plus ``-E<modulus>`` for a contact other
+    than the default 50 MPa (so rows of two stiffnesses never mix)."""
+    from meltcast.campaign import Fidelity
+
+    n = LADDER_N.get(c) or int(2500 * (c / 0.25) ** 3)
+    name = f"ladder-c{c:g}" + ("" if youngs_modulus == 5e7 else f"-E{youngs_modulus:.0e}")
+    # a narrower periodic box (3 coarse diameters) for a deeper bed: at 4, G-9 (30 % fines,
+    # the fewest coarse spheres) was too shallow for a core at c = 0.4 with 5,000 spheres
+    return Fidelity(name, size_exponent=c, n_particles=n, youngs_modulus=youngs_modulus, lateral_dmax=3.0)
+
+
+def _level(fidelity_name: str) -> float:
+    return float(re.search(r"-c([0-9.]+)", fidelity_name).group(1))
+
+
+def ladder(levels, seeds, workers, youngs_modulus=5e7, checkpoint_dir=None, blends=None) -> int:
+    from meltcast.campaign import run_campaign
     from meltcast.campaign.dataset import Dataset
     from meltcast.campaign.executor import get_executor
 
     ds = Dataset(LADDER)
     ex = get_executor("local", workers)
+    todo = [np.array(b) for b in LINE if blends is None or any(np.allclose(b, x) for x in blends)]
     try:
         for c in levels:
-            n = LADDER_N.get(c) or int(2500 * (c / 0.25) ** 3)
-            # a narrower periodic box (3 coarse diameters) for a deeper bed: at 4, G-9 (30 % fines,
-            # the fewest coarse spheres) was too shallow for a core at c = 0.4 with 5,000 spheres
-            fid = Fidelity(f"ladder-c{c:g}", size_exponent=c, n_particles=n, youngs_modulus=5e7, lateral_dmax=3.0)
-            out = run_campaign(ds, [np.array(b) for b in LINE], seeds, fid, ex, quiet=False)
+            fid = ladder_fidelity(c, youngs_modulus)
+            out = run_campaign(ds, todo, seeds, fid, ex, quiet=False, checkpoint_dir=checkpoint_dir)
             print(f"c = {c:g}: {out}")
     finally:
         ex.close()
@@ -375,7 +392,7 @@ def ladder_report() -> int:
         rows += [dict(r, fidelity="ladder-c0.25") for r in Dataset(shipped_path(SHIPPED_DATASET)).rows()
                  if r["status"] == "ok" and r["fidelity"] == "campaign"]
     table = []
-    for fid in sorted({r["fidelity"] for r in rows}, key=lambda f: float(f.split("-c")[1])):
+    for fid in sorted({r["fidelity"] for r in rows}, key=lambda f: (_level(f), f)):
         per = []
         for b in LINE:
             rr = [r for r in rows if r["fidelity"] == fid and all(abs(r[k] - v) < 1e-6
@@ -386,7 +403,7 @@ def ladder_report() -> int:
         d = [float(np.mean([r["phi_core"] for r in rr])) for rr in per]
         c = [float(np.mean([r["cpm_reduced"] for r in rr])) for rr in per]
         t = [float(np.mean([r["phi_m"] for r in rr])) for rr in per]
-        table.append({"c": float(fid.split("-c")[1]), "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
+        table.append({"c": _level(fid), "fidelity": fid, "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
                       "transferred": t, "dem_curvature": d[1] - (d[0] + d[2]) / 2, "dem_slope": d[2] - d[0],
                       "cpm_curvature": c[1] - (c[0] + c[2]) / 2, "cpm_slope": c[2] - c[0],
                       "wall_s": float(np.mean([r["wall_s"] for rr in per for r in rr])),
@@ -396,8 +413,9 @@ def ladder_report() -> int:
               f"{r['dem_curvature']:+.4f} slope {r['dem_slope']:+.4f} | CPM same sizes curvature "
               f"{r['cpm_curvature']:+.4f} slope {r['cpm_slope']:+.4f} | {r['wall_s']:.0f} s a run")
     (RES / "bridge_ladder.json").write_text(json.dumps(table, indent=1))
-    if len(table) >= 2:
-        _ladder_chart(table)
+    default = [r for r in table if "-E" not in r["fidelity"]]  # the chart: the 50 MPa levels only
+    if len(default) >= 2:
+        _ladder_chart(default)
     return 0
 
 
@@ -455,6 +473,10 @@ def main() -> int:
     lad.add_argument("--seeds", default="1")
     lad.add_argument("--workers", type=int, default=2)
     lad.add_argument("--report", action="store_true", help="only the table of the runs so far")
+    lad.add_argument("--youngs-modulus", type=float, default=5e7, help="contact modulus, Pa (default 50 MPa)")
+    lad.add_argument("--blends", default=None, help="only these of G-1, G-5, G-9, e.g. '0.6:0.1:0.3'")
+    lad.add_argument("--checkpoint-dir", type=Path, default=None,
+                     help="keep each run's state here (a killed run resumes where it was)")
     r = sub.add_parser("report")
     r.add_argument("--runs", type=Path, default=ROOT / "surrogate" / "hmx_calibration_runs.jsonl")
     a = ap.parse_args()
@@ -471,7 +493,9 @@ def main() -> int:
     if a.what == "ladder":
         if a.report:
             return ladder_report()
-        return ladder([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")], a.workers)
+        blends = None if a.blends is None else [[float(v) for v in b.split(":")] for b in a.blends.split(",")]
+        return ladder([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")], a.workers,
+                      a.youngs_modulus, a.checkpoint_dir, blends)
     return report(a.runs)
 
 

@@ -122,6 +122,23 @@ def test_campaign_cli_bad_input_and_json(tmp_path, cli_env):
     assert bad.read_text() == "a,b\n"
 
 
+def test_campaign_runs_keep_checkpoints_and_give_the_same_rows(tmp_path):
+    from meltcast.campaign.runs import checkpoint_path
+
+    blends = [[0.5, 0.3, 0.2]]
+    plain = Dataset(tmp_path / "plain.csv")
+    run_campaign(plain, blends, [1], TINY, LocalExecutor(1))
+    kept = Dataset(tmp_path / "kept.csv")
+    out = run_campaign(kept, blends, [1], TINY, LocalExecutor(1), checkpoint_dir=tmp_path / "ck")
+    assert out["ok"] == 1
+    ck = checkpoint_path(tmp_path / "ck", blends[0], "tiny", 1)
+    assert ck.is_file()  # the finished run's state, kept
+    a, b = plain.rows()[0], kept.rows()[0]
+    assert a["phi_core"] == b["phi_core"] and a["n_steps"] == b["n_steps"]  # a checkpointed run: the same bits
+    # the finished checkpoint gives the result again without stepping
+    assert run_blend(blends[0], TINY, 1, checkpoint=str(ck))["phi_core"] == a["phi_core"]
+
+
 def test_sql_dataset_has_the_same_interface(tmp_path):
     from meltcast.campaign import SQLDataset, open_dataset
 

@@ -37,6 +37,7 @@ import json
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -115,11 +116,14 @@ def reduced_classes(classes: Sequence[ParticleClass], c: float) -> tuple[Particl
 
 
 def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads: int = 1,
-              version: str | None = None, classes: Sequence[ParticleClass] | None = None) -> dict:
+              version: str | None = None, classes: Sequence[ParticleClass] | None = None,
+              checkpoint: str | None = None) -> dict:
     """Pack one blend (mass fractions in class order: the HMX classes, or ``classes``, a materials
     file's) at a fidelity level; a dataset row keyed by the class names. ``version``: the code
     version to record (the driver's, at launch; default this process's). Rows of other classes
-    than the HMX ones record the classes' fingerprint in their ``classes`` column."""
+    than the HMX ones record the classes' fingerprint in their ``classes`` column.
+    ``checkpoint``: a file that keeps the run's state (:func:`meltcast.dem.pack.pack`), so that
+    a run killed after hours resumes where it was, to the same result."""
     from meltcast.dem import pack as P
     from meltcast.models import CPMModel
 
@@ -129,7 +133,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
         before = numba.get_num_threads()
         numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
         try:  # a run in the caller's own process must not change its thread count
-            return run_blend(fractions, fidelity, seed, 0, version, classes)
+            return run_blend(fractions, fidelity, seed, 0, version, classes, checkpoint)
         finally:
             numba.set_num_threads(before)
     x = np.asarray(fractions, dtype=float)
@@ -145,7 +149,8 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                bond_number=fidelity.bond_number, surface_energy=fidelity.surface_energy,
                tap_reads=tuple(fidelity.tap_reads), max_taps=fidelity.max_taps,
                **({} if fidelity.youngs_modulus is None else {"youngs_modulus": fidelity.youngs_modulus}),
-               threads=P.current_threads())  # pack's own default is 1
+               threads=P.current_threads(),  # pack's own default is 1
+               **({} if checkpoint is None else {"checkpoint": checkpoint}))
     wall = time.perf_counter() - t0
     if not math.isfinite(r.phi_core):
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "
@@ -200,15 +205,25 @@ def design(n_space: int = 28, seed: int = 0, *, references: bool = True, k: int 
     return X[np.sort(idx)]
 
 
+def checkpoint_path(folder, fractions: Sequence[float], fidelity: str, seed: int) -> Path:
+    """The checkpoint file of one campaign run in ``folder``: named by fidelity, blend and seed."""
+    blend = "-".join(f"{v:.4f}" for v in np.asarray(fractions, float))
+    return Path(folder) / f"{fidelity}_{blend}_s{int(seed)}.npz"
+
+
 def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Sequence[int],
                  fidelity: Fidelity, executor, *, quiet: bool = True, threads_per_run: int = 1,
-                 classes: Sequence[ParticleClass] | None = None) -> dict:
+                 classes: Sequence[ParticleClass] | None = None, checkpoint_dir=None) -> dict:
     """Run every (blend, seed) not yet in ``dataset`` through ``executor``; rows are appended as
     runs finish (failures too, with the reason). ``classes``: a materials file's (default the
-    study's HMX). Returns counts."""
+    study's HMX). ``checkpoint_dir``: a folder (shared by the workers) where each run keeps its
+    state (:func:`checkpoint_path`), so that a campaign of runs of hours loses at most a few
+    minutes of each when it is killed; delete the folder to run afresh. Returns counts."""
     from meltcast.campaign.executor import drive
 
     done = dataset.done()
+    if checkpoint_dir is not None:
+        Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
     version = code_version()  # recorded for every run: the code this campaign was launched with
     tasks = []
     for x in blends:
@@ -216,8 +231,9 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
         for s in seeds:
             k = run_key(x, fidelity.name, s)
             if k not in done:
+                ck = None if checkpoint_dir is None else str(checkpoint_path(checkpoint_dir, x, fidelity.name, s))
                 tasks.append((k, run_blend, (x.tolist(), fidelity, int(s), threads_per_run, version,
-                                             None if classes is None else tuple(classes))))
+                                             None if classes is None else tuple(classes), ck)))
     names = [c.name for c in (HMX_CLASSES if classes is None else classes)]
 
     def failed(key, err):
