@@ -120,6 +120,10 @@ def test_campaign_cli_bad_input_and_json(tmp_path, cli_env):
                          text=True, env=cli_env)
     assert out.returncode == 2 and "not a meltcast campaign dataset" in out.stderr
     assert bad.read_text() == "a,b\n"
+    out = subprocess.run([script("meltcast"), "campaign", "--fidelity", "smoke", "--dataset", str(tmp_path / "y.csv"),
+                          "--checkpoint-dir", str(bad)], capture_output=True, text=True, env=cli_env)
+    assert out.returncode == 2 and "checkpoint folder" in out.stderr and out.stderr.count("\n") == 1
+    assert not (tmp_path / "y.csv").exists() or "smoke" not in (tmp_path / "y.csv").read_text()
 
 
 def test_campaign_runs_keep_checkpoints_and_give_the_same_rows(tmp_path):

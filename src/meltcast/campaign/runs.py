@@ -223,7 +223,10 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
 
     done = dataset.done()
     if checkpoint_dir is not None:
-        Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
+        try:  # before any run: a folder that cannot be made is refused now, not after an hour
+            Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise MeltcastError(f"checkpoint folder {str(checkpoint_dir)!r}: {exc.strerror or exc}") from None
     version = code_version()  # recorded for every run: the code this campaign was launched with
     tasks = []
     for x in blends:
