@@ -186,9 +186,13 @@ def test_other_settings_are_refused_naming_the_setting(in_tmp, capsys):
 
 def test_other_code_is_refused(in_tmp, monkeypatch):
     pack(checkpoint="ck.npz", **SHORT)
+    same = C.code_identity()
     monkeypatch.setattr(C, "code_identity", lambda: {"version": "9.9", "dem_sha256": "0" * 16})
     with pytest.raises(MeltcastError, match=r"written by meltcast .* this is 9\.9 .*not be bit-identical"):
         pack(checkpoint="ck.npz", **SHORT)
+    # another version string with the same DEM sources (a commit elsewhere): resumed
+    monkeypatch.setattr(C, "code_identity", lambda: {"version": "9.9", "dem_sha256": same["dem_sha256"]})
+    assert pack(checkpoint="ck.npz", **SHORT).checkpoint["was_done"]
 
 
 def _truncated(path):

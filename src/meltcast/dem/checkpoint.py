@@ -30,8 +30,9 @@ renamed over ``FILE`` (``os.replace``), so a run killed at any moment leaves eit
 previous checkpoint or the new one, never a broken file.
 
 Refusals (one line each, :class:`~meltcast.errors.MeltcastError`, exit 2 from the CLI): a file
-that is not a checkpoint or cannot be read; a checkpoint written by other code (a resumed run
-would not be bit-identical); a checkpoint of a run with other settings, naming the first
+that is not a checkpoint or cannot be read; a checkpoint written by other DEM code (the
+sources of :mod:`meltcast.dem`, hashed: a resumed run would not be bit-identical; a commit that
+leaves them alone only changes the version string and does not block a resume); a checkpoint of a run with other settings, naming the first
 setting that differs. ``threads`` is not part of a run's identity (results do not depend on it),
 so a run may resume on more or fewer threads.
 """
@@ -183,7 +184,9 @@ def check_compatible(path, header: dict, identity: dict) -> None:
 
     The message names the first setting that differs, with both values."""
     code = code_identity()
-    if header["code"] != code:
+    # the DEM sources decide the bits (the scene is rebuilt from the settings and compared below);
+    # a commit elsewhere in the package, which changes the version string, does not block a resume
+    if header["code"].get("dem_sha256") != code["dem_sha256"]:
         old = header["code"]
         raise MeltcastError(
             f"checkpoint {str(path)!r} was written by meltcast {old.get('version')} (DEM code "

@@ -62,7 +62,7 @@ protocol's stage as a :class:`Protocol` keeps it) is written atomically every
 done). The same call with the same settings resumes from it and gives the result an
 uninterrupted run gives, bit for bit (``wall_s`` counts the time of every part). Once a run has
 finished, the same call again returns its result from the checkpoint's final state without
-stepping (delete the file to run afresh). A checkpoint of other settings or other code is
+stepping (delete the file to run afresh). A checkpoint of other settings or other DEM code is
 refused in one line; only ``threads`` may change. See :mod:`meltcast.dem.checkpoint`.
 
 Threads
