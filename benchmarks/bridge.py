@@ -346,15 +346,16 @@ def _loosening_scan(b, V) -> list[dict]:
 LADDER_N = {0.25: 2500, 0.4: 6000, 0.45: 9000, 0.5: 22000, 0.55: 30000}
 LADDER = RES / "bridge_ladder.csv"
 LINE = ((0.4, 0.5, 0.1), (0.5, 0.3, 0.2), (0.6, 0.1, 0.3))
+LADDER_E = 5e7  #: the ladder's contact modulus, Pa (the calibration design's)
 
 
-def ladder_fidelity(c: float, youngs_modulus: float = 5e7):
+def ladder_fidelity(c: float, youngs_modulus: float = LADDER_E):
     """The ladder's level ``c``: named ``ladder-c<c>``, plus ``-E<modulus>`` for a contact other
     than the default 50 MPa (so rows of two stiffnesses never mix)."""
     from meltcast.campaign import Fidelity
 
     n = LADDER_N.get(c) or int(2500 * (c / 0.25) ** 3)
-    name = f"ladder-c{c:g}" + ("" if youngs_modulus == 5e7 else f"-E{youngs_modulus:.0e}")
+    name = f"ladder-c{c:g}" + ("" if youngs_modulus == LADDER_E else f"-E{youngs_modulus:.0e}")
     # a narrower periodic box (3 coarse diameters) for a deeper bed: at 4, G-9 (30 % fines,
     # the fewest coarse spheres) was too shallow for a core at c = 0.4 with 5,000 spheres
     return Fidelity(name, size_exponent=c, n_particles=n, youngs_modulus=youngs_modulus, lateral_dmax=3.0)
@@ -364,14 +365,17 @@ def _level(fidelity_name: str) -> float:
     return float(re.search(r"-c([0-9.]+)", fidelity_name).group(1))
 
 
-def ladder(levels, seeds, workers, youngs_modulus=5e7, checkpoint_dir=None, blends=None) -> int:
+def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None, blends=None) -> int:
     from meltcast.campaign import run_campaign
     from meltcast.campaign.dataset import Dataset
     from meltcast.campaign.executor import get_executor
 
+    for x in blends or ():
+        if not any(np.allclose(b, x) for b in LINE):
+            raise SystemExit(f"bridge.py: blend {x} is not one of the line's {list(LINE)}")
+    todo = [np.array(b) for b in LINE if blends is None or any(np.allclose(b, x) for x in blends)]
     ds = Dataset(LADDER)
     ex = get_executor("local", workers)
-    todo = [np.array(b) for b in LINE if blends is None or any(np.allclose(b, x) for x in blends)]
     try:
         for c in levels:
             fid = ladder_fidelity(c, youngs_modulus)
@@ -473,7 +477,7 @@ def main() -> int:
     lad.add_argument("--seeds", default="1")
     lad.add_argument("--workers", type=int, default=2)
     lad.add_argument("--report", action="store_true", help="only the table of the runs so far")
-    lad.add_argument("--youngs-modulus", type=float, default=5e7, help="contact modulus, Pa (default 50 MPa)")
+    lad.add_argument("--youngs-modulus", type=float, default=LADDER_E, help="contact modulus, Pa (default 50 MPa)")
     lad.add_argument("--blends", default=None, help="only these of G-1, G-5, G-9, e.g. '0.6:0.1:0.3'")
     lad.add_argument("--checkpoint-dir", type=Path, default=None,
                      help="keep each run's state here (a killed run resumes where it was)")

@@ -150,7 +150,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                tap_reads=tuple(fidelity.tap_reads), max_taps=fidelity.max_taps,
                **({} if fidelity.youngs_modulus is None else {"youngs_modulus": fidelity.youngs_modulus}),
                threads=P.current_threads(),  # pack's own default is 1
-               **({} if checkpoint is None else {"checkpoint": checkpoint}))
+               checkpoint=checkpoint)
     wall = time.perf_counter() - t0
     if not math.isfinite(r.phi_core):
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "
@@ -222,11 +222,10 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
     from meltcast.campaign.executor import drive
 
     done = dataset.done()
-    if checkpoint_dir is not None:
-        try:  # before any run: a folder that cannot be made is refused now, not after an hour
-            Path(checkpoint_dir).mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise MeltcastError(f"checkpoint folder {str(checkpoint_dir)!r}: {exc.strerror or exc}") from None
+    if checkpoint_dir is not None:  # before any run: a folder that cannot be made is refused now
+        from meltcast.paths import writable_dir
+
+        writable_dir(checkpoint_dir, "checkpoint folder")
     version = code_version()  # recorded for every run: the code this campaign was launched with
     tasks = []
     for x in blends:

@@ -32,8 +32,8 @@ previous checkpoint or the new one, never a broken file.
 Refusals (one line each, :class:`~meltcast.errors.MeltcastError`, exit 2 from the CLI): a file
 that is not a checkpoint or cannot be read; a checkpoint written by other DEM code (the
 sources of :mod:`meltcast.dem`, hashed: a resumed run would not be bit-identical; a commit that
-leaves them alone only changes the version string and does not block a resume); a checkpoint of a run with other settings, naming the first
-setting that differs. ``threads`` is not part of a run's identity (results do not depend on it),
+leaves them alone only changes the version string and does not block a resume); a checkpoint
+of a run with other settings, naming the first setting that differs. ``threads`` is not part of a run's identity (results do not depend on it),
 so a run may resume on more or fewer threads.
 """
 
