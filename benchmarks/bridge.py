@@ -365,7 +365,8 @@ def _level(fidelity_name: str) -> float:
     return float(re.search(r"-c([0-9.]+)", fidelity_name).group(1))
 
 
-def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None, blends=None) -> int:
+def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None, blends=None,
+           resume_any_code=False) -> int:
     from meltcast.campaign import run_campaign
     from meltcast.campaign.dataset import Dataset
     from meltcast.campaign.executor import get_executor
@@ -379,7 +380,8 @@ def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None,
     try:
         for c in levels:
             fid = ladder_fidelity(c, youngs_modulus)
-            out = run_campaign(ds, todo, seeds, fid, ex, quiet=False, checkpoint_dir=checkpoint_dir)
+            out = run_campaign(ds, todo, seeds, fid, ex, quiet=False, checkpoint_dir=checkpoint_dir,
+                               resume_any_code=resume_any_code)
             print(f"c = {c:g}: {out}")
     finally:
         ex.close()
@@ -481,6 +483,8 @@ def main() -> int:
     lad.add_argument("--blends", default=None, help="only these of G-1, G-5, G-9, e.g. '0.6:0.1:0.3'")
     lad.add_argument("--checkpoint-dir", type=Path, default=None,
                      help="keep each run's state here (a killed run resumes where it was)")
+    lad.add_argument("--resume-any-code", action="store_true",
+                     help="resume checkpoints that other DEM sources wrote (the rows' version lists the codes)")
     r = sub.add_parser("report")
     r.add_argument("--runs", type=Path, default=ROOT / "surrogate" / "hmx_calibration_runs.jsonl")
     a = ap.parse_args()
@@ -499,7 +503,7 @@ def main() -> int:
             return ladder_report()
         blends = None if a.blends is None else [[float(v) for v in b.split(":")] for b in a.blends.split(",")]
         return ladder([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")], a.workers,
-                      a.youngs_modulus, a.checkpoint_dir, blends)
+                      a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code)
     return report(a.runs)
 
 

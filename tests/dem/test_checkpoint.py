@@ -195,6 +195,30 @@ def test_other_code_is_refused(in_tmp, monkeypatch):
     assert pack(checkpoint="ck.npz", **SHORT).checkpoint["was_done"]
 
 
+def test_other_code_resumes_when_asked_and_records_the_lineage(tmp_path, monkeypatch, plain):
+    """--resume-any-code: a run of hours survives an edit of the kernels. The sources here are in
+    fact the same (only the identity is faked), so the result must still be the uninterrupted
+    one; the lineage names both codes, and the next write keeps it."""
+    ref = _plain(plain, "pour", POUR)
+    ck = tmp_path / "ck.npz"
+    with monkeypatch.context() as m:
+        _kill_after_write(m, lambda st, sim: sim.steps > 5000)
+        with pytest.raises(_Killed):
+            pack(checkpoint=ck, checkpoint_every=0, **POUR)
+    first = C.code_identity()
+    monkeypatch.setattr(C, "code_identity", lambda: {"version": "9.9", "dem_sha256": "0" * 16})
+    with pytest.raises(MeltcastError, match="--resume-any-code"):
+        pack(checkpoint=ck, **POUR)
+    r = pack(checkpoint=ck, checkpoint_every=0, resume_any_code=True, **POUR)
+    assert r.checkpoint["resumed_step"] > 5000
+    assert [c["dem_sha256"] for c in r.checkpoint["lineage"]] == [first["dem_sha256"], "0" * 16]
+    got = _result(r)
+    assert got["settings"].pop("code_lineage") == r.checkpoint["lineage"]  # in the JSON result too
+    assert got == ref
+    header, _ = C.read_checkpoint(ck)
+    assert [c["version"] for c in header["lineage"]] == [first["version"], "9.9"]
+
+
 def _truncated(path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])

@@ -117,13 +117,15 @@ def reduced_classes(classes: Sequence[ParticleClass], c: float) -> tuple[Particl
 
 def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads: int = 1,
               version: str | None = None, classes: Sequence[ParticleClass] | None = None,
-              checkpoint: str | None = None) -> dict:
+              checkpoint: str | None = None, resume_any_code: bool = False) -> dict:
     """Pack one blend (mass fractions in class order: the HMX classes, or ``classes``, a materials
     file's) at a fidelity level; a dataset row keyed by the class names. ``version``: the code
     version to record (the driver's, at launch; default this process's). Rows of other classes
     than the HMX ones record the classes' fingerprint in their ``classes`` column.
     ``checkpoint``: a file that keeps the run's state (:func:`meltcast.dem.pack.pack`), so that
-    a run killed after hours resumes where it was, to the same result."""
+    a run killed after hours resumes where it was, to the same result. ``resume_any_code``: resume
+    a checkpoint that other DEM sources wrote (the row's ``version`` then lists every code that ran
+    it, joined by ``+``, oldest first)."""
     from meltcast.dem import pack as P
     from meltcast.models import CPMModel
 
@@ -133,7 +135,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
         before = numba.get_num_threads()
         numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
         try:  # a run in the caller's own process must not change its thread count
-            return run_blend(fractions, fidelity, seed, 0, version, classes, checkpoint)
+            return run_blend(fractions, fidelity, seed, 0, version, classes, checkpoint, resume_any_code)
         finally:
             numba.set_num_threads(before)
     x = np.asarray(fractions, dtype=float)
@@ -150,7 +152,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                tap_reads=tuple(fidelity.tap_reads), max_taps=fidelity.max_taps,
                **({} if fidelity.youngs_modulus is None else {"youngs_modulus": fidelity.youngs_modulus}),
                threads=P.current_threads(),  # pack's own default is 1
-               checkpoint=checkpoint)
+               checkpoint=checkpoint, resume_any_code=resume_any_code)
     wall = time.perf_counter() - t0
     if not math.isfinite(r.phi_core):
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "
@@ -171,7 +173,16 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
             "seed": int(seed), "phi_core": r.phi_core, "phi_bulk": r.phi_bulk,
             "cpm_reduced": cpm_red, "cpm_true": cpm_true, "phi_m": cpm_true + float(r.phi_core) - cpm_red,
             "n_particles": r.n_particles, "n_steps": r.n_steps, "wall_s": wall,
-            "threads": r.settings.get("threads"), "version": version or code_version(), "status": "ok", "error": ""}
+            "threads": r.settings.get("threads"), "version": _lineage(r.checkpoint) or version or code_version(),
+            "status": "ok", "error": ""}
+
+
+def _lineage(ck: dict) -> str | None:
+    """``v1+v2``: the codes that ran a run resumed across DEM sources (None: one code ran it)."""
+    codes = (ck or {}).get("lineage") or []
+    if len(codes) < 2:
+        return None
+    return "+".join(f"{c.get('version')}[dem {c.get('dem_sha256')}]" for c in codes)
 
 
 def design(n_space: int = 28, seed: int = 0, *, references: bool = True, k: int = 3) -> np.ndarray:
@@ -213,12 +224,14 @@ def checkpoint_path(folder, fractions: Sequence[float], fidelity: str, seed: int
 
 def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Sequence[int],
                  fidelity: Fidelity, executor, *, quiet: bool = True, threads_per_run: int = 1,
-                 classes: Sequence[ParticleClass] | None = None, checkpoint_dir=None) -> dict:
+                 classes: Sequence[ParticleClass] | None = None, checkpoint_dir=None,
+                 resume_any_code: bool = False) -> dict:
     """Run every (blend, seed) not yet in ``dataset`` through ``executor``; rows are appended as
     runs finish (failures too, with the reason). ``classes``: a materials file's (default the
     study's HMX). ``checkpoint_dir``: a folder (shared by the workers) where each run keeps its
     state (:func:`checkpoint_path`), so that a campaign of runs of hours loses at most a few
-    minutes of each when it is killed; delete the folder to run afresh. Returns counts."""
+    minutes of each when it is killed; delete the folder to run afresh. ``resume_any_code``: see
+    :func:`run_blend`. Returns counts."""
     from meltcast.campaign.executor import drive
 
     done = dataset.done()
@@ -235,7 +248,8 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
             if k not in done:
                 ck = None if checkpoint_dir is None else str(checkpoint_path(checkpoint_dir, x, fidelity.name, s))
                 tasks.append((k, run_blend, (x.tolist(), fidelity, int(s), threads_per_run, version,
-                                             None if classes is None else tuple(classes), ck)))
+                                             None if classes is None else tuple(classes), ck,
+                                             bool(resume_any_code))))
     names = [c.name for c in (HMX_CLASSES if classes is None else classes)]
 
     def failed(key, err):

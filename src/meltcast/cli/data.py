@@ -135,7 +135,8 @@ def _run_campaign(a) -> int:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads,
-                                classes=None if mat.is_default else mat.classes, checkpoint_dir=a.checkpoint_dir))
+                                classes=None if mat.is_default else mat.classes, checkpoint_dir=a.checkpoint_dir,
+                                resume_any_code=a.resume_any_code))
     except KeyboardInterrupt:
         print(f"meltcast: interrupted; every finished run is saved in {ds.where}", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -271,6 +272,9 @@ def register(sub) -> dict:
     pg.add_argument("--checkpoint-dir", default=None, metavar="DIR",
                     help="keep each run's state in DIR (shared by the workers), so that a killed campaign of "
                          "long runs resumes each where it was; delete DIR to run afresh")
+    pg.add_argument("--resume-any-code", action="store_true",
+                    help="resume checkpoints in --checkpoint-dir that other DEM sources wrote (the rows' "
+                         "version then lists every code that ran them)")
     pg.add_argument("--json", action="store_true")
     pg.add_argument("--quiet", action="store_true")
     pc = sub.add_parser("calibrate", help="calibrate the DEM's micro-parameters to measured tapped densities "

@@ -83,7 +83,8 @@ def _run_pack(a) -> int:
                    tap_height_mm=a.tap_height, tap_rate=a.tap_rate, tap_reads=a.tap_reads, tap_tol=a.tap_tol,
                    max_taps=a.max_taps, tap_intensity=a.tap_intensity, cylinder_mm=a.cylinder, threads=a.threads,
                    quiet=a.quiet or a.json,
-                   checkpoint=a.checkpoint, checkpoint_every=a.checkpoint_every)
+                   checkpoint=a.checkpoint, checkpoint_every=a.checkpoint_every,
+                   resume_any_code=a.resume_any_code)
     except KeyboardInterrupt:
         if a.checkpoint and not a.quiet and os.path.isfile(a.checkpoint):  # none before the first write
             print(f"meltcast: checkpoint {a.checkpoint!r} holds the run so far; the same command resumes it",
@@ -211,6 +212,9 @@ def register(sub) -> dict:
     # 300 s is meltcast.dem.checkpoint.DEFAULT_EVERY_S (not imported: the parser stays free of numpy)
     pk.add_argument("--checkpoint-every", type=_seconds, default=300.0, metavar="SECONDS",
                     help="wall time between checkpoints, s (default 300)")
+    pk.add_argument("--resume-any-code", action="store_true",
+                    help="resume a --checkpoint that other DEM sources wrote (not bit-identical to an "
+                         "uninterrupted run; the JSON result's settings.code_lineage lists the codes)")
     pk.add_argument("--json", action="store_true")
     pk.add_argument("--quiet", action="store_true")
     pc = sub.add_parser("clump", help="build a clump template of overlapping spheres for a shape")

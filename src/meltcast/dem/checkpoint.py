@@ -32,8 +32,12 @@ previous checkpoint or the new one, never a broken file.
 Refusals (one line each, :class:`~meltcast.errors.MeltcastError`, exit 2 from the CLI): a file
 that is not a checkpoint or cannot be read; a checkpoint written by other DEM code (the
 sources of :mod:`meltcast.dem`, hashed: a resumed run would not be bit-identical; a commit that
-leaves them alone only changes the version string and does not block a resume); a checkpoint
-of a run with other settings, naming the first setting that differs. ``threads`` is not part of a run's identity (results do not depend on it),
+leaves them alone only changes the version string and does not block a resume) unless the
+caller accepts that (``any_code``, ``--resume-any-code``: a run of hours survives an edit of
+the kernels; the state is physical either way, the result is then not the bits an
+uninterrupted run of either code gives, and every code that wrote the file is listed in its
+``lineage``, which the result records); a checkpoint of a run with other settings, naming the
+first setting that differs. ``threads`` is not part of a run's identity (results do not depend on it),
 so a run may resume on more or fewer threads.
 """
 
@@ -179,19 +183,21 @@ def _show(v) -> str:
     return json.dumps(v) if not isinstance(v, str) else repr(v)
 
 
-def check_compatible(path, header: dict, identity: dict) -> None:
-    """Refuse (one line) a checkpoint written by other code or with other settings.
+def check_compatible(path, header: dict, identity: dict, any_code: bool = False) -> None:
+    """Refuse (one line) a checkpoint written by other code (unless ``any_code``) or with other
+    settings.
 
     The message names the first setting that differs, with both values."""
     code = code_identity()
     # the DEM sources decide the bits (the scene is rebuilt from the settings and compared below);
     # a commit elsewhere in the package, which changes the version string, does not block a resume
-    if header["code"].get("dem_sha256") != code["dem_sha256"]:
+    if header["code"].get("dem_sha256") != code["dem_sha256"] and not any_code:
         old = header["code"]
         raise MeltcastError(
             f"checkpoint {str(path)!r} was written by meltcast {old.get('version')} (DEM code "
             f"{old.get('dem_sha256')}), this is {code['version']} (DEM code {code['dem_sha256']}): "
-            "a resumed run would not be bit-identical; finish it with that version, or delete the checkpoint")
+            "a resumed run would not be bit-identical; finish it with that version, resume it anyway with "
+            "--resume-any-code, or delete the checkpoint")
     saved = header["settings"]
     for name in sorted(set(saved) | set(identity)):
         if saved.get(name, "<unset>") != identity.get(name, "<unset>"):
@@ -216,6 +222,8 @@ class Checkpointer:
         of the protocol, for tests). Counted from the start (or resume) of the run.
     identity : dict
         :func:`settings_identity` of the run.
+    any_code : bool
+        Resume a checkpoint that other DEM sources wrote (see the module docstring).
 
     Attributes
     ----------
@@ -225,9 +233,12 @@ class Checkpointer:
         Its engine state.
     written : int
         Checkpoints written by this run.
+    lineage : list of dict
+        The code identities that wrote the state, oldest first, this code last (one entry for a
+        run that one code ran throughout).
     """
 
-    def __init__(self, path, every_s: float, identity: dict):
+    def __init__(self, path, every_s: float, identity: dict, any_code: bool = False):
         from meltcast import validation as V
         from meltcast.paths import writable_file
 
@@ -237,10 +248,14 @@ class Checkpointer:
         self.identity = identity
         self.loaded = self.arrays = None
         self.written = 0
+        self.lineage = [code_identity()]
         if self.path.exists() and not self.path.is_dir():
             header, arrays = read_checkpoint(self.path)
-            check_compatible(self.path, header, identity)
+            check_compatible(self.path, header, identity, any_code)
             self.loaded, self.arrays = header, arrays
+            old = header.get("lineage") or [header["code"]]
+            self.lineage = old + ([] if old[-1].get("dem_sha256") == code_identity()["dem_sha256"]
+                                  else [code_identity()])
         # before any work: a folder that is missing or read-only is refused now, not in an hour
         writable_file(self.path, "checkpoint file")
         writable_file(self.path.with_name(self.path.name + ".partial"), "checkpoint file")
@@ -253,7 +268,7 @@ class Checkpointer:
     def write(self, sim, *, stage: dict, history: list, rng_state: dict, done: bool) -> None:
         """Write the run's state now (atomically; see :func:`write_checkpoint`)."""
         header = {"format": FORMAT, "format_version": FORMAT_VERSION, "code": code_identity(),
-                  "settings": self.identity, "stage": stage, "history": history, "rng": rng_state,
+                  "lineage": self.lineage, "settings": self.identity, "stage": stage, "history": history, "rng": rng_state,
                   "done": bool(done), "steps": int(sim.steps), "t": float(sim.t),
                   "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         write_checkpoint(self.path, header, sim.state_arrays())

@@ -788,7 +788,7 @@ def current_threads() -> int:
 
 def run_pack(scene: SceneSettings, contact: ContactSettings | None = None, run: RunSettings | None = None,
              *, quiet: bool = True, checkpoint=None,
-             checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S) -> PackResult:
+             checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, resume_any_code: bool = False) -> PackResult:
     """Run one DEM packing from its settings and measure it (see the module docstring).
 
     Parameters
@@ -801,6 +801,10 @@ def run_pack(scene: SceneSettings, contact: ContactSettings | None = None, run: 
         any work: a damaged file, one from other code or other settings is refused (one line).
     checkpoint_every : float
         Seconds, >= 0 (default 300).
+    resume_any_code : bool
+        Resume a checkpoint that other DEM sources wrote (refused by default: the result is then
+        not bit-identical to an uninterrupted run); ``result.checkpoint["lineage"]`` lists the
+        codes that ran it.
     """
     import numba
 
@@ -811,7 +815,8 @@ def run_pack(scene: SceneSettings, contact: ContactSettings | None = None, run: 
     if checkpoint is not None:
         from meltcast.dem.checkpoint import Checkpointer, settings_identity
 
-        ckpt = Checkpointer(checkpoint, checkpoint_every, settings_identity(scene, contact, run))
+        ckpt = Checkpointer(checkpoint, checkpoint_every, settings_identity(scene, contact, run),
+                            any_code=resume_any_code)
     before = numba.get_num_threads()
     numba.set_num_threads(run.threads or 1)
     try:
@@ -865,6 +870,7 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
     history, n_taps = simulate(sim, run, quiet=quiet, protocol=proto, checkpoint=ckpt, rng_state=rng_state)
     if ckpt is not None:
         ck_info["written"] = ckpt.written
+        ck_info["lineage"] = ckpt.lineage  # more than one entry: resumed across DEM code
     pos_out = sim.pos.copy()
     rad_out = _body_radii(sim)
     if bodies.shapes is not None:
@@ -884,6 +890,8 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
                 "max_steps": run.max_steps, "dt_scale": run.dt_scale, "core_margin_dmax": run.core_margin,
                 "threads": current_threads(), **draw_info, **sim.settings()}
     settings["adhesion"] = adh
+    if ckpt is not None and len(ckpt.lineage) > 1:  # resumed across DEM sources: every code that ran it
+        settings["code_lineage"] = ckpt.lineage
     if run.protocol == "tap":
         tap = {"mode": run.tap_mode, "reads": list(run.tap_reads), "tol": run.tap_tol, "max_taps": run.max_taps,
                "rule": "USP <616>: stop at the first read (from the third on) within tol of the previous read's volume"}
@@ -911,7 +919,7 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
 
 def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None = None,
          run: RunSettings | None = None, quiet: bool = True, checkpoint=None,
-         checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, **kw) -> PackResult:
+         checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, resume_any_code: bool = False, **kw) -> PackResult:
     """Run one DEM packing and measure it: a keyword front end to :func:`run_pack`.
 
     Every keyword is a field of :class:`SceneSettings` (``mono_mm``, ``blend``,
@@ -927,7 +935,7 @@ def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None 
     override the fields of settings objects given as ``scene``, ``contact`` or ``run``.
 
     ``threads`` defaults to one Numba thread; the caller's thread count is restored afterwards.
-    ``checkpoint`` and ``checkpoint_every``: see :func:`run_pack`.
+    ``checkpoint``, ``checkpoint_every`` and ``resume_any_code``: see :func:`run_pack`.
 
     Examples
     --------
@@ -935,7 +943,8 @@ def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None 
     >>> r.phi_core, r.warnings  # doctest: +SKIP
     """
     scene, contact, run = settings_from_keywords(scene, contact, run, **kw)
-    return run_pack(scene, contact, run, quiet=quiet, checkpoint=checkpoint, checkpoint_every=checkpoint_every)
+    return run_pack(scene, contact, run, quiet=quiet, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                    resume_any_code=resume_any_code)
 
 
 # --------------------------------------------------------------------------------------------
