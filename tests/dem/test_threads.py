@@ -118,20 +118,36 @@ def test_force_work_is_the_transpose_of_the_list():
 def test_the_governor_keeps_the_cheaper_thread_count_and_probes_the_other():
     from meltcast.dem.engine import ThreadGovernor
 
-    def drive(cost_one, cost_two, calls=40):
-        g, seq = ThreadGovernor(2), []
+    def drive(cost, calls=40):
+        g, seq, short = ThreadGovernor(2), [], []
         for _ in range(calls):
             n = g.next_threads()
             seq.append(n)
-            assert g.probing == (len(seq) % g.probe_every == 2)  # a probe: the engine shortens the call
-            g.record(n, cost_one if n == 1 else cost_two)
-        return seq
+            short.append(g.probing)  # the engine shortens these calls
+            g.record(n, cost(n, len(seq)))
+        return seq, short
 
-    busy = drive(1.0, 3.0)  # a busy core: two threads cost three times one
+    def fixed(one, two):
+        return lambda n, call: one if n == 1 else two
+
+    busy, short = drive(fixed(1.0, 3.0))  # a busy core: two threads cost three times one
     assert busy[:2] == [2, 1]  # the first probe (second call) finds one thread cheaper ...
     assert set(busy[2:9]) == {1} and busy[9] == 2 and set(busy[10:17]) == {1}  # ... and keeps it
-    quiet = drive(1.0, 0.7)
+    # short: the first call, the probes, and the call that confirms the change after call 2
+    assert [i for i, s in enumerate(short) if s] == [0, 1, 2, 9, 17, 25, 33]
+    quiet, short = drive(fixed(1.0, 0.7))
     assert [i for i, n in enumerate(quiet) if n == 1] == [1, 9, 17, 25, 33]  # only the probes
+    assert [i for i, s in enumerate(short) if s] == [0, 1, 9, 17, 25, 33]
+    # one reading misread by noise decides nothing: two threads read dear once on a quiet
+    # machine, or a probe of two threads read cheap once beside a busy process
+    noisy, _ = drive(lambda n, call: 1.0 if n == 1 else (2.0 if call == 9 else 0.7))
+    assert [i for i, n in enumerate(noisy) if n == 1] == [1, 9, 17, 25, 33]
+    lucky, short = drive(lambda n, call: 1.0 if n == 1 else (0.5 if call == 10 else 3.0))
+    assert [i for i, n in enumerate(lucky) if n == 2] == [0, 9, 17, 25, 33]  # the short calls only
+    # a machine that gets busy is followed: two threads turn dear from call 20 on
+    later, _ = drive(lambda n, call: 1.0 if n == 1 else (0.7 if call < 20 else 3.0))
+    assert later[2:9] == [2] * 7  # quiet: two threads
+    assert all(n == 1 for i, n in enumerate(later) if i >= 22 and i % 8 != 1)  # busy: one, but for probes
     one = ThreadGovernor(1)
     assert {one.next_threads() for _ in range(20)} == {1}
 

@@ -153,8 +153,9 @@ class ThreadGovernor:
     descheduled thread holds up every parallel launch of a step). Since results are identical
     for any thread count, the run may switch at any call: the second call and every
     :attr:`probe_every`-th after it run with the other count, and the cheaper of the two latest
-    per-step costs is kept until the next probe. Probing costs one slower call in
-    ``probe_every`` on a quiet machine.
+    per-step costs is kept until the next probe. Probes are short calls
+    (:attr:`probe_fraction` of one), and so are the first call and the first after a change,
+    so that a probe misread by noise costs little (``benchmarks/dem_threads.py``).
     """
 
     probe_every = 8
@@ -163,29 +164,52 @@ class ThreadGovernor:
     #: the speed of two, full-length probes every 8th call cost two threads about 11 %)
     probe_fraction = 0.125
 
+    #: each count's cost is the median of its latest readings (a single reading misread by
+    #: noise, e.g. a probe that ran while a competing process happened to sleep, decides nothing)
+    window = 3
+
     def __init__(self, threads: int):
         self.threads = int(threads)
         self.current = self.threads
         self.calls = 0
         self.probing = False
-        self.cost: dict[int, float] = {}
+        self.readings: dict[int, list[float]] = {}
+        self._confirm = False
+
+    @property
+    def cost(self) -> dict[int, float]:
+        """Per-step cost of each count read so far, s: the median of its latest readings."""
+        return {n: float(np.median(r)) for n, r in self.readings.items()}
 
     def next_threads(self) -> int:
-        """Thread count for the next kernel call (:attr:`probing` says whether it is a probe)."""
+        """Thread count for the next kernel call (:attr:`probing` says whether it is a short one).
+
+        Short calls: the first (the requested count), the probes, and the first call after a
+        change (a wrong change then costs a short call, not a whole one)."""
         self.probing = False
         if self.threads <= 1:
             return 1
         self.calls += 1
+        if self.calls == 1 or self._confirm:
+            self._confirm = False
+            self.probing = True
+            return self.current
         if self.calls % self.probe_every == 2:  # probe the count not in use (first on call 2)
             self.probing = True
             return 1 if self.current == self.threads else self.threads
         return self.current
 
     def record(self, threads: int, seconds_per_step: float) -> None:
-        """Cost of the call just made; after a probe, keep the cheaper count."""
-        self.cost[threads] = seconds_per_step
-        if len(self.cost) == 2:
-            self.current = min(self.cost, key=self.cost.get)
+        """Cost of the call just made; keep the count whose median cost is lower."""
+        r = self.readings.setdefault(threads, [])
+        r.append(seconds_per_step)
+        del r[:-self.window]
+        if len(self.readings) == 2:
+            cost = self.cost
+            best = min(cost, key=cost.get)
+            if best != self.current:
+                self._confirm = True
+            self.current = best
 
 
 @contextlib.contextmanager
