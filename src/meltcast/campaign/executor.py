@@ -93,6 +93,9 @@ class LocalExecutor:
         return
 
     def _run_pool(self, batch, tries, pending):
+        from meltcast.hugepages import enable_for_children
+
+        enable_for_children()  # the workers' DEM arrays on huge pages (before their server starts)
         pool = ProcessPoolExecutor(max_workers=min(self.workers, len(batch)), mp_context=_mp_context())
         futs = {pool.submit(fn, *args): (key, fn, args) for key, fn, args in batch}
         broken = False

@@ -81,8 +81,17 @@ def _run(fn, args) -> int:
         return 0
 
 
+#: commands that run DEM kernels: the ``meltcast`` command re-executes itself once for them with
+#: huge pages asked of malloc (:mod:`meltcast.hugepages`)
+DEM_COMMANDS = ("pack", "campaign", "calibrate")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``meltcast``."""
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] in DEM_COMMANDS:  # the command, not a caller's main([...])
+        from meltcast.hugepages import reexec
+
+        reexec(sys.argv[1:])
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
