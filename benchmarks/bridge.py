@@ -462,6 +462,10 @@ def _ladder_chart(table) -> None:
 
 
 def main() -> int:
+    from meltcast.hugepages import reexec
+
+    # huge pages for the DEM arrays, as the meltcast commands have (MELTCAST_HUGEPAGES=0: without)
+    reexec(sys.argv[1:], script=__file__)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="what", required=True)
     b = sub.add_parser("binary")

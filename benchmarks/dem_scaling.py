@@ -294,6 +294,10 @@ def print_tables(res):
 
 
 def main():
+    from meltcast.hugepages import reexec
+
+    # huge pages for the DEM arrays, as the meltcast commands have (MELTCAST_HUGEPAGES=0: without)
+    reexec(sys.argv[1:], script=__file__)
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
         what, args = sys.argv[2], sys.argv[3:]
         if what == "mono":

@@ -155,6 +155,10 @@ def _median(xs):
 
 
 def main():
+    from meltcast.hugepages import reexec
+
+    # huge pages for the DEM arrays, as the meltcast commands have (MELTCAST_HUGEPAGES=0: without)
+    reexec(sys.argv[1:], script=__file__)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="2000,10000")
     ap.add_argument("--layers", default="default,omp-active,omp-passive,workqueue,tbb")

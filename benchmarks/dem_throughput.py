@@ -142,6 +142,10 @@ def peer_run(kind, N, extra=None, clump=None, bi=False, L=None):
 
 
 def main():
+    from meltcast.hugepages import reexec
+
+    # huge pages for the DEM arrays, as the meltcast commands have (MELTCAST_HUGEPAGES=0: without)
+    reexec(sys.argv[1:], script=__file__)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", default="mono2000,mono10000,bi10000,clump2000")
     ap.add_argument("--no-peers", action="store_true")

@@ -14,7 +14,7 @@ a process starts, so this module
 - adds it to the environment of processes meltcast starts (:func:`enable_for_children`: the
   campaign's worker processes), and
 - lets the ``meltcast`` command re-execute itself once with it before any work, for the commands
-  that run DEM (:func:`reexec`).
+  that run DEM, and the DEM benchmark scripts likewise (:func:`reexec`).
 
 Measured (``benchmarks/dem_scaling.py --skip-poly``, with and without the tunable alternated,
 2026-12-19): one thread ran 1.54 and 1.63e6 particle-steps/s at N = 200,000 against 1.24 and
@@ -75,9 +75,11 @@ def enable_for_children() -> None:
         os.environ["GLIBC_TUNABLES"] = env["GLIBC_TUNABLES"]
 
 
-def reexec(argv) -> None:
-    """Replace this process by ``python -c 'meltcast.cli.main()' ARGV`` with the tunable set,
-    once (nothing when it is set already, not wanted, or this process is a re-execution)."""
+def reexec(argv, script: str | None = None) -> None:
+    """Replace this process, once, by itself with the tunable set: ``python -c
+    'meltcast.cli.main()' ARGV`` (the ``meltcast`` command), or ``python SCRIPT ARGV`` (the
+    benchmark scripts that run DEM in their own process). Nothing when the tunable is set
+    already, not :func:`wanted`, or this process is a re-execution."""
     env = environment()
     if env is None or os.environ.get(_MARK):
         return
@@ -85,7 +87,8 @@ def reexec(argv) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     code = "import sys; from meltcast.cli import main; sys.exit(main())"
+    head = [sys.executable, script] if script else [sys.executable, "-c", code]
     try:
-        os.execve(sys.executable, [sys.executable, "-c", code, *argv], env)
+        os.execve(sys.executable, [*head, *argv], env)
     except OSError:  # no interpreter to re-execute (an embedded Python): run without
         return
