@@ -419,13 +419,15 @@ def ladder_report() -> int:
               f"{r['dem_curvature']:+.4f} slope {r['dem_slope']:+.4f} | CPM same sizes curvature "
               f"{r['cpm_curvature']:+.4f} slope {r['cpm_slope']:+.4f} | {r['wall_s']:.0f} s a run")
     (RES / "bridge_ladder.json").write_text(json.dumps(table, indent=1))
-    default = [r for r in table if "-E" not in r["fidelity"]]  # the chart: the 50 MPa levels only
+    default = [r for r in table if "-E" not in r["fidelity"]]  # the line: the 50 MPa levels
     if len(default) >= 2:
-        _ladder_chart(default)
+        _ladder_chart(default, [r for r in table if "-E" in r["fidelity"]])
     return 0
 
 
-def _ladder_chart(table) -> None:
+def _ladder_chart(table, stiffer=()) -> None:
+    """The ladder at the default modulus as lines; levels run with another modulus (``stiffer``,
+    e.g. c = 0.5 at 500 MPa, where 50 MPa failed the overlap guard) as open markers."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -442,6 +444,10 @@ def _ladder_chart(table) -> None:
                                 (axs[1], "slope", "slope  Phi(G-9) - Phi(G-1)", meas[2] - meas[0], t[2] - t[0])):
         ax.plot(c, [r[f"dem_{key}"] for r in table], "o-", label="DEM pour (spheres, no adhesion)")
         ax.plot(c, [r[f"cpm_{key}"] for r in table], "s--", label="CPM at the same compressed sizes")
+        for r in stiffer:
+            e = r["fidelity"].split("-E")[1]
+            ax.plot([r["c"]], [r[f"dem_{key}"]], "o", mfc="none", color="C0", ms=9, label=f"DEM, E = {e} Pa")
+            ax.plot([r["c"]], [r[f"cpm_{key}"]], "s", color="C1")  # the CPM knows no modulus
         ax.plot([1.0], [tr], "D", color="C1", label="CPM at the true sizes (c = 1)")
         ax.axhline(m, color="k", lw=1, ls=":", label="measured (tapped)")
         ax.set_xlabel("size exponent c (S-3/S-1 ratio 42^c)")
@@ -451,6 +457,9 @@ def _ladder_chart(table) -> None:
     for i, (name, col) in enumerate(zip(("G-1", "G-5", "G-9"), ("C0", "C3", "C2"))):
         axs[2].plot(c, [r["dem"][i] for r in table], "o-", color=col, label=f"{name} DEM")
         axs[2].plot(c, [r["cpm"][i] for r in table], "s--", color=col, alpha=0.6, label=f"{name} CPM")
+        for r in stiffer:
+            axs[2].plot([r["c"]], [r["dem"][i]], "o", mfc="none", color=col, ms=9)
+            axs[2].plot([r["c"]], [r["cpm"][i]], "s", color=col, alpha=0.6)
     axs[2].set_xlabel("size exponent c")
     axs[2].set_ylabel("phi (core)")
     axs[2].legend(fontsize=7, ncol=2)
