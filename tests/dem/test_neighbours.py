@@ -133,3 +133,26 @@ def test_springs_carry_over_for_pairs_that_persist():
     np.testing.assert_array_equal(s3, s2)
     np.testing.assert_array_equal(n3, n2)
     np.testing.assert_array_equal(h3, h2)
+
+
+@pytest.mark.parametrize("k", [1, 3, 64])
+def test_chunks_without_room_search_again_and_find_every_pair(k):
+    """The parallel search over chunks of spheres: a chunk with too little room (no old list to
+    size it from, ``expect`` 0) is searched again; the pairs found are the brute-force set
+    whatever the number of chunks."""
+    from meltcast.dem import neighbours as Nb
+
+    rng = np.random.default_rng(4)
+    n = 400
+    L = np.array([4.0, 4.0, 4.0])
+    per = np.array([1.0, 1.0, 0.0])
+    spos = rng.uniform(0, 4.0, (n, 3))
+    srad = rng.uniform(0.15, 0.3, n)
+    sbody = np.arange(n)
+    skin = 0.1
+    g = Nb._grid(spos, srad, sbody, skin, L, per)
+    own, prt, m = Nb._search_chunks(spos, srad, sbody, skin, L, per, g, 0, k)
+    got = list(zip(own[:m].tolist(), prt[:m].tolist()))
+    want = brute_pairs(spos, srad, sbody, L, per, skin)
+    assert len(got) == len(set(got)) == len(want) > 64 * 3  # k = 1, 3: more than the first room allowed
+    assert set(got) == want

@@ -18,8 +18,9 @@ of half-width ``r_i + r_max(level) + skin`` around it (2-3 cells per axis), so a
 levels is found once, by its smaller sphere, and a coarse sphere never scans the fine grid. A
 pair found from the fine side is then filed under the coarse sphere (its owner), so the list is
 the same as a plain search would give. The candidates of a cell are read from copies of the
-positions, radii and bodies in cell order (contiguous in memory). The whole build is serial and
-visits spheres in index order: the list does not depend on the number of threads.
+positions, radii and bodies in cell order (contiguous in memory). The search sweep runs over
+chunks of consecutive spheres in parallel (the rest of the build is serial), and every row of the
+list is then sorted: the list does not depend on the number of threads.
 """
 
 from __future__ import annotations
@@ -27,7 +28,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
+
+#: The search sweep runs in (at most) this many chunks of consecutive spheres, in parallel; many,
+#: because inside a run the engine hands parallel loops to threads in blocks of 32 or more
+#: iterations (:data:`meltcast.dem.kernels.PAR_CHUNK_MIN`).
+SEARCH_CHUNKS = 2048
 
 #: Radius ratio between the levels of the grid (2: Ogarko & Luding's choice, as in
 #: :func:`meltcast.dem.insert.insert_random`).
@@ -193,18 +199,16 @@ def _grid(spos, srad, sbody, skin, L, per):
 
 @njit(cache=True)
 def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart, order,
-            cpos, crad, cbody, cap):
-    """The search sweep: every pair once as ``(owner, partner)``, in a buffer of ``cap`` rows
-    grown by doubling. Spheres are visited in index order, so the buffer is the same on every
-    run. Returns ``(owner, partner, n_pairs)``."""
-    ns = srad.size
+            cpos, crad, cbody, i0, i1, own, prt, off, cap):
+    """The search sweep over spheres ``i0 <= i < i1``: every pair once as ``(owner, partner)``,
+    written to ``own[off:off + cap]`` and ``prt[off:off + cap]`` in the order found. Returns the
+    number of pairs found, which may exceed ``cap`` (then only the first ``cap`` are written, and
+    the caller searches again with room for all)."""
     n_lev = rlev.size
     lo_c = np.empty(3, np.int64)
     hi_c = np.empty(3, np.int64)
-    own = np.empty(cap, np.int64)
-    prt = np.empty(cap, np.int64)
     n = 0
-    for i in range(ns):
+    for i in range(i0, i1):
         ri = srad[i]
         bi = sbody[i]
         li = lev[i]
@@ -240,20 +244,64 @@ def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, co
                             dz = _min_image(xi2 - cpos[q, 2], L[2], per[2])
                             cut = ri + rj + skin
                             if dx * dx + dy * dy + dz * dz < cut * cut:
-                                if n == own.size:
-                                    own2 = np.empty(2 * n, np.int64)
-                                    prt2 = np.empty(2 * n, np.int64)
-                                    own2[:n] = own
-                                    prt2[:n] = prt
-                                    own = own2
-                                    prt = prt2
-                                if same:
-                                    own[n] = i
-                                    prt[n] = j
-                                else:
-                                    own[n] = j
-                                    prt[n] = i
+                                if n < cap:
+                                    if same:
+                                        own[off + n] = i
+                                        prt[off + n] = j
+                                    else:
+                                        own[off + n] = j
+                                        prt[off + n] = i
                                 n += 1
+    return n
+
+@njit(cache=True, parallel=True)
+def _search_parallel(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart, order,
+                     cpos, crad, cbody, bounds, offs, caps, own, prt, counts):
+    """:func:`_search` over the chunks ``bounds[c] <= i < bounds[c + 1]`` in parallel, chunk ``c``
+    into its own slice ``offs[c]`` of ``caps[c]`` rows; ``counts[c]``: the pairs it found."""
+    for c in prange(bounds.size - 1):
+        counts[c] = _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart,
+                            order, cpos, crad, cbody, bounds[c], bounds[c + 1], own, prt, offs[c], caps[c])
+
+
+@njit(cache=True)
+def _search_chunks(spos, srad, sbody, skin, L, per, g, expect, k):
+    """Every pair once as ``(owner, partner, n)``, found by :func:`_search_parallel` over ``k``
+    chunks of consecutive spheres, each with room for 3 times its share of the ``expect`` pairs
+    (a chunk that found more is searched again with room for all it found), then gathered in
+    chunk order. Which pairs are found does not depend on ``k`` or the thread count (the order
+    does, and :func:`build_neighbours` sorts every row)."""
+    lev, xw, lo, rlev, ncell, hcell, coff, cstart, order, cpos, crad, cbody = g
+    ns = srad.size
+    k = min(k, ns)
+    bounds = np.empty(k + 1, np.int64)
+    for c in range(k + 1):
+        bounds[c] = (ns * c) // k
+    caps = np.empty(k, np.int64)
+    for c in range(k):
+        caps[c] = 3 * (expect * (bounds[c + 1] - bounds[c])) // ns + 64
+    counts = np.zeros(k, np.int64)
+    while True:
+        offs = np.zeros(k, np.int64)
+        for c in range(1, k):
+            offs[c] = offs[c - 1] + caps[c - 1]
+        own = np.empty(offs[k - 1] + caps[k - 1], np.int64)
+        prt = np.empty(own.size, np.int64)
+        _search_parallel(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart, order,
+                         cpos, crad, cbody, bounds, offs, caps, own, prt, counts)
+        short = False
+        for c in range(k):
+            if counts[c] > caps[c]:
+                short = True
+                caps[c] = counts[c]
+        if not short:
+            break
+    n = 0
+    for c in range(k):
+        for q in range(offs[c], offs[c] + counts[c]):
+            own[n] = own[q]
+            prt[n] = prt[q]
+            n += 1
     return own, prt, n
 
 
@@ -285,9 +333,9 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     hist : (n_pairs, 3) float
         Tangential springs, m.
 
-    Method: the multi-level grid of the module docstring; one search sweep collects the pairs
-    as (owner, partner) (its buffer sized from the old list), a counting sort by owner makes the
-    CSR, then each row is sorted and merged with the old row.
+    Method: the multi-level grid of the module docstring; the search sweep collects the pairs
+    as (owner, partner), over chunks of spheres in parallel (buffers sized from the old list), a
+    counting sort by owner makes the CSR, then each row is sorted and merged with the old row.
     """
     ns = srad.size
     if ns == 0:
@@ -296,8 +344,9 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     L = np.array([p.lx, p.ly, p.lz])
     per = np.array([p.per_x, p.per_y, p.per_z])
     lev, xw, lo, rlev, ncell, hcell, coff, cstart, order, cpos, crad, cbody = _grid(spos, srad, sbody, skin, L, per)
-    own, prt, n = _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart,
-                          order, cpos, crad, cbody, old_nbr.size + old_nbr.size // 4 + ns + 16)
+    own, prt, n = _search_chunks(spos, srad, sbody, skin, L, per,
+                                 (lev, xw, lo, rlev, ncell, hcell, coff, cstart, order, cpos, crad, cbody),
+                                 old_nbr.size + old_nbr.size // 4 + ns + 16, SEARCH_CHUNKS)
     # CSR by owner (counting sort: stable, so a row keeps the order pairs were found in)
     start, perm = counting_sort(own, n, ns)
     nbr = np.empty(n, np.int64)
