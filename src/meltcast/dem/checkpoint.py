@@ -268,7 +268,8 @@ class Checkpointer:
     def write(self, sim, *, stage: dict, history: list, rng_state: dict, done: bool) -> None:
         """Write the run's state now (atomically; see :func:`write_checkpoint`)."""
         header = {"format": FORMAT, "format_version": FORMAT_VERSION, "code": code_identity(),
-                  "lineage": self.lineage, "settings": self.identity, "stage": stage, "history": history, "rng": rng_state,
+                  "lineage": self.lineage, "settings": self.identity, "stage": stage, "history": history,
+                  "rng": rng_state,
                   "done": bool(done), "steps": int(sim.steps), "t": float(sim.t),
                   "written": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         write_checkpoint(self.path, header, sim.state_arrays())

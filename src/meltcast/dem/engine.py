@@ -152,8 +152,8 @@ class ThreadGovernor:
     run 1.4x one thread on a quiet machine but fall to 0.4-0.5x beside one busy process (a
     descheduled thread holds up every parallel launch of a step). Since results are identical
     for any thread count, the run may switch at any call: the second call and every
-    :attr:`probe_every`-th after it run with the other count, and the cheaper of the two latest
-    per-step costs is kept until the next probe. Probes are short calls
+    :attr:`probe_every`-th after it run with the other count, and the count with the lower
+    per-step cost (the median of its latest :attr:`window` readings) is kept. Probes are short calls
     (:attr:`probe_fraction` of one), and so are the first call and the first after a change,
     so that a probe misread by noise costs little (``benchmarks/dem_threads.py``).
     """

@@ -254,6 +254,7 @@ def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, co
                                 n += 1
     return n
 
+
 @njit(cache=True, parallel=True)
 def _search_parallel(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, coff, cstart, order,
                      cpos, crad, cbody, bounds, offs, caps, own, prt, counts):
