@@ -514,6 +514,8 @@ def main() -> int:
     if a.what == "ladder":
         if a.report:
             return ladder_report()
+        if a.resume_any_code and not a.checkpoint_dir:
+            sys.exit("bridge.py: --resume-any-code resumes the checkpoints of a --checkpoint-dir DIR; none was given")
         blends = None if a.blends is None else [[float(v) for v in b.split(":")] for b in a.blends.split(",")]
         return ladder([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")], a.workers,
                       a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code)

@@ -219,6 +219,18 @@ def test_other_code_resumes_when_asked_and_records_the_lineage(tmp_path, monkeyp
     assert [c["version"] for c in header["lineage"]] == [first["version"], "9.9"]
 
 
+def test_resume_any_code_without_a_checkpoint_is_refused(tmp_path, capsys):
+    """The flag alone would do nothing: a one-line error (exit 2) before any run."""
+    assert main(["pack", "--mono", "1", "--n-particles", "50", "--resume-any-code"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--checkpoint" in err
+    ds = tmp_path / "rows.csv"
+    assert main(["campaign", "--dataset", str(ds), "--fidelity", "smoke", "--n-space", "1",
+                 "--resume-any-code"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--checkpoint-dir" in err and not ds.exists()
+
+
 def _truncated(path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])

@@ -103,6 +103,8 @@ def _run_campaign(a) -> int:
     if a.fidelity not in FIDELITIES:
         raise MeltcastError(f"unknown fidelity {a.fidelity!r}; expected one of {', '.join(FIDELITIES)}")
     fid = FIDELITIES[a.fidelity]
+    if a.resume_any_code and not a.checkpoint_dir:
+        raise MeltcastError("--resume-any-code resumes the checkpoints of a --checkpoint-dir DIR; none was given")
     from meltcast.cli.common import _materials
 
     mat = _materials(a)

@@ -56,6 +56,8 @@ def _run_pack(a) -> int:
 
     if a.save:
         check_save_path(a.save)  # refuse before a possibly long run, not after it
+    if a.resume_any_code and not a.checkpoint:
+        raise MeltcastError("--resume-any-code resumes a --checkpoint FILE; none was given")
     blend, density, gamma, notes = a.blend, None, a.surface_energy, []
     if a.materials is not None:
         from meltcast.materials import Blend
