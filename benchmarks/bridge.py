@@ -404,22 +404,34 @@ def ladder_report() -> int:
             rr = [r for r in rows if r["fidelity"] == fid and all(abs(r[k] - v) < 1e-6
                                                                   for k, v in zip(("S-3", "S-2", "S-1"), b))]
             per.append(rr)
-        if not all(per):
-            continue
-        d = [float(np.mean([r["phi_core"] for r in rr])) for rr in per]
-        c = [float(np.mean([r["cpm_reduced"] for r in rr])) for rr in per]
-        t = [float(np.mean([r["phi_m"] for r in rr])) for rr in per]
-        table.append({"c": _level(fid), "fidelity": fid, "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
-                      "transferred": t, "dem_curvature": d[1] - (d[0] + d[2]) / 2, "dem_slope": d[2] - d[0],
-                      "cpm_curvature": c[1] - (c[0] + c[2]) / 2, "cpm_slope": c[2] - c[0],
-                      "wall_s": float(np.mean([r["wall_s"] for rr in per for r in rr])),
-                      "n_particles": int(per[0][0]["n_particles"])})
-        r = table[-1]
-        print(f"c {r['c']:.2f} (N {r['n_particles']}, seeds {r['n_seeds']}): DEM {np.round(d, 4)} curvature "
-              f"{r['dem_curvature']:+.4f} slope {r['dem_slope']:+.4f} | CPM same sizes curvature "
-              f"{r['cpm_curvature']:+.4f} slope {r['cpm_slope']:+.4f} | {r['wall_s']:.0f} s a run")
+        if not per[1] or not (per[0] or per[2]):
+            continue  # nothing to compare with G-5 yet
+        mean = lambda rr, k: float(np.mean([r[k] for r in rr])) if rr else None  # noqa: E731
+        d = [mean(rr, "phi_core") for rr in per]
+        c = [mean(rr, "cpm_reduced") for rr in per]
+        t = [mean(rr, "phi_m") for rr in per]
+        whole = all(per)  # curvature and slope need all three; a level still running has G-5 and one more
+        row = {"c": _level(fid), "fidelity": fid, "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
+               "transferred": t, "complete": whole,
+               "dem_curvature": d[1] - (d[0] + d[2]) / 2 if whole else None,
+               "dem_slope": d[2] - d[0] if whole else None,
+               "cpm_curvature": c[1] - (c[0] + c[2]) / 2 if whole else None,
+               "cpm_slope": c[2] - c[0] if whole else None,
+               # G-5 over G-9 (measured +0.031): the half of the peak a level without G-1 already shows
+               "dem_g5_minus_g9": d[1] - d[2] if per[2] else None,
+               "cpm_g5_minus_g9": c[1] - c[2] if per[2] else None,
+               "wall_s": float(np.mean([r["wall_s"] for rr in per for r in rr])),
+               "n_particles": int(per[1][0]["n_particles"])}
+        table.append(row)
+        r = row
+        fmt = lambda v: "  n/a  " if v is None else f"{v:+.4f}"  # noqa: E731
+        print(f"c {r['c']:.2f} {fid} (N {r['n_particles']}, seeds {r['n_seeds']}): DEM "
+              f"{[None if v is None else round(v, 4) for v in d]} curvature {fmt(r['dem_curvature'])} slope "
+              f"{fmt(r['dem_slope'])} G-5 - G-9 {fmt(r['dem_g5_minus_g9'])} | CPM same sizes curvature "
+              f"{fmt(r['cpm_curvature'])} slope {fmt(r['cpm_slope'])} G-5 - G-9 {fmt(r['cpm_g5_minus_g9'])} | "
+              f"{r['wall_s']:.0f} s a run")
     (RES / "bridge_ladder.json").write_text(json.dumps(table, indent=1))
-    default = [r for r in table if "-E" not in r["fidelity"]]  # the line: the 50 MPa levels
+    default = [r for r in table if "-E" not in r["fidelity"] and r["complete"]]  # the line: the 50 MPa levels
     if len(default) >= 2:
         _ladder_chart(default, [r for r in table if "-E" in r["fidelity"]])
     return 0
@@ -438,13 +450,16 @@ def _ladder_chart(table, stiffer=()) -> None:
     t = CPMModel().predict(np.array(LINE))
     meas = [MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]]
     c = [r["c"] for r in table]
-    fig, axs = plt.subplots(1, 3, figsize=(14, 4.2))
+    fig, axs = plt.subplots(1, 4, figsize=(18, 4.2))
     for ax, key, lab, m, tr in ((axs[0], "curvature", "curvature  Phi(G-5) - mean(G-1, G-9)",
                                  meas[1] - (meas[0] + meas[2]) / 2, t[1] - (t[0] + t[2]) / 2),
-                                (axs[1], "slope", "slope  Phi(G-9) - Phi(G-1)", meas[2] - meas[0], t[2] - t[0])):
+                                (axs[1], "slope", "slope  Phi(G-9) - Phi(G-1)", meas[2] - meas[0], t[2] - t[0]),
+                                (axs[3], "g5_minus_g9", "Phi(G-5) - Phi(G-9)", meas[1] - meas[2], t[1] - t[2])):
         ax.plot(c, [r[f"dem_{key}"] for r in table], "o-", label="DEM pour (spheres, no adhesion)")
         ax.plot(c, [r[f"cpm_{key}"] for r in table], "s--", label="CPM at the same compressed sizes")
         for r in stiffer:
+            if r[f"dem_{key}"] is None:  # a level still running (G-1 missing)
+                continue
             e = r["fidelity"].split("-E")[1]
             ax.plot([r["c"]], [r[f"dem_{key}"]], "o", mfc="none", color="C0", ms=9, label=f"DEM, E = {e} Pa")
             ax.plot([r["c"]], [r[f"cpm_{key}"]], "s", color="C1")  # the CPM knows no modulus
@@ -458,6 +473,8 @@ def _ladder_chart(table, stiffer=()) -> None:
         axs[2].plot(c, [r["dem"][i] for r in table], "o-", color=col, label=f"{name} DEM")
         axs[2].plot(c, [r["cpm"][i] for r in table], "s--", color=col, alpha=0.6, label=f"{name} CPM")
         for r in stiffer:
+            if r["dem"][i] is None:
+                continue
             axs[2].plot([r["c"]], [r["dem"][i]], "o", mfc="none", color=col, ms=9)
             axs[2].plot([r["c"]], [r["cpm"][i]], "s", color=col, alpha=0.6)
     axs[2].set_xlabel("size exponent c")
