@@ -43,6 +43,32 @@ def _per_blend_seconds(model, n=10_000):
 
 
 
+def _ladder_schemes() -> dict:
+    """The ladder of size compressions (``benchmarks/bridge.py ladder``, no adhesion, the campaign
+    transfer ``CPM(true) + [DEM(c) - CPM(c)]``) as schemes: per complete level, the wall time of a
+    run, the mean |error| of its transferred Phi_m against the most faithful complete level on
+    G-1, G-5, G-9, and against the measurements the leave-one-out RMS of the simplest calibration
+    (one offset fitted on two blends, the third predicted)."""
+    path = RES / "bridge_ladder.json"
+    levels = [r for r in (json.loads(path.read_text()) if path.exists() else [])
+              if r.get("complete", True)]  # a stiffer contact (-E...) is its own level, as faithful in size
+    if not levels:
+        return {}
+    top = max(levels, key=lambda r: r["c"])
+    ref = np.array(top["transferred"])
+    ym = np.array([MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]])
+    out = []
+    for r in sorted(levels, key=lambda r: r["c"]):
+        t = np.array(r["transferred"])
+        res = ym - t
+        loo = [float(res[i] - np.mean(np.delete(res, i))) for i in range(3)]  # measured - predicted
+        out.append({"c": r["c"], "fidelity": r["fidelity"], "n_particles": r["n_particles"], "wall_s": r["wall_s"],
+                    "transferred": t.tolist(), "mae_vs_reference": float(np.mean(np.abs(t - ref))),
+                    "rmse_vs_measured": float(np.sqrt(np.mean(res**2))), "loo_errors": loo,
+                    "loo_rmse": float(np.sqrt(np.mean(np.square(loo))))})
+    return {"reference_c": top["c"], "levels": out}
+
+
 def main() -> int:
     import matplotlib
 
@@ -85,6 +111,8 @@ def main() -> int:
         frows = [r for r in fid if r["level"] == "fine"]
         out["fine_wall_s"] = float(np.mean([r["wall_s"] for r in frows]))
     out["vs_fine_dem"] = pts_a
+    ladder = _ladder_schemes()
+    out["ladder"] = ladder
 
     # (b) against measurements, leave-one-out where calibrated
     Xm = np.array([Blend.parse(b).mass_fractions for b in MEASURED])
@@ -168,10 +196,19 @@ def main() -> int:
 
     fid_err = float(np.mean([e for n, _, e in pts_a if n == "DEM campaign"])) if pts_a else 0.0
     out["campaign_fidelity_error"] = fid_err
-    for ax, pts, title in ((axs[0], pts_a, f"error against the most faithful DEM run (fine), {'/'.join(blends3)}"),
-                           (axs[1], pts_b, "RMS error against measured Phi_m (G-1, G-5, G-9)")):
+    lad_a = [(f"DEM ladder c = {r['c']:g} vs c = {ladder['reference_c']:g}", r["wall_s"], r["mae_vs_reference"])
+             for r in ladder.get("levels", []) if r["c"] != ladder.get("reference_c")]
+    lad_b = [(f"DEM ladder c = {r['c']:g} (no adhesion; offset, LOO)", r["wall_s"], r["loo_rmse"])
+             for r in ladder.get("levels", [])]
+    for ax, pts, extra, title in (
+            (axs[0], pts_a, lad_a, f"error against the most faithful DEM run: level 'fine' ({'/'.join(blends3)}); "
+                                   "ladder: its top level (G-1/G-5/G-9)"),
+            (axs[1], pts_b, lad_b, "RMS error against measured Phi_m (G-1, G-5, G-9)")):
         for i, (name, c, e) in enumerate(pts):
             ax.scatter(c, max(e, 1e-5), color=f"C{i % 10}", s=40, label=name)
+        for i, (name, c, e) in enumerate(extra):  # the ladder: open squares, darkening with c
+            ax.scatter(c, max(e, 1e-5), marker="s", facecolors="none", s=55,
+                       edgecolors=plt.cm.Greys(0.45 + 0.5 * i / max(len(extra) - 1, 1)), label=name)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("seconds per blend (1 core)")
@@ -214,7 +251,7 @@ def main() -> int:
     fig.tight_layout()
     fig.savefig(FIGS / "phi_stability.png", dpi=120)
     print(json.dumps({k: out[k] for k in ("seconds_per_blend", "gp_blends_per_s", "vs_fine_dem", "vs_measured",
-                                          "learning_curve", "extrapolation")}, indent=1))
+                                          "ladder", "learning_curve", "extrapolation")}, indent=1))
     for k, v in nine.items():
         print(k, v["form"], "ranking", v["ranking"])
         for r in v["rows"]:
