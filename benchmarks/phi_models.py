@@ -75,6 +75,7 @@ def main() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from meltcast.study.uncertainty import FIDELITY_ERROR
     from meltcast.models.calibration import CalibratedModel
     from meltcast.campaign import Dataset
     from meltcast.resources import shipped_path
@@ -181,7 +182,7 @@ def main() -> int:
     lo = relative_viscosity(ws, np.full_like(ws, p5 - s5), np.full_like(ws, 10.0))
     hi = relative_viscosity(ws, np.full_like(ws, p5 + s5), np.full_like(ws, 10.0))
     mid = relative_viscosity(ws, np.full_like(ws, p5), np.full_like(ws, 10.0))
-    fe = 0.015  # the campaign level's error against the fine level (fidelity.json), rounded
+    fe = FIDELITY_ERROR["campaign"]  # the campaign level's error against the fine level (fidelity.json)
     ws2 = np.linspace(0.5, p5 - fe - 0.002, 60)
     lo2 = relative_viscosity(ws2, np.full_like(ws2, p5 - fe), np.full_like(ws2, 10.0))
     hi2 = relative_viscosity(ws2, np.full_like(ws2, p5 + fe), np.full_like(ws2, 10.0))
@@ -201,8 +202,8 @@ def main() -> int:
     lad_b = [(f"DEM ladder c = {r['c']:g} (no adhesion; offset, LOO)", r["wall_s"], r["loo_rmse"])
              for r in ladder.get("levels", [])]
     for ax, pts, extra, title in (
-            (axs[0], pts_a, lad_a, f"error against the most faithful DEM run: level 'fine' ({'/'.join(blends3)}); "
-                                   "ladder: its top level (G-1/G-5/G-9)"),
+            (axs[0], pts_a, lad_a, f"|error| against the most faithful run: 'fine' (c = 0.35), ladder: c = "
+                                   f"{ladder.get('reference_c', float('nan')):g}; {'/'.join(blends3)}"),
             (axs[1], pts_b, lad_b, "RMS error against measured Phi_m (G-1, G-5, G-9)")):
         for i, (name, c, e) in enumerate(pts):
             ax.scatter(c, max(e, 1e-5), color=f"C{i % 10}", s=40, label=name)

@@ -95,7 +95,9 @@ class Fidelity:
 FIDELITIES = {
     "coarse": Fidelity("coarse", size_exponent=0.15, n_particles=1500),
     "campaign": Fidelity("campaign"),
-    "fine": Fidelity("fine", size_exponent=0.35, n_particles=6000),
+    # 50 MPa: at the default 5 MPa a coarse sphere landing on fines at c = 0.35 sank past the
+    # overlap guard on G-9 (30 % fines), at any time step (docs/validation.md, "Campaign fidelity")
+    "fine": Fidelity("fine", size_exponent=0.35, n_particles=6000, youngs_modulus=5e7),
     "campaign-clumps": Fidelity("campaign-clumps", shape="classes"),
     # adhesion at HMX's estimated surface energy, each sphere at its true Bond number (capped
     # where a soft scaled contact cannot hold it; see meltcast.dem.pack.adhesion)

@@ -11,7 +11,7 @@ after ``+-``. Its parts are independent and combine in quadrature:
   prediction over the posterior of the DEM parameters plus the model discrepancy
   (:mod:`meltcast.models.bridge`); the calibration has absorbed the level error;
 - for an uncalibrated DEM surrogate, the **DEM fidelity error** of the level its campaign ran at
-  (:data:`FIDELITY_ERROR`): size-compressed campaign scenes sit about 0.015 below less
+  (:data:`FIDELITY_ERROR`): size-compressed campaign scenes sit about 0.016 below less
   compressed, finer DEM (``benchmarks/results/fidelity.json``, README "Which fidelity, and its
   error bar"). That figure is a systematic offset between levels, taken here as one standard
   deviation. A calibration to measurements absorbs such a level error, so a calibrated model
@@ -39,11 +39,12 @@ import numpy as np
 __all__ = ["FIDELITY_ERROR", "REGION_TOLERANCE", "total_uncertainty", "uncertainty_covers", "region_note",
            "hull_distance"]
 
-#: DEM fidelity error (one std, Phi_m) of a campaign level against finer DEM: mean over G-1 and
-#: G-5 of (fine - level) from ``benchmarks/fidelity.py`` (benchmarks/results/fidelity.json:
-#: campaign 0.0155 and 0.0141, coarse 0.0137 and 0.0196), rounded as the README gives them.
-#: Levels not listed (fine, campaign-clumps) have no finer reference: their error is unknown.
-FIDELITY_ERROR = {"campaign": 0.015, "coarse": 0.017}
+#: DEM fidelity error (one std, Phi_m) of a campaign level against finer DEM: mean over G-1, G-5
+#: and G-9 of (fine - level) from ``benchmarks/fidelity.py`` (benchmarks/results/fidelity.json, the
+#: fine level at 50 MPa: campaign 0.0108, 0.0127, 0.0246; coarse 0.0090, 0.0181, 0.0339), rounded
+#: as the README gives them. Levels not listed (fine, campaign-clumps) have no finer reference:
+#: their error is unknown.
+FIDELITY_ERROR = {"campaign": 0.016, "coarse": 0.020}
 #: Distance (max over classes, mass fraction) beyond which a blend is outside a validated region.
 REGION_TOLERANCE = 0.01
 
