@@ -388,6 +388,41 @@ def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None,
     return ladder_report()
 
 
+def ladder_peek(levels, seeds, youngs_modulus, checkpoint_dir, blends=None) -> int:
+    """The ladder's runs still in progress, measured from their checkpoints without stepping
+    (``pack --peek``): provisional rows, printed and appended to ``bridge_ladder_peek.jsonl``
+    (never to the ladder's dataset), with the simulated time and the stop rule's last reading."""
+    from meltcast.campaign.runs import checkpoint_path, run_blend
+
+    todo = [np.array(b) for b in LINE if blends is None or any(np.allclose(b, x) for x in blends)]
+    out = RES / "bridge_ladder_peek.jsonl"
+    found = 0
+    for c in levels:
+        fid = ladder_fidelity(c, youngs_modulus)
+        for b in todo:
+            for s in seeds:
+                path = checkpoint_path(checkpoint_dir, b, fid.name, s)
+                if not path.exists():
+                    continue
+                row = run_blend(b, fid, s, threads=1, checkpoint=str(path), peek=True)
+                pk = row["peek"]
+                row = {k: row[k] for k in ("S-3", "S-2", "S-1", "fidelity", "seed", "phi_core", "phi_bulk",
+                                           "cpm_reduced", "cpm_true", "phi_m", "n_particles", "n_steps")}
+                row.update(peek=pk, read_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+                with open(out, "a") as f:
+                    f.write(json.dumps(row) + "\n")
+                found += 1
+                last = pk.get("last_reading") or {}
+                print(f"{fid.name} {b.tolist()} seed {s}: phi_core {row['phi_core']:.4f} (transferred "
+                      f"{row['phi_m']:.4f}; CPM same sizes {row['cpm_reduced']:.4f}) at t = {pk['t']:.3f} s, "
+                      f"{'finished' if pk['finished'] else 'unfinished'}, last ke_ratio "
+                      f"{last.get('ke_ratio', float('nan')):.2g}")
+    if not found:
+        print(f"bridge.py: no checkpoint of these runs in {checkpoint_dir}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def ladder_report() -> int:
     from meltcast.campaign.dataset import Dataset
 
@@ -513,6 +548,8 @@ def main() -> int:
     lad.add_argument("--blends", default=None, help="only these of G-1, G-5, G-9, e.g. '0.6:0.1:0.3'")
     lad.add_argument("--checkpoint-dir", type=Path, default=None,
                      help="keep each run's state here (a killed run resumes where it was)")
+    lad.add_argument("--peek", action="store_true",
+                     help="measure the runs in --checkpoint-dir as they stand (provisional; nothing is stepped)")
     lad.add_argument("--resume-any-code", action="store_true",
                      help="resume checkpoints that other DEM sources wrote (the rows' version lists the codes)")
     r = sub.add_parser("report")
@@ -534,6 +571,11 @@ def main() -> int:
         if a.resume_any_code and not a.checkpoint_dir:
             sys.exit("bridge.py: --resume-any-code resumes the checkpoints of a --checkpoint-dir DIR; none was given")
         blends = None if a.blends is None else [[float(v) for v in b.split(":")] for b in a.blends.split(",")]
+        if a.peek:
+            if not a.checkpoint_dir:
+                sys.exit("bridge.py: --peek reads the checkpoints of a --checkpoint-dir DIR; none was given")
+            return ladder_peek([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")],
+                               a.youngs_modulus, a.checkpoint_dir, blends)
         return ladder([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")], a.workers,
                       a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code)
     return report(a.runs)

@@ -2,6 +2,7 @@
 exactly; checkpoints of other settings, other code or damaged files are refused in one line."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -229,6 +230,41 @@ def test_resume_any_code_without_a_checkpoint_is_refused(tmp_path, capsys):
                  "--resume-any-code"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--checkpoint-dir" in err and not ds.exists()
+
+
+def test_peek_measures_a_running_checkpoint_without_touching_it(tmp_path, monkeypatch, plain, capsys):
+    """pack(peek=True): the state a checkpoint holds now, measured, not stepped, not written; the
+    run then resumes to the uninterrupted result, and a finished run's peek is its result."""
+    ref = _plain(plain, "pour", POUR)
+    ck = tmp_path / "ck.npz"
+    with monkeypatch.context() as m:
+        _kill_after_write(m, lambda st, sim: sim.steps > 5000)
+        with pytest.raises(_Killed):
+            pack(checkpoint=ck, checkpoint_every=0, **POUR)
+    before = ck.read_bytes()
+    header, arrays = C.read_checkpoint(ck)
+    p = pack(checkpoint=ck, peek=True, **POUR)
+    assert ck.read_bytes() == before  # nothing written
+    info = p.settings["peek"]
+    assert not info["finished"] and info["steps"] == header["steps"] == p.n_steps
+    assert info["last_reading"] == header["history"][-1]
+    np.testing.assert_array_equal(p.positions, arrays["pos"])  # the stored state, not stepped
+    assert math.isfinite(p.phi_core) and p.phi_core != ref["phi_core"]  # an unsettled bed
+    r = pack(checkpoint=ck, checkpoint_every=0, **POUR)  # the peek did not disturb the run
+    assert _result(r) == ref
+    done = pack(checkpoint=ck, peek=True, **POUR)
+    assert done.settings["peek"]["finished"] and done.phi_core == ref["phi_core"]
+    # the command line: a provisional figure is said so in one line; no checkpoint, no peek
+    assert main(["pack", "--mono", "1", "--n-particles", "300", "--lateral", "6", "--seed", "2",
+                 "--checkpoint", str(ck), "--peek", "--json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["settings"]["peek"]["finished"] and "peek at checkpoint" in out.err
+    assert main(["pack", "--mono", "1", "--n-particles", "300", "--peek"]) == 2
+    assert "--checkpoint" in capsys.readouterr().err
+    assert main(["pack", "--mono", "1", "--n-particles", "300", "--checkpoint", str(tmp_path / "none.npz"),
+                 "--peek"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "nothing to peek at" in err and not (tmp_path / "none.npz").exists()
 
 
 def _truncated(path):

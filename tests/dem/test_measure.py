@@ -421,3 +421,23 @@ def test_measure_packing_without_a_core_says_why(kind, size, what):
     assert m.warning.startswith("no core region: ") and what in m.warning
     assert "2 x margin (2 x 2 largest diameters = 4 mm)" in m.warning and "phi_bulk" in m.warning
     assert "\n" not in m.warning
+
+
+def test_a_sphere_in_flight_is_not_the_free_surface():
+    """A sphere thrown high above a bed (or a spray of them, apart) does not lift z_surf and
+    empty the core; a sphere resting on the bed does (it touches one below)."""
+    from meltcast.dem.engine import Container
+    from meltcast.dem.measure import measure_packing
+
+    pos, rad = _lattice_bed(6, 12)
+    box = Container("periodic", (6.0, 6.0))
+    ref = measure_packing(pos, rad, box, margin=2.0)
+    fliers = np.array([[3.0, 3.0, 20.0], [1.2, 4.4, 17.5], [4.6, 1.5, 15.0]])  # far apart, touching nothing
+    m = measure_packing(np.vstack([pos, fliers]), np.concatenate([rad, np.full(3, 0.5)]), box, margin=2.0)
+    assert m.z_surf == ref.z_surf == pytest.approx(12.0)
+    assert m.phi_core == pytest.approx(ref.phi_core, rel=1e-12)
+    # one resting in the hollow of four top spheres (touching them) is the surface of its
+    # lateral cell (one of 3 x 3): the mean z_surf rises by a ninth of its height above the bed
+    rest = np.array([[3.0, 3.0, 11.5 + math.sqrt(0.5)]])
+    m = measure_packing(np.vstack([pos, rest]), np.concatenate([rad, [0.5]]), box, margin=2.0)
+    assert m.z_surf == pytest.approx(12.0 + math.sqrt(0.5) / 9)

@@ -119,7 +119,7 @@ def reduced_classes(classes: Sequence[ParticleClass], c: float) -> tuple[Particl
 
 def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads: int = 1,
               version: str | None = None, classes: Sequence[ParticleClass] | None = None,
-              checkpoint: str | None = None, resume_any_code: bool = False) -> dict:
+              checkpoint: str | None = None, resume_any_code: bool = False, peek: bool = False) -> dict:
     """Pack one blend (mass fractions in class order: the HMX classes, or ``classes``, a materials
     file's) at a fidelity level; a dataset row keyed by the class names. ``version``: the code
     version to record (the driver's, at launch; default this process's). Rows of other classes
@@ -127,7 +127,8 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
     ``checkpoint``: a file that keeps the run's state (:func:`meltcast.dem.pack.pack`), so that
     a run killed after hours resumes where it was, to the same result. ``resume_any_code``: resume
     a checkpoint that other DEM sources wrote (the row's ``version`` then lists every code that ran
-    it, joined by ``+``, oldest first)."""
+    it, joined by ``+``, oldest first). ``peek``: the row of the state ``checkpoint`` holds now, not
+    stepped (:func:`meltcast.dem.pack.run_pack`); it has a ``peek`` entry and is not for a dataset."""
     from meltcast.dem import pack as P
     from meltcast.models import CPMModel
 
@@ -137,7 +138,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
         before = numba.get_num_threads()
         numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
         try:  # a run in the caller's own process must not change its thread count
-            return run_blend(fractions, fidelity, seed, 0, version, classes, checkpoint, resume_any_code)
+            return run_blend(fractions, fidelity, seed, 0, version, classes, checkpoint, resume_any_code, peek)
         finally:
             numba.set_num_threads(before)
     x = np.asarray(fractions, dtype=float)
@@ -154,7 +155,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                tap_reads=tuple(fidelity.tap_reads), max_taps=fidelity.max_taps,
                **({} if fidelity.youngs_modulus is None else {"youngs_modulus": fidelity.youngs_modulus}),
                threads=P.current_threads(),  # pack's own default is 1
-               checkpoint=checkpoint, resume_any_code=resume_any_code)
+               checkpoint=checkpoint, resume_any_code=resume_any_code, peek=peek)
     wall = time.perf_counter() - t0
     if not math.isfinite(r.phi_core):
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "
@@ -176,7 +177,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
             "cpm_reduced": cpm_red, "cpm_true": cpm_true, "phi_m": cpm_true + float(r.phi_core) - cpm_red,
             "n_particles": r.n_particles, "n_steps": r.n_steps, "wall_s": wall,
             "threads": r.settings.get("threads"), "version": _lineage(r.checkpoint) or version or code_version(),
-            "status": "ok", "error": ""}
+            "status": "ok", "error": "", **({"peek": r.settings["peek"]} if peek else {})}
 
 
 def _lineage(ck: dict) -> str | None:

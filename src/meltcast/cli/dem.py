@@ -58,6 +58,10 @@ def _run_pack(a) -> int:
         check_save_path(a.save)  # refuse before a possibly long run, not after it
     if a.resume_any_code and not a.checkpoint:
         raise MeltcastError("--resume-any-code resumes a --checkpoint FILE; none was given")
+    if a.peek and not a.checkpoint:
+        raise MeltcastError("--peek reads a --checkpoint FILE; none was given")
+    if a.peek and a.save:
+        raise MeltcastError("--peek does not save particles (--save): it only measures the checkpoint's state")
     blend, density, gamma, notes = a.blend, None, a.surface_energy, []
     if a.materials is not None:
         from meltcast.materials import Blend
@@ -86,7 +90,7 @@ def _run_pack(a) -> int:
                    max_taps=a.max_taps, tap_intensity=a.tap_intensity, cylinder_mm=a.cylinder, threads=a.threads,
                    quiet=a.quiet or a.json,
                    checkpoint=a.checkpoint, checkpoint_every=a.checkpoint_every,
-                   resume_any_code=a.resume_any_code)
+                   resume_any_code=a.resume_any_code, peek=a.peek)
     except KeyboardInterrupt:
         if a.checkpoint and not a.quiet and os.path.isfile(a.checkpoint):  # none before the first write
             print(f"meltcast: checkpoint {a.checkpoint!r} holds the run so far; the same command resumes it",
@@ -94,7 +98,19 @@ def _run_pack(a) -> int:
         raise
     if a.save:
         res.save(a.save)
-    _note_checkpoint(a, res.checkpoint)
+    pk_info = res.settings.get("peek")
+    if pk_info:
+        last = pk_info.get("last_reading") or {}
+        reading = ", ".join(f"{k} {v:.3g}" for k, v in last.items() if k != "t" and isinstance(v, (int, float)))
+        what = ("the run had finished" if pk_info["finished"] else
+                f"unfinished at t = {pk_info['t']:.4g} s, step {pk_info['steps']:,}"
+                + (f" ({reading}" + (f"; the stop rule wants ke_ratio < {res.settings.get('ke_ratio'):g}"
+                                      if "ke_ratio" in last else "") + ")" if reading else "")
+                + ": a provisional figure")
+        print(f"meltcast: peek at checkpoint {a.checkpoint!r} (written {pk_info.get('written')}): {what}",
+              file=sys.stderr)
+    else:
+        _note_checkpoint(a, res.checkpoint)
     _warn(notes + list(res.warnings))
     if a.json:
         print(json.dumps(res.to_dict(), indent=2, default=float))
@@ -217,6 +233,10 @@ def register(sub) -> dict:
     pk.add_argument("--resume-any-code", action="store_true",
                     help="resume a --checkpoint that other DEM sources wrote (not bit-identical to an "
                          "uninterrupted run; the JSON result's settings.code_lineage lists the codes)")
+    pk.add_argument("--peek", action="store_true",
+                    help="measure the state that --checkpoint FILE holds now, without stepping or writing it "
+                         "(a long run may be going on in another process): a provisional result, said so "
+                         "in one line and in the JSON's settings.peek")
     pk.add_argument("--json", action="store_true")
     pk.add_argument("--quiet", action="store_true")
     pc = sub.add_parser("clump", help="build a clump template of overlapping spheres for a shape")

@@ -238,7 +238,7 @@ class Checkpointer:
         run that one code ran throughout).
     """
 
-    def __init__(self, path, every_s: float, identity: dict, any_code: bool = False):
+    def __init__(self, path, every_s: float, identity: dict, any_code: bool = False, read_only: bool = False):
         from meltcast import validation as V
         from meltcast.paths import writable_file
 
@@ -256,9 +256,11 @@ class Checkpointer:
             old = header.get("lineage") or [header["code"]]
             self.lineage = old + ([] if old[-1].get("dem_sha256") == code_identity()["dem_sha256"]
                                   else [code_identity()])
-        # before any work: a folder that is missing or read-only is refused now, not in an hour
-        writable_file(self.path, "checkpoint file")
-        writable_file(self.path.with_name(self.path.name + ".partial"), "checkpoint file")
+        self.read_only = bool(read_only)  # a peek (pack --peek): the file is read, never written
+        if not self.read_only:
+            # before any work: a folder that is missing or read-only is refused now, not in an hour
+            writable_file(self.path, "checkpoint file")
+            writable_file(self.path.with_name(self.path.name + ".partial"), "checkpoint file")
         self._last = time.monotonic()
 
     def due(self) -> bool:
@@ -267,6 +269,8 @@ class Checkpointer:
 
     def write(self, sim, *, stage: dict, history: list, rng_state: dict, done: bool) -> None:
         """Write the run's state now (atomically; see :func:`write_checkpoint`)."""
+        if self.read_only:
+            raise RuntimeError(f"checkpoint {str(self.path)!r} was opened read-only")
         header = {"format": FORMAT, "format_version": FORMAT_VERSION, "code": code_identity(),
                   "lineage": self.lineage, "settings": self.identity, "stage": stage, "history": history,
                   "rng": rng_state,

@@ -690,7 +690,12 @@ class PackingMeasurement(NamedTuple):
 
 
 def _z_surface(pos, rad, container, d_max: float) -> float:
-    """Mean over lateral cells (about 2 d_max wide) of the highest sphere top."""
+    """Mean over lateral cells (about 2 d_max wide) of the highest sphere top of the bed.
+
+    A sphere in flight (thrown out by an impact, or not yet landed) is not the surface. A
+    sphere that rests on the bed touches one whose centre is lower (or the floor); a cell's
+    highest top that touches nothing lower is skipped, and the next is tried. A bed at rest is
+    measured exactly as by the plain highest top (``pack --peek`` reads beds still settling)."""
     top = pos[:, 2] + rad
     if container.kind == "cylinder":
         R = container.size[0] / 2
@@ -699,12 +704,37 @@ def _z_surface(pos, rad, container, d_max: float) -> float:
     else:
         lo = np.zeros(2)
         span = np.array(container.size[:2], dtype=float)
+    periodic = container.kind in ("periodic", "cube")
     nc = np.maximum(1, (span // (2 * d_max)).astype(int))
     ij = np.clip(((pos[:, :2] - lo) / span * nc).astype(int), 0, nc - 1)
     cell = ij[:, 0] * nc[1] + ij[:, 1]
-    best = np.full(nc[0] * nc[1], -np.inf)
-    np.maximum.at(best, cell, top)
-    return float(np.mean(best[np.isfinite(best)]))
+    by_cell = np.argsort(cell, kind="stable")
+    bounds = np.searchsorted(cell[by_cell], np.arange(nc[0] * nc[1] + 1))
+    high = np.argsort(-top, kind="stable")  # every sphere, highest top first
+    neg = -top[high]
+
+    def supported(i) -> bool:
+        if pos[i, 2] <= rad[i] * (1 + 1e-6):
+            return True  # on the floor
+        # a sphere j touching i from below has top_j >= z_i - r_i >= top_i - d_max: a prefix of ``high``
+        j = high[: np.searchsorted(neg, -(top[i] - d_max), side="right")]
+        d = pos[j] - pos[i]
+        if periodic:
+            d[:, :2] -= span * np.round(d[:, :2] / span)
+        touch = (d * d).sum(axis=1) <= ((rad[j] + rad[i]) * (1 + 1e-6)) ** 2
+        return bool(np.any(touch & (pos[j, 2] < pos[i, 2])))
+
+    best = []
+    for c in range(nc[0] * nc[1]):
+        members = by_cell[bounds[c]:bounds[c + 1]]
+        if members.size == 0:
+            continue
+        order = members[np.argsort(-top[members], kind="stable")]
+        k = 0
+        while k + 1 < order.size and not supported(order[k]):  # in flight: not the surface
+            k += 1
+        best.append(top[order[k]])
+    return float(np.mean(best))
 
 
 def _no_core(what: str, size: float, margin: float, m: float) -> str:

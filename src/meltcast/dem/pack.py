@@ -788,7 +788,8 @@ def current_threads() -> int:
 
 def run_pack(scene: SceneSettings, contact: ContactSettings | None = None, run: RunSettings | None = None,
              *, quiet: bool = True, checkpoint=None,
-             checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, resume_any_code: bool = False) -> PackResult:
+             checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, resume_any_code: bool = False,
+             peek: bool = False) -> PackResult:
     """Run one DEM packing from its settings and measure it (see the module docstring).
 
     Parameters
@@ -805,6 +806,12 @@ def run_pack(scene: SceneSettings, contact: ContactSettings | None = None, run: 
         Resume a checkpoint that other DEM sources wrote (refused by default: the result is then
         not bit-identical to an uninterrupted run); ``result.checkpoint["lineage"]`` lists the
         codes that ran it.
+    peek : bool
+        Measure the state that ``checkpoint`` holds now, without stepping and without writing
+        it: the packing of a long run still in progress (another process may be running it;
+        the file is replaced atomically). The result's ``settings["peek"]`` says so and, for an
+        unfinished run, gives the simulated time and the last stop-rule reading: a provisional
+        figure, not the run's result. Any DEM code may peek (nothing is continued).
     """
     import numba
 
@@ -812,15 +819,19 @@ def run_pack(scene: SceneSettings, contact: ContactSettings | None = None, run: 
     run = run if run is not None else RunSettings()
     scene, contact, run = settings_from_keywords(scene, contact, run)  # the combined checks
     ckpt = None
+    if peek and checkpoint is None:
+        raise MeltcastError("peek reads a checkpoint file; none was given")
     if checkpoint is not None:
         from meltcast.dem.checkpoint import Checkpointer, settings_identity
 
         ckpt = Checkpointer(checkpoint, checkpoint_every, settings_identity(scene, contact, run),
-                            any_code=resume_any_code)
+                            any_code=resume_any_code or peek, read_only=peek)
+        if peek and ckpt.loaded is None:
+            raise MeltcastError(f"checkpoint {str(checkpoint)!r} does not exist: nothing to peek at")
     before = numba.get_num_threads()
     numba.set_num_threads(run.threads or 1)
     try:
-        return _run(scene, contact, run, quiet, ckpt)
+        return _run(scene, contact, run, quiet, ckpt, peek)
     finally:
         numba.set_num_threads(before)  # the caller's thread count, whatever happened
 
@@ -841,7 +852,8 @@ def _resume(sim: Simulation, run: RunSettings, ckpt, rng_state: dict) -> "Protoc
     return Protocol(sim, run, state=h["stage"], history=h["history"])
 
 
-def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet: bool, ckpt=None) -> PackResult:
+def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet: bool, ckpt=None,
+         peek: bool = False) -> PackResult:
     rng = np.random.default_rng(run.seed)  # one stream, drawn in this order: sizes, insertion, orientations
     diam, cls_idx, draw_info = draw_sizes(scene, rng)
     bodies = build_bodies(scene, diam, cls_idx)
@@ -867,7 +879,10 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
     proto = _resume(sim, run, ckpt, rng_state)
     ck_info = {} if ckpt is None else {"path": str(ckpt.path), "resumed_step": None if proto is None else sim.steps,
                                        "was_done": bool(proto is not None and proto.done)}
-    history, n_taps = simulate(sim, run, quiet=quiet, protocol=proto, checkpoint=ckpt, rng_state=rng_state)
+    if peek:  # the stored state as it is: no step, no write
+        history, n_taps = proto.history, int(proto.state["n_taps"])
+    else:
+        history, n_taps = simulate(sim, run, quiet=quiet, protocol=proto, checkpoint=ckpt, rng_state=rng_state)
     if ckpt is not None:
         ck_info["written"] = ckpt.written
         ck_info["lineage"] = ckpt.lineage  # more than one entry: resumed across DEM code
@@ -892,6 +907,12 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
     settings["adhesion"] = adh
     if ckpt is not None and len(ckpt.lineage) > 1:  # resumed across DEM sources: every code that ran it
         settings["code_lineage"] = ckpt.lineage
+    if peek:
+        last = history[-1] if history else {}
+        settings["peek"] = {"finished": bool(proto.done), "t": float(sim.t), "steps": int(sim.steps),
+                            "last_reading": last, "written": ckpt.loaded.get("written"),
+                            "note": "the checkpoint's state when read" + (
+                                "" if proto.done else ": an unfinished run, a provisional figure")}
     if run.protocol == "tap":
         tap = {"mode": run.tap_mode, "reads": list(run.tap_reads), "tol": run.tap_tol, "max_taps": run.max_taps,
                "rule": "USP <616>: stop at the first read (from the third on) within tol of the previous read's volume"}
@@ -919,7 +940,8 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
 
 def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None = None,
          run: RunSettings | None = None, quiet: bool = True, checkpoint=None,
-         checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, resume_any_code: bool = False, **kw) -> PackResult:
+         checkpoint_every: float = DEFAULT_CHECKPOINT_EVERY_S, resume_any_code: bool = False, peek: bool = False,
+         **kw) -> PackResult:
     """Run one DEM packing and measure it: a keyword front end to :func:`run_pack`.
 
     Every keyword is a field of :class:`SceneSettings` (``mono_mm``, ``blend``,
@@ -935,7 +957,7 @@ def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None 
     override the fields of settings objects given as ``scene``, ``contact`` or ``run``.
 
     ``threads`` defaults to one Numba thread; the caller's thread count is restored afterwards.
-    ``checkpoint``, ``checkpoint_every`` and ``resume_any_code``: see :func:`run_pack`.
+    ``checkpoint``, ``checkpoint_every``, ``resume_any_code`` and ``peek``: see :func:`run_pack`.
 
     Examples
     --------
@@ -944,7 +966,7 @@ def pack(*, scene: SceneSettings | None = None, contact: ContactSettings | None 
     """
     scene, contact, run = settings_from_keywords(scene, contact, run, **kw)
     return run_pack(scene, contact, run, quiet=quiet, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
-                    resume_any_code=resume_any_code)
+                    resume_any_code=resume_any_code, peek=peek)
 
 
 # --------------------------------------------------------------------------------------------
