@@ -527,6 +527,11 @@ def main() -> int:
 
     # huge pages for the DEM arrays, as the meltcast commands have (MELTCAST_HUGEPAGES=0: without)
     reexec(sys.argv[1:], script=__file__)
+    import signal
+
+    # Ctrl-C (SIGINT) stops a run cleanly, its checkpoint written, even where the shell started
+    # this script in the background with SIGINT ignored (as the meltcast campaign command does)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="what", required=True)
     b = sub.add_parser("binary")
