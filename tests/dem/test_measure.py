@@ -432,7 +432,7 @@ def test_a_sphere_in_flight_is_not_the_free_surface():
     pos, rad = _lattice_bed(6, 12)
     box = Container("periodic", (6.0, 6.0))
     ref = measure_packing(pos, rad, box, margin=2.0)
-    fliers = np.array([[3.0, 3.0, 20.0], [1.2, 4.4, 17.5], [4.6, 1.5, 15.0]])  # far apart, touching nothing
+    fliers = np.array([[3.0, 3.0, 20.0], [1.2, 4.4, 17.5], [4.6, 1.5, 15.0]])  # far apart, near nothing
     m = measure_packing(np.vstack([pos, fliers]), np.concatenate([rad, np.full(3, 0.5)]), box, margin=2.0)
     assert m.z_surf == ref.z_surf == pytest.approx(12.0)
     assert m.phi_core == pytest.approx(ref.phi_core, rel=1e-12)
@@ -441,3 +441,12 @@ def test_a_sphere_in_flight_is_not_the_free_surface():
     rest = np.array([[3.0, 3.0, 11.5 + math.sqrt(0.5)]])
     m = measure_packing(np.vstack([pos, rest]), np.concatenate([rad, [0.5]]), box, margin=2.0)
     assert m.z_surf == pytest.approx(12.0 + math.sqrt(0.5) / 9)
+    # clumps (reach 2: centres in contact may be further apart than the equivalent radii): a
+    # body 1.6 radii-sums above the bed still rests, one 3 above is in flight
+    near = np.array([[3.0, 3.0, 11.5 + 1.6]])
+    far = np.array([[3.0, 3.0, 11.5 + 3.0]])
+    for extra, rests in ((near, True), (far, False)):
+        m = measure_packing(np.vstack([pos, extra]), np.concatenate([rad, [0.5]]), box, margin=2.0, reach=2.0)
+        assert (m.z_surf > 12.0 + 1e-9) == rests
+        m = measure_packing(np.vstack([pos, extra]), np.concatenate([rad, [0.5]]), box, margin=2.0)
+        assert m.z_surf == pytest.approx(12.0)  # spheres: neither touches the bed

@@ -157,7 +157,7 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                threads=P.current_threads(),  # pack's own default is 1
                checkpoint=checkpoint, resume_any_code=resume_any_code, peek=peek)
     wall = time.perf_counter() - t0
-    if not math.isfinite(r.phi_core):
+    if not math.isfinite(r.phi_core) and not peek:  # a peek at a bed still forming may have no core yet
         raise MeltcastError(f"blend {x.round(4).tolist()}: the packed bed is too shallow for a core "
                             f"measurement (use more particles than {fidelity.n_particles})")
     cpm_red = float(CPMModel(classes=cls).predict(x[None, :])[0])

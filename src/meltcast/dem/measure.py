@@ -689,13 +689,16 @@ class PackingMeasurement(NamedTuple):
     warning: str | None = None
 
 
-def _z_surface(pos, rad, container, d_max: float) -> float:
+def _z_surface(pos, rad, container, d_max: float, reach: float = 1.0) -> float:
     """Mean over lateral cells (about 2 d_max wide) of the highest sphere top of the bed.
 
     A sphere in flight (thrown out by an impact, or not yet landed) is not the surface. A
     sphere that rests on the bed touches one whose centre is lower (or the floor); a cell's
-    highest top that touches nothing lower is skipped, and the next is tried. A bed at rest is
-    measured exactly as by the plain highest top (``pack --peek`` reads beds still settling)."""
+    highest top with nothing lower within ``reach`` times the sum of the two radii is skipped,
+    and the next is tried. ``reach`` is 1 for spheres (contact, to round-off) and larger for
+    clumps, whose centres can be further apart in contact than the sum of their
+    volume-equivalent radii. A bed at rest is measured exactly as by the plain highest top
+    (``pack --peek`` reads beds still settling)."""
     top = pos[:, 2] + rad
     if container.kind == "cylinder":
         R = container.size[0] / 2
@@ -710,18 +713,20 @@ def _z_surface(pos, rad, container, d_max: float) -> float:
     cell = ij[:, 0] * nc[1] + ij[:, 1]
     by_cell = np.argsort(cell, kind="stable")
     bounds = np.searchsorted(cell[by_cell], np.arange(nc[0] * nc[1] + 1))
+    f = max(1.0, float(reach)) * (1 + 1e-6)
     high = np.argsort(-top, kind="stable")  # every sphere, highest top first
     neg = -top[high]
 
     def supported(i) -> bool:
         if pos[i, 2] <= rad[i] * (1 + 1e-6):
             return True  # on the floor
-        # a sphere j touching i from below has top_j >= z_i - r_i >= top_i - d_max: a prefix of ``high``
-        j = high[: np.searchsorted(neg, -(top[i] - d_max), side="right")]
+        # a body j within f (r_i + r_j) of i, centre lower, has top_j > z_i - f r_i - (f - 1) r_j
+        # >= top_i - f d_max: a prefix of ``high``
+        j = high[: np.searchsorted(neg, -(top[i] - f * d_max), side="right")]
         d = pos[j] - pos[i]
         if periodic:
             d[:, :2] -= span * np.round(d[:, :2] / span)
-        touch = (d * d).sum(axis=1) <= ((rad[j] + rad[i]) * (1 + 1e-6)) ** 2
+        touch = (d * d).sum(axis=1) <= (f * (rad[j] + rad[i])) ** 2
         return bool(np.any(touch & (pos[j, 2] < pos[i, 2])))
 
     best = []
@@ -743,7 +748,8 @@ def _no_core(what: str, size: float, margin: float, m: float) -> str:
             "use more particles, a wider container or a smaller core margin (phi_bulk is still measured)")
 
 
-def measure_packing(pos, rad, container, *, margin: float = 3.0, n_bins: int | None = None) -> PackingMeasurement:
+def measure_packing(pos, rad, container, *, margin: float = 3.0, n_bins: int | None = None,
+                    reach: float = 1.0) -> PackingMeasurement:
     """Packing fractions of a bed in its container (exact solid volumes).
 
     Parameters
@@ -759,6 +765,10 @@ def measure_packing(pos, rad, container, *, margin: float = 3.0, n_bins: int | N
         free surface, in largest diameters.
     n_bins : int, optional
         Bins of the height profile (default: half a largest diameter each).
+    reach : float
+        A body counts as resting on the bed (not in flight, see :func:`_z_surface`) when a
+        lower body's centre is within ``reach`` times the sum of their radii: 1 for spheres
+        (default), 2 for clumps (``rad`` is then the volume-equivalent radius).
 
     Returns
     -------
@@ -780,7 +790,7 @@ def measure_packing(pos, rad, container, *, margin: float = 3.0, n_bins: int | N
         wrapped[:, 2] %= L
         prof = height_profile(wrapped, rad, edges, L * L)
         return PackingMeasurement(phi, phi, L, 0.5 * (edges[1:] + edges[:-1]), prof)
-    z_surf = _z_surface(pos, rad, container, d_max)
+    z_surf = _z_surface(pos, rad, container, d_max, reach)
     m = margin * d_max
     z_lo, z_hi = m, z_surf - m
     A = container.cross_section

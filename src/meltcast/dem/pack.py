@@ -891,13 +891,13 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
     if bodies.shapes is not None:
         # The DEM packs the sphere union, so phi counts the union's volume (the true shape's
         # times the template's volume ratio); phi of the true shapes is recorded beside it.
-        true = measure_packing(pos_out, rad_out, cont, margin=run.core_margin)
+        true = measure_packing(pos_out, rad_out, cont, margin=run.core_margin, reach=_reach(sim))
         draw_info["phi_true_shape"] = {"phi_core": true.phi_core, "phi_bulk": true.phi_bulk,
                                        "note": "true-shape volume at the packed positions: "
                                                "overestimates phi where clumps undershoot the shape"}
         rad_out = rad_out * np.cbrt(bodies.union_ratio[sim.order])
         draw_info["phi_counts"] = "sphere-union volume of each clump"
-    m: PackingMeasurement = measure_packing(pos_out, rad_out, cont, margin=run.core_margin)
+    m: PackingMeasurement = measure_packing(pos_out, rad_out, cont, margin=run.core_margin, reach=_reach(sim))
     wall = sim.wall_s
     settings = {"protocol": run.protocol, "container": scene.container if run.protocol != "compress" else "cube",
                 "container_size_mm": [s * 1e3 for s in cont.size], "n_particles": int(radii.size),
@@ -979,6 +979,11 @@ def _check_energy(sim: Simulation, e0: float, scale: float) -> None:
             f"unstable simulation: energy grew by {100 * (e - e0) / scale:.0f} % of the releasable "
             f"energy (step {sim.steps}, dt = {sim.dt:.3g} s); a stable step is {sim.dt_stable:.3g} s",
             step=sim.steps, dt=sim.dt, stable_dt=sim.dt_stable, value=(e - e0) / scale)
+
+
+def _reach(sim) -> float:
+    """``measure_packing``'s reach: 1 for a bed of spheres, 2 where bodies are clumps."""
+    return 1.0 if sim.sbody.size == sim.pos.shape[0] else 2.0
 
 
 def _body_radii(sim) -> np.ndarray:
@@ -1121,7 +1126,8 @@ class Protocol:
             self._tap_settled()
 
     def _measure(self) -> tuple[float, float]:
-        m = measure_packing(self.sim.pos, _body_radii(self.sim), self.sim.container, margin=self.run.core_margin)
+        m = measure_packing(self.sim.pos, _body_radii(self.sim), self.sim.container, margin=self.run.core_margin,
+                            reach=_reach(self.sim))
         return float(m.phi_core), float(m.phi_bulk)
 
     def next_read(self, last: int) -> int:
