@@ -446,19 +446,18 @@ def ladder_report() -> int:
         c = [mean(rr, "cpm_reduced") for rr in per]
         t = [mean(rr, "phi_m") for rr in per]
         whole = all(per)  # curvature and slope need all three; a level still running has G-5 and one more
-        row = {"c": _level(fid), "fidelity": fid, "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
-               "transferred": t, "complete": whole,
-               "dem_curvature": d[1] - (d[0] + d[2]) / 2 if whole else None,
-               "dem_slope": d[2] - d[0] if whole else None,
-               "cpm_curvature": c[1] - (c[0] + c[2]) / 2 if whole else None,
-               "cpm_slope": c[2] - c[0] if whole else None,
-               # G-5 over G-9 (measured +0.031): the half of the peak a level without G-1 already shows
-               "dem_g5_minus_g9": d[1] - d[2] if per[2] else None,
-               "cpm_g5_minus_g9": c[1] - c[2] if per[2] else None,
-               "wall_s": float(np.mean([r["wall_s"] for rr in per for r in rr])),
-               "n_particles": int(per[1][0]["n_particles"])}
-        table.append(row)
-        r = row
+        r = {"c": _level(fid), "fidelity": fid, "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
+             "transferred": t, "complete": whole,
+             "dem_curvature": d[1] - (d[0] + d[2]) / 2 if whole else None,
+             "dem_slope": d[2] - d[0] if whole else None,
+             "cpm_curvature": c[1] - (c[0] + c[2]) / 2 if whole else None,
+             "cpm_slope": c[2] - c[0] if whole else None,
+             # G-5 over G-9 (measured +0.031): the half of the peak a level without G-1 already shows
+             "dem_g5_minus_g9": d[1] - d[2] if per[2] else None,
+             "cpm_g5_minus_g9": c[1] - c[2] if per[2] else None,
+             "wall_s": float(np.mean([r["wall_s"] for rr in per for r in rr])),
+             "n_particles": int(per[1][0]["n_particles"])}
+        table.append(r)
         fmt = lambda v: "  n/a  " if v is None else f"{v:+.4f}"  # noqa: E731
         print(f"c {r['c']:.2f} {fid} (N {r['n_particles']}, seeds {r['n_seeds']}): DEM "
               f"{[None if v is None else round(v, 4) for v in d]} curvature {fmt(r['dem_curvature'])} slope "
@@ -576,13 +575,12 @@ def main() -> int:
         if a.resume_any_code and not a.checkpoint_dir:
             sys.exit("bridge.py: --resume-any-code resumes the checkpoints of a --checkpoint-dir DIR; none was given")
         blends = None if a.blends is None else [[float(v) for v in b.split(":")] for b in a.blends.split(",")]
+        levels, seeds = [float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")]
         if a.peek:
             if not a.checkpoint_dir:
                 sys.exit("bridge.py: --peek reads the checkpoints of a --checkpoint-dir DIR; none was given")
-            return ladder_peek([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")],
-                               a.youngs_modulus, a.checkpoint_dir, blends)
-        return ladder([float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")], a.workers,
-                      a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code)
+            return ladder_peek(levels, seeds, a.youngs_modulus, a.checkpoint_dir, blends)
+        return ladder(levels, seeds, a.workers, a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code)
     return report(a.runs)
 
 

@@ -55,6 +55,16 @@ def _kill_after_write(monkeypatch, when):
     return stages
 
 
+def _pour_killed_midway(tmp_path, monkeypatch):
+    """The POUR run killed right after a checkpoint write past step 5,000; its checkpoint path."""
+    ck = tmp_path / "ck.npz"
+    with monkeypatch.context() as m:
+        _kill_after_write(m, lambda st, sim: sim.steps > 5000)
+        with pytest.raises(_Killed):
+            pack(checkpoint=ck, checkpoint_every=0, **POUR)
+    return ck
+
+
 @pytest.fixture(scope="module")
 def plain():
     """Uninterrupted runs without a checkpoint, by name."""
@@ -201,11 +211,7 @@ def test_other_code_resumes_when_asked_and_records_the_lineage(tmp_path, monkeyp
     fact the same (only the identity is faked), so the result must still be the uninterrupted
     one; the lineage names both codes, and the next write keeps it."""
     ref = _plain(plain, "pour", POUR)
-    ck = tmp_path / "ck.npz"
-    with monkeypatch.context() as m:
-        _kill_after_write(m, lambda st, sim: sim.steps > 5000)
-        with pytest.raises(_Killed):
-            pack(checkpoint=ck, checkpoint_every=0, **POUR)
+    ck = _pour_killed_midway(tmp_path, monkeypatch)
     first = C.code_identity()
     monkeypatch.setattr(C, "code_identity", lambda: {"version": "9.9", "dem_sha256": "0" * 16})
     with pytest.raises(MeltcastError, match="--resume-any-code"):
@@ -236,11 +242,7 @@ def test_peek_measures_a_running_checkpoint_without_touching_it(tmp_path, monkey
     """pack(peek=True): the state a checkpoint holds now, measured, not stepped, not written; the
     run then resumes to the uninterrupted result, and a finished run's peek is its result."""
     ref = _plain(plain, "pour", POUR)
-    ck = tmp_path / "ck.npz"
-    with monkeypatch.context() as m:
-        _kill_after_write(m, lambda st, sim: sim.steps > 5000)
-        with pytest.raises(_Killed):
-            pack(checkpoint=ck, checkpoint_every=0, **POUR)
+    ck = _pour_killed_midway(tmp_path, monkeypatch)
     before = ck.read_bytes()
     header, arrays = C.read_checkpoint(ck)
     p = pack(checkpoint=ck, peek=True, **POUR)

@@ -101,12 +101,16 @@ def _run_pack(a) -> int:
     pk_info = res.settings.get("peek")
     if pk_info:
         last = pk_info.get("last_reading") or {}
-        reading = ", ".join(f"{k} {v:.3g}" for k, v in last.items() if k != "t" and isinstance(v, (int, float)))
-        what = ("the run had finished" if pk_info["finished"] else
-                f"unfinished at t = {pk_info['t']:.4g} s, step {pk_info['steps']:,}"
-                + (f" ({reading}" + (f"; the stop rule wants ke_ratio < {res.settings.get('ke_ratio'):g}"
-                                      if "ke_ratio" in last else "") + ")" if reading else "")
-                + ": a provisional figure")
+        if pk_info["finished"]:
+            what = "the run had finished"
+        else:
+            what = f"unfinished at t = {pk_info['t']:.4g} s, step {pk_info['steps']:,}"
+            reading = ", ".join(f"{k} {v:.3g}" for k, v in last.items() if k != "t" and isinstance(v, (int, float)))
+            if "ke_ratio" in last:
+                reading += f"; the stop rule wants ke_ratio < {res.settings.get('ke_ratio'):g}"
+            if reading:
+                what += f" ({reading})"
+            what += ": a provisional figure"
         print(f"meltcast: peek at checkpoint {a.checkpoint!r} (written {pk_info.get('written')}): {what}",
               file=sys.stderr)
     else:

@@ -707,7 +707,7 @@ def _z_surface(pos, rad, container, d_max: float, reach: float = 1.0) -> float:
     else:
         lo = np.zeros(2)
         span = np.array(container.size[:2], dtype=float)
-    periodic = container.kind in ("periodic", "cube")
+    periodic = container.kind == "periodic"  # a cube is measured without a free surface
     nc = np.maximum(1, (span // (2 * d_max)).astype(int))
     ij = np.clip(((pos[:, :2] - lo) / span * nc).astype(int), 0, nc - 1)
     cell = ij[:, 0] * nc[1] + ij[:, 1]

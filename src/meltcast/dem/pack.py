@@ -888,16 +888,17 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
         ck_info["lineage"] = ckpt.lineage  # more than one entry: resumed across DEM code
     pos_out = sim.pos.copy()
     rad_out = _body_radii(sim)
+    reach = _reach(sim)
     if bodies.shapes is not None:
         # The DEM packs the sphere union, so phi counts the union's volume (the true shape's
         # times the template's volume ratio); phi of the true shapes is recorded beside it.
-        true = measure_packing(pos_out, rad_out, cont, margin=run.core_margin, reach=_reach(sim))
+        true = measure_packing(pos_out, rad_out, cont, margin=run.core_margin, reach=reach)
         draw_info["phi_true_shape"] = {"phi_core": true.phi_core, "phi_bulk": true.phi_bulk,
                                        "note": "true-shape volume at the packed positions: "
                                                "overestimates phi where clumps undershoot the shape"}
         rad_out = rad_out * np.cbrt(bodies.union_ratio[sim.order])
         draw_info["phi_counts"] = "sphere-union volume of each clump"
-    m: PackingMeasurement = measure_packing(pos_out, rad_out, cont, margin=run.core_margin, reach=_reach(sim))
+    m: PackingMeasurement = measure_packing(pos_out, rad_out, cont, margin=run.core_margin, reach=reach)
     wall = sim.wall_s
     settings = {"protocol": run.protocol, "container": scene.container if run.protocol != "compress" else "cube",
                 "container_size_mm": [s * 1e3 for s in cont.size], "n_particles": int(radii.size),
