@@ -306,7 +306,13 @@ def _loosening_scan(b, V) -> list[dict]:
     """A flexible extra physics the bridge lacks, tried on the same line: cohesive fines loosen a
     coarser bin as if they were its size, ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j + B0)`` in the
     CPM's loosening effect (the cohesive binaries above loosen 2-3 times faster than the CPM).
-    Over log10 gamma, B0 and K: the largest curvature with the measured slope (|slope| < 0.01)."""
+    Over log10 gamma, B0 and K: the largest curvature with the measured slope (|slope| < 0.01).
+
+    Each scan is repeated with both interaction functions scaled by ``s`` (``a_ij -> s a_ij``,
+    ``b_ij -> s b_ij`` before the cohesive term), for ``s`` = 1, 0.6 and 0.3: the non-cohesive
+    binary DEM at the true S-3/S-2 ratio fills voids better than de Larrard's functions allow
+    (it needs ``s`` below 0.3 at 70 % coarse), so this asks whether that sharper filling, with
+    the cohesive loosening, makes the peak. ``B0`` = 1e12 is the scan without the cohesive term."""
     from meltcast.materials import HMX_CLASSES
     from meltcast.models.bridge import G, BridgeGrid
     from meltcast.models.cpm import cpm_packing_density_many
@@ -321,23 +327,24 @@ def _loosening_scan(b, V) -> list[dict]:
             finer, coarser = dj < di, dj > di
             a0 = np.sqrt(1 - (1 - np.where(finer, dj / di, 1.0)) ** 1.02)
             w0 = 1 - (1 - np.where(coarser, di / dj, 1.0)) ** 1.5
-            best = {"spread": base_name, "K": K, "curvature": -1.0}
-            for lg in np.linspace(-6, -2, 17):
-                B = g.betas([10**lg], [0.37])[0]
-                bo = 9 * 10**lg / (2 * g.rho * G * (d * 1e-6) ** 2)
-                for B0 in (1, 3, 10, 30, 100, 300, 1000, 1e4):
-                    a = a0 + (1 - a0) * (bo / (bo + B0))[None, :]
-                    bi, bj = B[:, None], B[None, :]
-                    M = np.where(coarser, 1 - bi + w0 * bi * (1 - 1 / bj), 1 - a * bi / bj)
-                    np.fill_diagonal(M, 0.0)
-                    P = cpm_packing_density_many(V @ g.W, B[None], M[None], K)[:, 0]
-                    c, sl = float(P[1] - (P[0] + P[2]) / 2), float(P[2] - P[0])
-                    if abs(sl) < 0.01 and c > best["curvature"]:
-                        best.update(curvature=c, slope=sl, log10_gamma=float(lg), B0=B0, G5=float(P[1]))
-            out.append(best)
-            print(f"cohesive loosening, {base_name:5s} K {K:4.2f}: largest curvature with |slope| < 0.01: "
-                  f"{best['curvature']:+.4f} (log10 gamma {best.get('log10_gamma', float('nan')):.2f}, "
-                  f"B0 {best.get('B0', float('nan')):g})")
+            for s in (1.0, 0.6, 0.3):
+                best = {"spread": base_name, "K": K, "interaction_scale": s, "curvature": -1.0}
+                for lg in np.linspace(-6, -2, 17):
+                    B = g.betas([10**lg], [0.37])[0]
+                    bo = 9 * 10**lg / (2 * g.rho * G * (d * 1e-6) ** 2)
+                    for B0 in (1, 3, 10, 30, 100, 300, 1000, 1e4, 1e12):
+                        a = s * a0 + (1 - s * a0) * (bo / (bo + B0))[None, :]
+                        bi, bj = B[:, None], B[None, :]
+                        M = np.where(coarser, 1 - bi + s * w0 * bi * (1 - 1 / bj), 1 - a * bi / bj)
+                        np.fill_diagonal(M, 0.0)
+                        P = cpm_packing_density_many(V @ g.W, B[None], M[None], K)[:, 0]
+                        c, sl = float(P[1] - (P[0] + P[2]) / 2), float(P[2] - P[0])
+                        if abs(sl) < 0.01 and c > best["curvature"]:
+                            best.update(curvature=c, slope=sl, log10_gamma=float(lg), B0=B0, G5=float(P[1]))
+                out.append(best)
+                print(f"cohesive loosening, {base_name:5s} K {K:4.2f} s {s:.1f}: largest curvature with "
+                      f"|slope| < 0.01: {best['curvature']:+.4f} (log10 gamma "
+                      f"{best.get('log10_gamma', float('nan')):.2f}, B0 {best.get('B0', float('nan')):g})")
     return out
 
 
