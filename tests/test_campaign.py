@@ -262,3 +262,27 @@ def test_an_adhesive_fidelity_packs_looser_and_records_its_surface_energy():
     assert json.loads(with_adh["fidelity_settings"])["surface_energy"] == HMX_SURFACE_ENERGY
     assert with_adh["phi_core"] < without["phi_core"] - 0.05
     assert FIDELITIES["campaign-adhesive"].surface_energy == HMX_SURFACE_ENERGY
+
+
+def test_runs_of_a_redefined_level_are_neither_done_nor_trained_on(tmp_path):
+    from meltcast.campaign import FIDELITIES
+
+    fid = FIDELITIES["smoke"]
+    now = fid.as_dict()
+    before = {**now, "youngs_modulus": 5e6}  # the level as it was once defined (another contact)
+    older = {k: v for k, v in now.items() if k != "youngs_modulus"}  # recorded before the field existed
+    assert fid.matches(json.dumps(now)) and fid.matches(older) and fid.matches("")
+    assert not fid.matches(json.dumps(before))
+    ds = Dataset(tmp_path / "d.csv")
+    for seed, settings in ((1, now), (2, before), (3, older)):
+        ds.append({**_row(seed), "fidelity": "smoke", "fidelity_settings": json.dumps(settings)})
+    assert {k[-1] for k in ds.done()} == {1, 3} and ds.stale("smoke") == 1
+    X, y = ds.training_data("smoke")
+    assert y.tolist() == pytest.approx([0.801, 0.803])  # seed 2 left out
+    only_old = Dataset(tmp_path / "old.csv")
+    only_old.append({**_row(2), "fidelity": "smoke", "fidelity_settings": json.dumps(before)})
+    with pytest.raises(DataError, match="earlier settings"):
+        only_old.training_data("smoke")
+    # a level that is not a named one ('tiny' here) is never stale
+    ds.append({**_row(4), "fidelity_settings": json.dumps(before)})
+    assert (0.5, 0.3, 0.2, "tiny", 4) in ds.done()

@@ -112,9 +112,16 @@ class Dataset:
         return out
 
     def done(self) -> set:
+        """Keys (:func:`run_key`) of the successful runs, less those made at earlier settings of a
+        level that has been redefined since (:func:`is_stale`): a campaign runs those again."""
         rows = self.rows()
         names = self.names or CLASS_COLUMNS
-        return {run_key([r[n] for n in names], r["fidelity"], r["seed"]) for r in rows if r["status"] == "ok"}
+        return {run_key([r[n] for n in names], r["fidelity"], r["seed"]) for r in rows
+                if r["status"] == "ok" and not is_stale(r)}
+
+    def stale(self, fidelity: str) -> int:
+        """How many successful runs at level ``fidelity`` were made at its earlier settings."""
+        return sum(1 for r in self.rows() if r["status"] == "ok" and r["fidelity"] == fidelity and is_stale(r))
 
     def check_writable(self) -> None:
         """Refuse (one line) a dataset that must not be written: the shipped one."""
@@ -165,8 +172,23 @@ class Dataset:
         return _training(self.rows(), self.names or CLASS_COLUMNS, fidelity, materials, self.where)
 
 
+def is_stale(row: dict) -> bool:
+    """Whether ``row`` was made at a named level of :data:`meltcast.campaign.FIDELITIES` whose
+    definition has changed since (its recorded ``fidelity_settings`` differ; see
+    :meth:`meltcast.campaign.runs.Fidelity.matches`). Rows of other names are never stale."""
+    from meltcast.campaign.runs import FIDELITIES
+
+    fid = FIDELITIES.get(row.get("fidelity"))
+    return fid is not None and not fid.matches(row.get("fidelity_settings"))
+
+
 def _training(rows, names, fidelity, materials, where):
     rows = [r for r in rows if r["status"] == "ok" and r["fidelity"] == fidelity and math.isfinite(r["phi_m"])]
+    n_stale = sum(1 for r in rows if is_stale(r))
+    rows = [r for r in rows if not is_stale(r)]  # a redefined level trains on what it means now
+    if n_stale and not rows:
+        raise DataError(f"{where} holds {n_stale} runs at fidelity {fidelity!r}, all made at its earlier settings "
+                        f"(the level has been redefined since); run them again with meltcast campaign")
     other = sorted({str(row_materials(r)) for r in rows if row_materials(r) != materials})
     if other:
         raise DataError(f"{where} holds runs of other materials (fingerprint {other[0]}) than those asked for "

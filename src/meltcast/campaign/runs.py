@@ -90,6 +90,27 @@ class Fidelity:
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def matches(self, settings: str | dict | None) -> bool:
+        """Whether a run recorded with ``settings`` (a row's ``fidelity_settings``, JSON or a
+        dict) was made at this level as it is defined now: every field equal, a field the row
+        lacks (recorded before the field existed) taken at its default. A row with no readable
+        settings matches: nothing says it differs. Used so that a level redefined since (the
+        ``fine`` level's contact went from 5 to 50 MPa) is neither taken as done nor trained on."""
+        if isinstance(settings, str):
+            try:
+                settings = json.loads(settings) if settings.strip() else None
+            except ValueError:
+                settings = None
+        if not isinstance(settings, dict):
+            return True
+        settings = json.loads(json.dumps(settings, default=str))  # tuples as lists, like a stored row
+        own = json.loads(json.dumps(self.as_dict()))  # tuples as lists, as a row holds them
+        for f in dataclasses.fields(self):
+            default = f.default if f.default is not dataclasses.MISSING else None
+            if settings.get(f.name, json.loads(json.dumps(default))) != own[f.name]:
+                return False
+        return True
+
 
 #: Named levels. ``campaign`` is what the shipped dataset uses (chosen from the fidelity chart).
 FIDELITIES = {
@@ -238,6 +259,7 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
     from meltcast.campaign.executor import drive
 
     done = dataset.done()
+    stale = dataset.stale(fidelity.name)
     if checkpoint_dir is not None:  # before any run: a folder that cannot be made is refused now
         from meltcast.paths import writable_dir
 
@@ -261,4 +283,4 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
                 "fidelity_settings": json.dumps(fidelity.as_dict(), sort_keys=True)}
 
     n_ok, n_fail = drive(executor, tasks, dataset.append, failed, f"campaign {fidelity.name}", quiet=quiet)
-    return {"submitted": len(tasks), "ok": n_ok, "failed": n_fail, "skipped": len(done)}
+    return {"submitted": len(tasks), "ok": n_ok, "failed": n_fail, "skipped": len(done), "stale": stale}

@@ -149,6 +149,9 @@ def _run_campaign(a) -> int:
     else:
         print(f"campaign {fid.name}: {out['ok']} runs added, {out['failed']} failed, "
               f"{out['skipped']} already done -> {ds.where}")
+        if out["stale"]:
+            print(f"  ({out['stale']} earlier runs of {fid.name!r} were made at its former settings: run again, "
+                  f"and no longer used for training)")
     return 1 if out["failed"] and not out["ok"] else 0
 
 
