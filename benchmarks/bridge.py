@@ -5,6 +5,7 @@ S-3/S-2 size ratio.
     python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes)
     python benchmarks/bridge.py report                               # numbers + chart
     python benchmarks/bridge.py ceiling                              # what shapes the bridge can make
+    python benchmarks/bridge.py binaries                             # the CPM fitted to the binary DEM
     python benchmarks/bridge.py ladder [--levels 0.25,0.4,0.45]       # DEM on the G-1/G-5/G-9 line vs c
 
 ``report`` reads the shipped calibration runs (``surrogate/hmx_calibration_runs.jsonl``, made by
@@ -83,8 +84,16 @@ def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed:
              protocol="pour", seed=seed, t_max=t_max, lateral_mm=4.0, core_margin=1.0, youngs_modulus=E,
              phi_init=0.2, bond_number=bond or None,
              rolling_friction=rolling)
+    # the coarse share of the solid in the core slab (1 coarse diameter from floor and surface):
+    # fines that percolate through the coarse skeleton during the pour change it from xc
+    from meltcast.dem.measure import slab_volume
+
+    z_lo, z_hi = 1e-3, r.z_surf - 1e-3
+    big = r.class_index == 0
+    v_c = slab_volume(r.positions[big], r.radii[big], z_lo, z_hi) if z_hi > z_lo else math.nan
+    v_all = slab_volume(r.positions, r.radii, z_lo, z_hi) if z_hi > z_lo else math.nan
     return {"xc": xc, "ratio": ratio, "n_coarse": n_coarse, "N": n_coarse + nf, "bond": bond,
-            "rolling_friction": rolling, "phi_core": r.phi_core,
+            "rolling_friction": rolling, "phi_core": r.phi_core, "xc_core": v_c / v_all,
             "phi_bulk": r.phi_bulk, "steps": r.n_steps, "wall_s": time.perf_counter() - t0, "E": E,
             "seed": seed, "warnings": r.warnings, "version": r.version}
 
@@ -302,6 +311,25 @@ def ceiling() -> int:
     return 0
 
 
+def modified_matrix(d, beta, bo, s: float = 1.0, B0: float = math.inf) -> np.ndarray:
+    """The CPM's interaction matrix (:func:`meltcast.models.cpm.cpm_interaction_matrix`) with the
+    two corrections the binary DEM points at: both interaction functions scaled by ``s``
+    (``a_ij -> s a_ij``, ``b_ij -> s b_ij``; s < 1 fills voids better), then cohesive fines
+    loosening a coarser bin as if they were its size, ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j +
+    B0)`` (``bo`` the bins' Bond numbers; ``B0`` = inf: no such term). s = 1, B0 = inf is the CPM."""
+    d, beta, bo = (np.asarray(v, float) for v in (d, beta, bo))
+    di, dj = d[:, None], d[None, :]
+    finer, coarser = dj < di, dj > di
+    a = s * np.sqrt(1 - (1 - np.where(finer, dj / di, 1.0)) ** 1.02)
+    if math.isfinite(B0):
+        a = a + (1 - a) * (bo / (bo + B0))[None, :]
+    w = s * (1 - (1 - np.where(coarser, di / dj, 1.0)) ** 1.5)
+    bi, bj = beta[:, None], beta[None, :]
+    M = np.where(coarser, 1 - bi + w * bi * (1 - 1 / bj), 1 - a * bi / bj)
+    np.fill_diagonal(M, 0.0)
+    return M
+
+
 def _loosening_scan(b, V) -> list[dict]:
     """A flexible extra physics the bridge lacks, tried on the same line: cohesive fines loosen a
     coarser bin as if they were its size, ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j + B0)`` in the
@@ -312,7 +340,7 @@ def _loosening_scan(b, V) -> list[dict]:
     ``b_ij -> s b_ij`` before the cohesive term), for ``s`` = 1, 0.6 and 0.3: the non-cohesive
     binary DEM at the true S-3/S-2 ratio fills voids better than de Larrard's functions allow
     (it needs ``s`` below 0.3 at 70 % coarse), so this asks whether that sharper filling, with
-    the cohesive loosening, makes the peak. ``B0`` = 1e12 is the scan without the cohesive term."""
+    the cohesive loosening, makes the peak. ``B0`` = inf is the scan without the cohesive term."""
     from meltcast.materials import HMX_CLASSES
     from meltcast.models.bridge import G, BridgeGrid
     from meltcast.models.cpm import cpm_packing_density_many
@@ -323,29 +351,166 @@ def _loosening_scan(b, V) -> list[dict]:
         for K in (4.75, 9.0):
             g = BridgeGrid(b.response, classes, K)
             d = g.d
-            di, dj = d[:, None], d[None, :]
-            finer, coarser = dj < di, dj > di
-            a0 = np.sqrt(1 - (1 - np.where(finer, dj / di, 1.0)) ** 1.02)
-            w0 = 1 - (1 - np.where(coarser, di / dj, 1.0)) ** 1.5
             for s in (1.0, 0.6, 0.3):
                 best = {"spread": base_name, "K": K, "interaction_scale": s, "curvature": -1.0}
                 for lg in np.linspace(-6, -2, 17):
                     B = g.betas([10**lg], [0.37])[0]
                     bo = 9 * 10**lg / (2 * g.rho * G * (d * 1e-6) ** 2)
-                    for B0 in (1, 3, 10, 30, 100, 300, 1000, 1e4, 1e12):
-                        a = s * a0 + (1 - s * a0) * (bo / (bo + B0))[None, :]
-                        bi, bj = B[:, None], B[None, :]
-                        M = np.where(coarser, 1 - bi + s * w0 * bi * (1 - 1 / bj), 1 - a * bi / bj)
-                        np.fill_diagonal(M, 0.0)
+                    for B0 in (1, 3, 10, 30, 100, 300, 1000, 1e4, math.inf):
+                        M = modified_matrix(d, B, bo, s, B0)
                         P = cpm_packing_density_many(V @ g.W, B[None], M[None], K)[:, 0]
                         c, sl = float(P[1] - (P[0] + P[2]) / 2), float(P[2] - P[0])
                         if abs(sl) < 0.01 and c > best["curvature"]:
-                            best.update(curvature=c, slope=sl, log10_gamma=float(lg), B0=B0, G5=float(P[1]))
+                            best.update(curvature=c, slope=sl, log10_gamma=float(lg), B0=B0 if math.isfinite(B0) else None,
+                                        G5=float(P[1]))
                 out.append(best)
                 print(f"cohesive loosening, {base_name:5s} K {K:4.2f} s {s:.1f}: largest curvature with "
                       f"|slope| < 0.01: {best['curvature']:+.4f} (log10 gamma "
-                      f"{best.get('log10_gamma', float('nan')):.2f}, B0 {best.get('B0', float('nan')):g})")
+                      f"{best.get('log10_gamma', float('nan')):.2f}, B0 {best.get('B0') if best.get('B0') is not None else 'none'})")
     return out
+
+
+def _binary_rows() -> tuple[list[dict], float]:
+    """The trustworthy binary DEM rows (beds of 120 coarse spheres) and the monosized packing of
+    the non-adhesive binaries' contact (1 mm spheres, friction 0.3, no rolling resistance)."""
+    rows = [json.loads(s) for s in BINARY.read_text().splitlines() if s.strip()] if BINARY.exists() else []
+    rows = [r for r in rows if r.get("n_coarse") == 120 and r.get("phi_core") is not None
+            and math.isfinite(r["phi_core"])]
+    coh = [json.loads(s) for s in (RES / "dem_cohesion.jsonl").read_text().splitlines() if s.strip()]
+    mono0 = float(next(r["phi_core"] for r in coh if r["key"] == {"kind": "bond", "B": 0.0, "n": 2000, "seed": 0}))
+    return rows, mono0
+
+
+def _binary_cpm(r: dict, resp, mono0: float, K: float, s: float = 1.0, B0: float = math.inf) -> float:
+    """The CPM (with :func:`modified_matrix`) of binary DEM row ``r``: both sizes at their own DEM
+    monosized packing (the calibration response at each size's Bond number where the row has the
+    calibration's contact, rolling resistance 0.1; ``mono0`` for the plain-contact rows), at the
+    coarse share the row measured in its core (``xc_core``; rows made before it was recorded:
+    the nominal ``xc``)."""
+    from meltcast.models.cpm import cpm_packing_density
+
+    ratio = r["ratio"]
+    d = np.array([1000.0, 1000.0 / ratio])
+    if r.get("bond") is None:
+        ph, bo = np.full(2, mono0), np.zeros(2)
+    else:
+        bo = np.array([r["bond"] / ratio**2, r["bond"]])
+        ph = resp.predict(bo, 0.3)
+    beta = ph * (1 + K) / K
+    x = r.get("xc_core")  # the core's own composition where the row measured it
+    x = r["xc"] if x is None or not math.isfinite(x) else x
+    return float(cpm_packing_density(np.array([[x, 1 - x]]), beta,
+                                     modified_matrix(d, beta, bo, s, B0), K)[0])
+
+
+def binaries() -> int:
+    """Design (a) of issue 14 on the binaries we have: fit the CPM's two interaction corrections
+    (:func:`modified_matrix`) to the binary DEM at the true ratios, then see what the fitted CPM
+    makes of the measured line and of the calibration (docs/validation.md, "The binaries' CPM").
+
+    ``s`` is fitted to the non-cohesive binaries (S-3/S-2 at 7.5, S-2/S-1 at 5.5), then ``B0`` to
+    the cohesive ones with ``s`` held: least squares on a grid, at the bridge's K. Writes
+    ``benchmarks/results/bridge_binaries.json`` and ``docs/figures/dem_bridge_binaries.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import spearmanr
+
+    from meltcast.materials import Blend
+    from meltcast.models.bridge import G, BridgeCalibration, BridgeGrid, load_bridge
+
+    b = load_bridge()
+    resp, K = b.response, b.K
+    rows, mono0 = _binary_rows()
+    plain = [r for r in rows if not r.get("bond")]
+    coh = [r for r in rows if r.get("bond")]
+    dem = lambda rr: np.array([r["phi_core"] for r in rr])  # noqa: E731
+
+    def rms(rr, s, B0):
+        return float(np.sqrt(np.mean([(_binary_cpm(r, resp, mono0, K, s, B0) - r["phi_core"]) ** 2 for r in rr])))
+
+    S = np.round(np.arange(0.05, 1.501, 0.05), 2)
+    s_rms = [rms(plain, v, math.inf) for v in S]
+    s_fit = float(S[int(np.argmin(s_rms))])
+    B0s = np.logspace(0, 4, 33)
+    b_rms = [rms(coh, s_fit, v) for v in B0s] if coh else []
+    B0_fit = float(B0s[int(np.argmin(b_rms))]) if coh else math.inf
+    fits = {"K": K, "s": s_fit, "B0": B0_fit if math.isfinite(B0_fit) else None,
+            "rms_plain_cpm": {"non_cohesive": rms(plain, 1.0, math.inf), "cohesive": rms(coh, 1.0, math.inf) if coh else None},
+            "rms_fitted": {"non_cohesive": min(s_rms), "cohesive": min(b_rms) if coh else None},
+            "n_rows": {"non_cohesive": len(plain), "cohesive": len(coh)}}
+    print(f"binary DEM rows: {len(plain)} non-cohesive, {len(coh)} cohesive; K {K:g}")
+    print(f"  s = {s_fit:.2f} (RMS {min(s_rms):.4f}, plain CPM {fits['rms_plain_cpm']['non_cohesive']:.4f})")
+    if coh:
+        print(f"  B0 = {B0_fit:.3g} with s held (RMS {min(b_rms):.4f}, plain CPM {fits['rms_plain_cpm']['cohesive']:.4f})")
+
+    class FittedGrid(BridgeGrid):
+        """The bridge's bins with the fitted interaction corrections."""
+
+        def prepare(self, gammas, frictions):
+            B = self.betas(gammas, frictions)
+            Ms = np.stack([modified_matrix(self.d, Bq, 9.0 * g / (2.0 * self.rho * G * (self.d * 1e-6) ** 2),
+                                           s_fit, B0_fit) for Bq, g in zip(B, np.asarray(gammas, float))])
+            return B, Ms
+
+    X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3]])
+    y = np.array([MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]])
+    refs = Blend.references()
+    XR = np.array([r.mass_fractions for r in refs])
+    names = [r.name for r in refs]
+    out = {"fits": fits, "schemes": []}
+    for label, grid_cls in (("bridge (CPM functions)", BridgeGrid), ("binary-fitted CPM", FittedGrid)):
+        cal = BridgeCalibration(resp, K=K)
+        cal.grid = grid_cls(resp, cal.classes, K, cal.n_bins, cal.span)
+        cal._prepared = cal.grid.prepare(10.0**cal.lg, cal.mu)
+        cal.fit(X, y)
+        loo = cal.loo()
+        P = cal.grid.predict(cal._mass_to_volume(X), prepared=cal._prepared)  # (3, grid)
+        curv, slope = P[1] - (P[0] + P[2]) / 2, P[2] - P[0]
+        dem_only = cal.grid.predict(cal._mass_to_volume(XR), prepared=cal._at(cal.keep_)) @ cal.keep_w_
+        mean = cal.predict(XR)
+        row = {"scheme": label, "loo_rmse": loo["loo_rmse"], "loo_errors": [e["error"] for e in loo["loo"]],
+               "posterior": cal.posterior_summary()["params"],
+               "curvature": [float(curv.min()), float(curv.max())], "slope": [float(slope.min()), float(slope.max())],
+               "dem_only": dict(zip(names, dem_only.round(4).tolist())),
+               "calibrated": dict(zip(names, mean.round(4).tolist())),
+               "top_dem_only": names[int(np.argmax(dem_only))], "top_calibrated": names[int(np.argmax(mean))],
+               "spearman_calibrated_vs_dem": float(spearmanr(mean, dem_only).statistic)}
+        out["schemes"].append(row)
+        print(f"  {label}: LOO {row['loo_rmse']:.4f} ({', '.join(f'{e:+.3f}' for e in row['loo_errors'])}); "
+              f"curvature {curv.min():+.3f}..{curv.max():+.3f}, slope {slope.min():+.3f}..{slope.max():+.3f}; "
+              f"DEM-only top {row['top_dem_only']}, calibrated top {row['top_calibrated']}, "
+              f"Spearman {row['spearman_calibrated_vs_dem']:.2f}")
+    RES.mkdir(parents=True, exist_ok=True)
+    (RES / "bridge_binaries.json").write_text(json.dumps(out, indent=1))
+
+    groups = sorted({(r["ratio"], r.get("bond")) for r in rows}, key=lambda k: (k[0], k[1] or 0))
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    xs = np.linspace(0.45, 0.97, 40)
+    for gi, (ratio, bond) in enumerate(groups):
+        rr = sorted((r for r in rows if r["ratio"] == ratio and r.get("bond") == bond), key=lambda r: r["xc"])
+        ax = axs[0] if ratio > 6 else axs[1]
+        c = f"C{gi}"
+        tag = "no adhesion" if bond is None else f"fines' Bo {bond:g}"
+        ax.plot([r.get("xc_core") or r["xc"] for r in rr], [r["phi_core"] for r in rr], "o", color=c,
+                label=f"DEM, {tag}")
+        proto = dict(rr[0])
+        for s_, B_, ls, what in ((1.0, math.inf, ":", "CPM"), (s_fit, B0_fit, "-", "fitted CPM")):
+            ax.plot(xs, [_binary_cpm({**proto, "xc": x, "xc_core": None}, resp, mono0, K, s_, B_) for x in xs], ls,
+                    color=c, lw=1,
+                    label=f"{what}, {tag}")
+    for ax, t in zip(axs, ("S-3/S-2 = 7.5 (spheres, friction 0.3)", "S-2/S-1 = 5.5 (friction 0.3, rolling 0.1)")):
+        ax.set_xlabel("coarse volume fraction")
+        ax.set_ylabel("phi_core")
+        ax.set_title(f"binary DEM at {t}", fontsize=9)
+        ax.legend(fontsize=6)
+    fig.suptitle(f"CPM (dotted) and CPM with fitted interaction corrections (s {s_fit:g}, B0 {B0_fit:.3g}; "
+                 f"solid), K {K:g}", fontsize=9)
+    fig.tight_layout()
+    FIGS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(FIGS / "dem_bridge_binaries.png", dpi=120)
+    return 0
 
 
 #: size exponent -> spheres a run: G-9 (the fewest coarse spheres) keeps 200 / 68 / 50 / ~40 coarse
@@ -550,6 +715,7 @@ def main() -> int:
     b.add_argument("--bond-number", type=float, default=None, help="the fines' Bond number (default: no adhesion)")
     b.add_argument("--rolling-friction", type=float, default=None, help="default 0.1 with adhesion, else 0")
     sub.add_parser("ceiling")
+    sub.add_parser("binaries")
     lad = sub.add_parser("ladder")
     lad.add_argument("--levels", default="0.25,0.4,0.45")
     lad.add_argument("--seeds", default="1")
@@ -576,6 +742,8 @@ def main() -> int:
         return 0
     if a.what == "ceiling":
         return ceiling()
+    if a.what == "binaries":
+        return binaries()
     if a.what == "ladder":
         if a.report:
             return ladder_report()
