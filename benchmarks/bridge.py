@@ -64,9 +64,9 @@ MEASURED = {"G-1": 0.7932, "G-5": 0.8293, "G-9": 0.7981}  # science.md (tapped)
 
 
 def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed: int,
-           bond: float | None = None, rolling: float | None = None) -> dict:
+           bond: float | None = None, rolling: float | None = None, lateral_mm: float = 4.0) -> dict:
     """Monosized coarse (1 mm) and fine (1/ratio mm) spheres, coarse volume fraction ``xc``, poured
-    into a 4 mm periodic box (friction 0.3, rolling resistance 0.1 where ``bond`` is given); phi_core
+    into a periodic box ``lateral_mm`` wide (default 4 mm) (friction 0.3, rolling resistance 0.1 where ``bond`` is given); phi_core
     1 coarse diameter from floor and surface. ``bond``: the fines' Bond number (one surface energy
     for both sizes, so the coarse get ``bond / ratio^2``); None: no adhesion. ``rolling``: rolling
     resistance (default 0.1 with adhesion, else 0)."""
@@ -81,7 +81,7 @@ def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed:
     rolling = rolling if rolling is not None else (0.1 if bond else 0.0)
     t0 = time.perf_counter()
     r = pack(blend=Blend(np.array([xc, 1 - xc]), classes=(c3, c2)), n_particles=n_coarse + nf, friction=0.3,
-             protocol="pour", seed=seed, t_max=t_max, lateral_mm=4.0, core_margin=1.0, youngs_modulus=E,
+             protocol="pour", seed=seed, t_max=t_max, lateral_mm=lateral_mm, core_margin=1.0, youngs_modulus=E,
              phi_init=0.2, bond_number=bond or None,
              rolling_friction=rolling)
     # the coarse share of the solid in the core slab (1 coarse diameter from floor and surface):
@@ -95,7 +95,7 @@ def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed:
     return {"xc": xc, "ratio": ratio, "n_coarse": n_coarse, "N": n_coarse + nf, "bond": bond,
             "rolling_friction": rolling, "phi_core": r.phi_core, "xc_core": v_c / v_all,
             "phi_bulk": r.phi_bulk, "steps": r.n_steps, "wall_s": time.perf_counter() - t0, "E": E,
-            "seed": seed, "warnings": r.warnings, "version": r.version}
+            "seed": seed, "lateral_mm": lateral_mm, "warnings": r.warnings, "version": r.version}
 
 
 def _rank(v):
@@ -374,8 +374,8 @@ def _binary_rows() -> tuple[list[dict], float]:
     """The trustworthy binary DEM rows (beds of 120 coarse spheres) and the monosized packing of
     the non-adhesive binaries' contact (1 mm spheres, friction 0.3, no rolling resistance)."""
     rows = [json.loads(s) for s in BINARY.read_text().splitlines() if s.strip()] if BINARY.exists() else []
-    rows = [r for r in rows if r.get("n_coarse") == 120 and r.get("phi_core") is not None
-            and math.isfinite(r["phi_core"])]
+    rows = [r for r in rows if r.get("n_coarse") == 120 and r.get("lateral_mm", 4.0) == 4.0
+            and r.get("phi_core") is not None and math.isfinite(r["phi_core"])]
     coh = [json.loads(s) for s in (RES / "dem_cohesion.jsonl").read_text().splitlines() if s.strip()]
     mono0 = float(next(r["phi_core"] for r in coh if r["key"] == {"kind": "bond", "B": 0.0, "n": 2000, "seed": 0}))
     return rows, mono0
@@ -504,7 +504,7 @@ def binaries() -> int:
         ax.set_xlabel("coarse volume fraction")
         ax.set_ylabel("phi_core")
         ax.set_title(f"binary DEM at {t}", fontsize=9)
-        ax.legend(fontsize=6)
+        ax.legend(fontsize=5.5, loc="lower left", ncol=2, framealpha=0.7)
     fig.suptitle(f"CPM (dotted) and CPM with fitted interaction corrections (s {s_fit:g}, B0 {B0_fit:.3g}; "
                  f"solid), K {K:g}", fontsize=9)
     fig.tight_layout()
@@ -714,6 +714,7 @@ def main() -> int:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--bond-number", type=float, default=None, help="the fines' Bond number (default: no adhesion)")
     b.add_argument("--rolling-friction", type=float, default=None, help="default 0.1 with adhesion, else 0")
+    b.add_argument("--lateral-mm", type=float, default=4.0, help="width of the periodic box, mm")
     sub.add_parser("ceiling")
     sub.add_parser("binaries")
     lad = sub.add_parser("ladder")
@@ -734,7 +735,7 @@ def main() -> int:
     a = ap.parse_args()
     if a.what == "binary":
         row = binary(a.coarse, a.n_coarse, a.ratio, a.t_max, a.youngs_modulus, a.seed, a.bond_number,
-                     a.rolling_friction)
+                     a.rolling_friction, a.lateral_mm)
         RES.mkdir(parents=True, exist_ok=True)
         with open(BINARY, "a") as f:
             f.write(json.dumps(row) + "\n")
