@@ -376,6 +376,9 @@ def _binary_rows() -> tuple[list[dict], float]:
     rows = [json.loads(s) for s in BINARY.read_text().splitlines() if s.strip()] if BINARY.exists() else []
     rows = [r for r in rows if r.get("n_coarse") == 120 and r.get("lateral_mm", 4.0) == 4.0
             and r.get("phi_core") is not None and math.isfinite(r["phi_core"])]
+    # a run repeated (to record its core composition) counts once: the latest row
+    last = {(r["ratio"], r["xc"], r.get("bond"), r.get("rolling_friction", 0.0), r["seed"]): r for r in rows}
+    rows = list(last.values())
     coh = [json.loads(s) for s in (RES / "dem_cohesion.jsonl").read_text().splitlines() if s.strip()]
     mono0 = float(next(r["phi_core"] for r in coh if r["key"] == {"kind": "bond", "B": 0.0, "n": 2000, "seed": 0}))
     return rows, mono0
@@ -440,7 +443,15 @@ def binaries() -> int:
             "rms_plain_cpm": {"non_cohesive": rms(plain, 1.0, math.inf), "cohesive": rms(coh, 1.0, math.inf) if coh else None},
             "rms_fitted": {"non_cohesive": min(s_rms), "cohesive": min(b_rms) if coh else None},
             "n_rows": {"non_cohesive": len(plain), "cohesive": len(coh)}}
+    fits["rows"] = [{"ratio": r["ratio"], "xc": r["xc"], "xc_core": r.get("xc_core"), "bond": r.get("bond"),
+                     "seed": r["seed"], "N": r["N"], "wall_s": r["wall_s"], "dem": r["phi_core"],
+                     "cpm": _binary_cpm(r, resp, mono0, K), "fitted": _binary_cpm(r, resp, mono0, K, s_fit, B0_fit)}
+                    for r in rows]
     print(f"binary DEM rows: {len(plain)} non-cohesive, {len(coh)} cohesive; K {K:g}")
+    for r in fits["rows"]:
+        print(f"  ratio {r['ratio']:g} coarse {r['xc']:.2f} (core {r['xc_core'] or float('nan'):.3f}) Bo "
+              f"{r['bond'] if r['bond'] is not None else '-'} seed {r['seed']}: DEM {r['dem']:.3f}  CPM {r['cpm']:.3f}  "
+              f"fitted {r['fitted']:.3f}")
     print(f"  s = {s_fit:.2f} (RMS {min(s_rms):.4f}, plain CPM {fits['rms_plain_cpm']['non_cohesive']:.4f})")
     if coh:
         print(f"  B0 = {B0_fit:.3g} with s held (RMS {min(b_rms):.4f}, plain CPM {fits['rms_plain_cpm']['cohesive']:.4f})")
