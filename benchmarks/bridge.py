@@ -311,19 +311,21 @@ def ceiling() -> int:
     return 0
 
 
-def modified_matrix(d, beta, bo, s: float = 1.0, B0: float = math.inf) -> np.ndarray:
+def modified_matrix(d, beta, bo, p: float = 1.0, B0: float = math.inf) -> np.ndarray:
     """The CPM's interaction matrix (:func:`meltcast.models.cpm.cpm_interaction_matrix`) with the
-    two corrections the binary DEM points at: both interaction functions scaled by ``s``
-    (``a_ij -> s a_ij``, ``b_ij -> s b_ij``; s < 1 fills voids better), then cohesive fines
-    loosening a coarser bin as if they were its size, ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j +
-    B0)`` (``bo`` the bins' Bond numbers; ``B0`` = inf: no such term). s = 1, B0 = inf is the CPM."""
+    two corrections the binary DEM points at: the size ratios raised to ``p`` in both interaction
+    functions (``a(dj/di) -> a((dj/di)^p)``, ``b(di/dj) -> b((di/dj)^p)``; p > 1 makes the
+    interactions fade faster with size ratio, so that fines fill voids better, while equal sizes
+    still interact fully), then cohesive fines loosening a coarser bin as if they were its size,
+    ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j + B0)`` (``bo`` the bins' Bond numbers; ``B0`` = inf:
+    no such term). p = 1, B0 = inf is the CPM."""
     d, beta, bo = (np.asarray(v, float) for v in (d, beta, bo))
     di, dj = d[:, None], d[None, :]
     finer, coarser = dj < di, dj > di
-    a = s * np.sqrt(1 - (1 - np.where(finer, dj / di, 1.0)) ** 1.02)
+    a = np.sqrt(1 - (1 - np.where(finer, dj / di, 1.0) ** p) ** 1.02)
     if math.isfinite(B0):
         a = a + (1 - a) * (bo / (bo + B0))[None, :]
-    w = s * (1 - (1 - np.where(coarser, di / dj, 1.0)) ** 1.5)
+    w = 1 - (1 - np.where(coarser, di / dj, 1.0) ** p) ** 1.5
     bi, bj = beta[:, None], beta[None, :]
     M = np.where(coarser, 1 - bi + w * bi * (1 - 1 / bj), 1 - a * bi / bj)
     np.fill_diagonal(M, 0.0)
@@ -336,11 +338,10 @@ def _loosening_scan(b, V) -> list[dict]:
     CPM's loosening effect (the cohesive binaries above loosen 2-3 times faster than the CPM).
     Over log10 gamma, B0 and K: the largest curvature with the measured slope (|slope| < 0.01).
 
-    Each scan is repeated with both interaction functions scaled by ``s`` (``a_ij -> s a_ij``,
-    ``b_ij -> s b_ij`` before the cohesive term), for ``s`` = 1, 0.6 and 0.3: the non-cohesive
-    binary DEM at the true S-3/S-2 ratio fills voids better than de Larrard's functions allow
-    (it needs ``s`` below 0.3 at 70 % coarse), so this asks whether that sharper filling, with
-    the cohesive loosening, makes the peak. ``B0`` = inf is the scan without the cohesive term."""
+    Each scan is repeated with the size ratios in both interaction functions raised to ``p`` =
+    1, 1.5 and 2.5 (:func:`modified_matrix`): the binary DEM at the true ratios fills voids better
+    than de Larrard's functions allow (``python benchmarks/bridge.py binaries`` fits p), so this
+    asks whether that sharper filling, with the cohesive loosening, makes the peak. ``B0`` = inf is the scan without the cohesive term."""
     from meltcast.materials import HMX_CLASSES
     from meltcast.models.bridge import G, BridgeGrid
     from meltcast.models.cpm import cpm_packing_density_many
@@ -351,20 +352,20 @@ def _loosening_scan(b, V) -> list[dict]:
         for K in (4.75, 9.0):
             g = BridgeGrid(b.response, classes, K)
             d = g.d
-            for s in (1.0, 0.6, 0.3):
-                best = {"spread": base_name, "K": K, "interaction_scale": s, "curvature": -1.0}
+            for pw in (1.0, 1.5, 2.5):
+                best = {"spread": base_name, "K": K, "ratio_exponent": pw, "curvature": -1.0}
                 for lg in np.linspace(-6, -2, 17):
                     B = g.betas([10**lg], [0.37])[0]
                     bo = 9 * 10**lg / (2 * g.rho * G * (d * 1e-6) ** 2)
                     for B0 in (1, 3, 10, 30, 100, 300, 1000, 1e4, math.inf):
-                        M = modified_matrix(d, B, bo, s, B0)
+                        M = modified_matrix(d, B, bo, pw, B0)
                         P = cpm_packing_density_many(V @ g.W, B[None], M[None], K)[:, 0]
                         c, sl = float(P[1] - (P[0] + P[2]) / 2), float(P[2] - P[0])
                         if abs(sl) < 0.01 and c > best["curvature"]:
                             best.update(curvature=c, slope=sl, log10_gamma=float(lg), B0=B0 if math.isfinite(B0) else None,
                                         G5=float(P[1]))
                 out.append(best)
-                print(f"cohesive loosening, {base_name:5s} K {K:4.2f} s {s:.1f}: largest curvature with "
+                print(f"cohesive loosening, {base_name:5s} K {K:4.2f} p {pw:.1f}: largest curvature with "
                       f"|slope| < 0.01: {best['curvature']:+.4f} (log10 gamma "
                       f"{best.get('log10_gamma', float('nan')):.2f}, B0 {best.get('B0') if best.get('B0') is not None else 'none'})")
     return out
@@ -384,7 +385,7 @@ def _binary_rows() -> tuple[list[dict], float]:
     return rows, mono0
 
 
-def _binary_cpm(r: dict, resp, mono0: float, K: float, s: float = 1.0, B0: float = math.inf) -> float:
+def _binary_cpm(r: dict, resp, mono0: float, K: float, pw: float = 1.0, B0: float = math.inf) -> float:
     """The CPM (with :func:`modified_matrix`) of binary DEM row ``r``: both sizes at their own DEM
     monosized packing (the calibration response at each size's Bond number where the row has the
     calibration's contact, rolling resistance 0.1; ``mono0`` for the plain-contact rows), at the
@@ -403,7 +404,7 @@ def _binary_cpm(r: dict, resp, mono0: float, K: float, s: float = 1.0, B0: float
     x = r.get("xc_core")  # the core's own composition where the row measured it
     x = r["xc"] if x is None or not math.isfinite(x) else x
     return float(cpm_packing_density(np.array([[x, 1 - x]]), beta,
-                                     modified_matrix(d, beta, bo, s, B0), K)[0])
+                                     modified_matrix(d, beta, bo, pw, B0), K)[0])
 
 
 def binaries() -> int:
@@ -411,8 +412,8 @@ def binaries() -> int:
     (:func:`modified_matrix`) to the binary DEM at the true ratios, then see what the fitted CPM
     makes of the measured line and of the calibration (docs/validation.md, "The binaries' CPM").
 
-    ``s`` is fitted to the non-cohesive binaries (S-3/S-2 at 7.5, S-2/S-1 at 5.5), then ``B0`` to
-    the cohesive ones with ``s`` held: least squares on a grid, at the bridge's K. Writes
+    ``p`` is fitted to the non-cohesive binaries (S-3/S-2 at 7.5, S-2/S-1 at 5.5), then ``B0`` to
+    the cohesive ones with ``p`` held: least squares on a grid, at the bridge's K. Writes
     ``benchmarks/results/bridge_binaries.json`` and ``docs/figures/dem_bridge_binaries.png``."""
     import matplotlib
 
@@ -430,16 +431,16 @@ def binaries() -> int:
     coh = [r for r in rows if r.get("bond")]
     dem = lambda rr: np.array([r["phi_core"] for r in rr])  # noqa: E731
 
-    def rms(rr, s, B0):
-        return float(np.sqrt(np.mean([(_binary_cpm(r, resp, mono0, K, s, B0) - r["phi_core"]) ** 2 for r in rr])))
+    def rms(rr, pw, B0):
+        return float(np.sqrt(np.mean([(_binary_cpm(r, resp, mono0, K, pw, B0) - r["phi_core"]) ** 2 for r in rr])))
 
-    S = np.round(np.arange(0.05, 1.501, 0.05), 2)
+    S = np.round(np.arange(0.5, 4.001, 0.1), 2)
     s_rms = [rms(plain, v, math.inf) for v in S]
     s_fit = float(S[int(np.argmin(s_rms))])
-    B0s = np.logspace(0, 4, 33)
+    B0s = np.logspace(0, 4, 33)  # with p held
     b_rms = [rms(coh, s_fit, v) for v in B0s] if coh else []
     B0_fit = float(B0s[int(np.argmin(b_rms))]) if coh else math.inf
-    fits = {"K": K, "s": s_fit, "B0": B0_fit if math.isfinite(B0_fit) else None,
+    fits = {"K": K, "p": s_fit, "B0": B0_fit if math.isfinite(B0_fit) else None,
             "rms_plain_cpm": {"non_cohesive": rms(plain, 1.0, math.inf), "cohesive": rms(coh, 1.0, math.inf) if coh else None},
             "rms_fitted": {"non_cohesive": min(s_rms), "cohesive": min(b_rms) if coh else None},
             "n_rows": {"non_cohesive": len(plain), "cohesive": len(coh)}}
@@ -452,9 +453,9 @@ def binaries() -> int:
         print(f"  ratio {r['ratio']:g} coarse {r['xc']:.2f} (core {r['xc_core'] or float('nan'):.3f}) Bo "
               f"{r['bond'] if r['bond'] is not None else '-'} seed {r['seed']}: DEM {r['dem']:.3f}  CPM {r['cpm']:.3f}  "
               f"fitted {r['fitted']:.3f}")
-    print(f"  s = {s_fit:.2f} (RMS {min(s_rms):.4f}, plain CPM {fits['rms_plain_cpm']['non_cohesive']:.4f})")
+    print(f"  p = {s_fit:.2f} (RMS {min(s_rms):.4f}, plain CPM {fits['rms_plain_cpm']['non_cohesive']:.4f})")
     if coh:
-        print(f"  B0 = {B0_fit:.3g} with s held (RMS {min(b_rms):.4f}, plain CPM {fits['rms_plain_cpm']['cohesive']:.4f})")
+        print(f"  B0 = {B0_fit:.3g} with p held (RMS {min(b_rms):.4f}, plain CPM {fits['rms_plain_cpm']['cohesive']:.4f})")
 
     class FittedGrid(BridgeGrid):
         """The bridge's bins with the fitted interaction corrections."""
@@ -493,6 +494,7 @@ def binaries() -> int:
               f"curvature {curv.min():+.3f}..{curv.max():+.3f}, slope {slope.min():+.3f}..{slope.max():+.3f}; "
               f"DEM-only top {row['top_dem_only']}, calibrated top {row['top_calibrated']}, "
               f"Spearman {row['spearman_calibrated_vs_dem']:.2f}")
+    out["ternary_dem_check"] = _ladder_check(mono0, K, s_fit)
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_binaries.json").write_text(json.dumps(out, indent=1))
 
@@ -516,12 +518,53 @@ def binaries() -> int:
         ax.set_ylabel("phi_core")
         ax.set_title(f"binary DEM at {t}", fontsize=9)
         ax.legend(fontsize=5.5, loc="lower left", ncol=2, framealpha=0.7)
-    fig.suptitle(f"CPM (dotted) and CPM with fitted interaction corrections (s {s_fit:g}, B0 {B0_fit:.3g}; "
+    fig.suptitle(f"CPM (dotted) and CPM with fitted interaction corrections (p {s_fit:g}, B0 {B0_fit:.3g}; "
                  f"solid), K {K:g}", fontsize=9)
     fig.tight_layout()
     FIGS.mkdir(parents=True, exist_ok=True)
     fig.savefig(FIGS / "dem_bridge_binaries.png", dpi=120)
     return 0
+
+
+def _ladder_check(mono0: float, K: float, pw: float) -> list[dict]:
+    """The direct ternary check of a corrected CPM: the ladder's ternary DEM (G-1, G-5, G-9 at
+    size exponents c, no adhesion, friction 0.3; complete levels from ``bridge_ladder.json``, the
+    latest peek of each blend at c = 0.5, provisional) against the CPM at the same compressed
+    sizes (PSD cut at 2 sigma as the DEM's) with every bin at the DEM's monosized packing
+    ``mono0``, plain (p = 1) and with the ratio exponent ``pw``."""
+    from meltcast.campaign.runs import reduced_classes
+    from meltcast.materials import HMX_CLASSES
+    from meltcast.models.base import _class_grid
+    from meltcast.models.cpm import cpm_packing_density
+
+    levels = {r["c"]: {"dem": r["dem"], "provisional": False}
+              for r in json.loads((RES / "bridge_ladder.json").read_text()) if r.get("complete")}
+    peek = RES / "bridge_ladder_peek.jsonl"
+    if peek.exists():
+        last = {}
+        for line in peek.read_text().splitlines():
+            r = json.loads(line)
+            if r.get("fidelity", "").startswith("ladder-c0.5") and math.isfinite(r.get("phi_core", math.nan)):
+                last[(r["S-3"], r["S-2"], r["S-1"])] = r["phi_core"]
+        keys = [tuple(b) for b in LINE]
+        if all(k in last for k in keys):
+            levels[0.5] = {"dem": [last[k] for k in keys], "provisional": True}
+    X = np.array(LINE)
+    out = []
+    for c, lv in sorted(levels.items()):
+        d, _, W = _class_grid(reduced_classes(HMX_CLASSES, c), 15, 2.0)
+        beta = np.full(d.size, mono0 * (1 + K) / K)
+        dem = np.array(lv["dem"])
+        row = {"c": c, "provisional": lv["provisional"], "dem": dem.tolist()}
+        for tag, e in (("cpm", 1.0), ("fitted", pw)):
+            P = cpm_packing_density(X @ W, beta, modified_matrix(d, beta, np.zeros(d.size), e), K)
+            row[tag] = P.tolist()
+            row[f"{tag}_rms"] = float(np.sqrt(np.mean((P - dem) ** 2)))
+        out.append(row)
+        print(f"  ternary DEM at c = {c:g}{' (provisional)' if lv['provisional'] else ''}: DEM "
+              f"{' / '.join(f'{v:.3f}' for v in dem)}; CPM (DEM mono {mono0:.3f}) RMS {row['cpm_rms']:.3f}, "
+              f"with p {pw:g} RMS {row['fitted_rms']:.3f}")
+    return out
 
 
 #: size exponent -> spheres a run: G-9 (the fewest coarse spheres) keeps 200 / 68 / 50 / ~40 coarse
