@@ -322,14 +322,26 @@ def modified_matrix(d, beta, bo, p: float = 1.0, B0: float = math.inf) -> np.nda
     d, beta, bo = (np.asarray(v, float) for v in (d, beta, bo))
     di, dj = d[:, None], d[None, :]
     finer, coarser = dj < di, dj > di
-    a = np.sqrt(1 - (1 - np.where(finer, dj / di, 1.0) ** p) ** 1.02)
+    xf = np.where(finer, dj / di, 1.0)  # small over large, <= 1
+    xc = np.where(coarser, di / dj, 1.0)
+    a = np.sqrt(1 - (1 - xf ** _exponent(p, xf)) ** 1.02)
     if math.isfinite(B0):
         a = a + (1 - a) * (bo / (bo + B0))[None, :]
-    w = 1 - (1 - np.where(coarser, di / dj, 1.0) ** p) ** 1.5
+    w = 1 - (1 - xc ** _exponent(p, xc)) ** 1.5
     bi, bj = beta[:, None], beta[None, :]
     M = np.where(coarser, 1 - bi + w * bi * (1 - 1 / bj), 1 - a * bi / bj)
     np.fill_diagonal(M, 0.0)
     return M
+
+
+def _exponent(p, x):
+    """The ratio exponent of :func:`modified_matrix` at size ratios ``1/x`` (``x`` small over
+    large): ``p`` itself if a number; for ``p = (r1, n)`` the ratio-dependent
+    ``1 + ((1/x - 1) / r1)^n``, which leaves nearby sizes (ratio -> 1) at de Larrard's functions."""
+    if isinstance(p, tuple):
+        r1, n = p
+        return 1.0 + ((1.0 / x - 1.0) / r1) ** n
+    return p
 
 
 def _loosening_scan(b, V) -> list[dict]:
@@ -434,36 +446,56 @@ def binaries() -> int:
     def rms(rr, pw, B0):
         return float(np.sqrt(np.mean([(_binary_cpm(r, resp, mono0, K, pw, B0) - r["phi_core"]) ** 2 for r in rr])))
 
-    S = np.round(np.arange(0.5, 4.001, 0.1), 2)
+    S = np.round(np.arange(0.5, 8.001, 0.1), 2)
     s_rms = [rms(plain, v, math.inf) for v in S]
-    s_fit = float(S[int(np.argmin(s_rms))])
-    B0s = np.logspace(0, 4, 33)  # with p held
-    b_rms = [rms(coh, s_fit, v) for v in B0s] if coh else []
-    B0_fit = float(B0s[int(np.argmin(b_rms))]) if coh else math.inf
-    fits = {"K": K, "p": s_fit, "B0": B0_fit if math.isfinite(B0_fit) else None,
+    single = float(S[int(np.argmin(s_rms))])
+    # the exponent each size ratio asks for on its own: one exponent fits only if these agree
+    by_ratio = []
+    for ratio in sorted({r["ratio"] for r in plain}):
+        rr = [r for r in plain if r["ratio"] == ratio]
+        e = [rms(rr, v, math.inf) for v in S]
+        by_ratio.append({"ratio": ratio, "n_rows": len(rr), "p": float(S[int(np.argmin(e))]), "rms": min(e),
+                         "rms_plain_cpm": rms(rr, 1.0, math.inf)})
+        print(f"  ratio {ratio:g} alone ({len(rr)} rows): p = {by_ratio[-1]['p']:.1f} (RMS {min(e):.4f}, plain CPM "
+              f"{by_ratio[-1]['rms_plain_cpm']:.4f})")
+    # the ratio-dependent exponent 1 + ((r - 1) / r1)^n (:func:`_exponent`), both fitted to every row
+    grid = [(float(r1), float(n)) for r1 in np.linspace(1.0, 10.0, 37) for n in (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)]
+    g_rms = [rms(plain, pr, math.inf) for pr in grid]
+    ratio_form = grid[int(np.argmin(g_rms))]
+    B0s = np.logspace(0, 4, 33)
+    forms = {}
+    for name, pw, r_plain in (("single exponent", single, min(s_rms)), ("ratio-dependent exponent", ratio_form, min(g_rms))):
+        b_rms = [rms(coh, pw, v) for v in B0s] if coh else []
+        B0 = float(B0s[int(np.argmin(b_rms))]) if coh else math.inf
+        forms[name] = {"p": pw, "B0": B0, "rms_non_cohesive": r_plain, "rms_cohesive": min(b_rms) if coh else None}
+        print(f"  {name}: p {pw} (RMS {r_plain:.4f}); B0 {B0:.3g} with p held (RMS "
+              f"{forms[name]['rms_cohesive'] or float('nan'):.4f})")
+    s_fit, B0_fit = forms["ratio-dependent exponent"]["p"], forms["ratio-dependent exponent"]["B0"]
+    fits = {"K": K, "forms": {k: {**v, "B0": v["B0"] if math.isfinite(v["B0"]) else None} for k, v in forms.items()},
+            "p_by_ratio": by_ratio,
             "rms_plain_cpm": {"non_cohesive": rms(plain, 1.0, math.inf), "cohesive": rms(coh, 1.0, math.inf) if coh else None},
-            "rms_fitted": {"non_cohesive": min(s_rms), "cohesive": min(b_rms) if coh else None},
             "n_rows": {"non_cohesive": len(plain), "cohesive": len(coh)}}
     fits["rows"] = [{"ratio": r["ratio"], "xc": r["xc"], "xc_core": r.get("xc_core"), "bond": r.get("bond"),
                      "seed": r["seed"], "N": r["N"], "wall_s": r["wall_s"], "dem": r["phi_core"],
                      "cpm": _binary_cpm(r, resp, mono0, K), "fitted": _binary_cpm(r, resp, mono0, K, s_fit, B0_fit)}
                     for r in rows]
-    print(f"binary DEM rows: {len(plain)} non-cohesive, {len(coh)} cohesive; K {K:g}")
+    print(f"binary DEM rows: {len(plain)} non-cohesive, {len(coh)} cohesive; K {K:g}; plain CPM RMS "
+          f"{fits['rms_plain_cpm']['non_cohesive']:.4f} / {fits['rms_plain_cpm']['cohesive'] or float('nan'):.4f}")
     for r in fits["rows"]:
         print(f"  ratio {r['ratio']:g} coarse {r['xc']:.2f} (core {r['xc_core'] or float('nan'):.3f}) Bo "
               f"{r['bond'] if r['bond'] is not None else '-'} seed {r['seed']}: DEM {r['dem']:.3f}  CPM {r['cpm']:.3f}  "
               f"fitted {r['fitted']:.3f}")
-    print(f"  p = {s_fit:.2f} (RMS {min(s_rms):.4f}, plain CPM {fits['rms_plain_cpm']['non_cohesive']:.4f})")
-    if coh:
-        print(f"  B0 = {B0_fit:.3g} with p held (RMS {min(b_rms):.4f}, plain CPM {fits['rms_plain_cpm']['cohesive']:.4f})")
 
     class FittedGrid(BridgeGrid):
         """The bridge's bins with the fitted interaction corrections."""
 
+        form = (1.0, math.inf)
+
         def prepare(self, gammas, frictions):
             B = self.betas(gammas, frictions)
+            pw, B0 = self.form
             Ms = np.stack([modified_matrix(self.d, Bq, 9.0 * g / (2.0 * self.rho * G * (self.d * 1e-6) ** 2),
-                                           s_fit, B0_fit) for Bq, g in zip(B, np.asarray(gammas, float))])
+                                           pw, B0) for Bq, g in zip(B, np.asarray(gammas, float))])
             return B, Ms
 
     X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3]])
@@ -472,9 +504,12 @@ def binaries() -> int:
     XR = np.array([r.mass_fractions for r in refs])
     names = [r.name for r in refs]
     out = {"fits": fits, "schemes": []}
-    for label, grid_cls in (("bridge (CPM functions)", BridgeGrid), ("binary-fitted CPM", FittedGrid)):
+    schemes = [("bridge (CPM functions)", None)] + [(f"binary-fitted, {k}", (v["p"], v["B0"])) for k, v in forms.items()]
+    for label, form in schemes:
         cal = BridgeCalibration(resp, K=K)
-        cal.grid = grid_cls(resp, cal.classes, K, cal.n_bins, cal.span)
+        cal.grid = (BridgeGrid if form is None else FittedGrid)(resp, cal.classes, K, cal.n_bins, cal.span)
+        if form is not None:
+            cal.grid.form = form
         cal._prepared = cal.grid.prepare(10.0**cal.lg, cal.mu)
         cal.fit(X, y)
         loo = cal.loo()
@@ -494,7 +529,7 @@ def binaries() -> int:
               f"curvature {curv.min():+.3f}..{curv.max():+.3f}, slope {slope.min():+.3f}..{slope.max():+.3f}; "
               f"DEM-only top {row['top_dem_only']}, calibrated top {row['top_calibrated']}, "
               f"Spearman {row['spearman_calibrated_vs_dem']:.2f}")
-    out["ternary_dem_check"] = _ladder_check(mono0, K, s_fit)
+    out["ternary_dem_check"] = {k: _ladder_check(mono0, K, v["p"], k) for k, v in forms.items()}
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_binaries.json").write_text(json.dumps(out, indent=1))
 
@@ -513,20 +548,21 @@ def binaries() -> int:
             ax.plot(xs, [_binary_cpm({**proto, "xc": x, "xc_core": None}, resp, mono0, K, s_, B_) for x in xs], ls,
                     color=c, lw=1,
                     label=f"{what}, {tag}")
-    for ax, t in zip(axs, ("S-3/S-2 = 7.5 (spheres, friction 0.3)", "S-2/S-1 = 5.5 (friction 0.3, rolling 0.1)")):
+    for ax, t in zip(axs, ("S-3/S-2 = 7.5 (spheres, friction 0.3)",
+                           "S-2/S-1 = 5.5, and ratios 2 and 3.5 at Bo 0 (friction 0.3, rolling 0.1)")):
         ax.set_xlabel("coarse volume fraction")
         ax.set_ylabel("phi_core")
         ax.set_title(f"binary DEM at {t}", fontsize=9)
         ax.legend(fontsize=5.5, loc="lower left", ncol=2, framealpha=0.7)
-    fig.suptitle(f"CPM (dotted) and CPM with fitted interaction corrections (p {s_fit:g}, B0 {B0_fit:.3g}; "
-                 f"solid), K {K:g}", fontsize=9)
+    fig.suptitle(f"CPM (dotted) and CPM with fitted interaction corrections (ratio exponent 1 + ((r - 1) / "
+                 f"{s_fit[0]:.2f})^{s_fit[1]:g}, B0 {B0_fit:.3g}; solid), K {K:g}", fontsize=9)
     fig.tight_layout()
     FIGS.mkdir(parents=True, exist_ok=True)
     fig.savefig(FIGS / "dem_bridge_binaries.png", dpi=120)
     return 0
 
 
-def _ladder_check(mono0: float, K: float, pw: float) -> list[dict]:
+def _ladder_check(mono0: float, K: float, pw, label: str = "") -> list[dict]:
     """The direct ternary check of a corrected CPM: the ladder's ternary DEM (G-1, G-5, G-9 at
     size exponents c, no adhesion, friction 0.3; complete levels from ``bridge_ladder.json``, the
     latest peek of each blend at c = 0.5, provisional) against the CPM at the same compressed
@@ -563,7 +599,7 @@ def _ladder_check(mono0: float, K: float, pw: float) -> list[dict]:
         out.append(row)
         print(f"  ternary DEM at c = {c:g}{' (provisional)' if lv['provisional'] else ''}: DEM "
               f"{' / '.join(f'{v:.3f}' for v in dem)}; CPM (DEM mono {mono0:.3f}) RMS {row['cpm_rms']:.3f}, "
-              f"with p {pw:g} RMS {row['fitted_rms']:.3f}")
+              f"{label or 'fitted'} RMS {row['fitted_rms']:.3f}")
     return out
 
 
