@@ -441,7 +441,6 @@ def binaries() -> int:
     rows, mono0 = _binary_rows()
     plain = [r for r in rows if not r.get("bond")]
     coh = [r for r in rows if r.get("bond")]
-    dem = lambda rr: np.array([r["phi_core"] for r in rr])  # noqa: E731
 
     def rms(rr, pw, B0):
         return float(np.sqrt(np.mean([(_binary_cpm(r, resp, mono0, K, pw, B0) - r["phi_core"]) ** 2 for r in rr])))

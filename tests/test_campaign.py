@@ -266,6 +266,7 @@ def test_an_adhesive_fidelity_packs_looser_and_records_its_surface_energy():
 
 def test_runs_of_a_redefined_level_are_neither_done_nor_trained_on(tmp_path):
     from meltcast.campaign import FIDELITIES
+    from meltcast.campaign.runs import is_stale
 
     fid = FIDELITIES["smoke"]
     now = fid.as_dict()
@@ -276,13 +277,13 @@ def test_runs_of_a_redefined_level_are_neither_done_nor_trained_on(tmp_path):
     ds = Dataset(tmp_path / "d.csv")
     for seed, settings in ((1, now), (2, before), (3, older)):
         ds.append({**_row(seed), "fidelity": "smoke", "fidelity_settings": json.dumps(settings)})
-    assert {k[-1] for k in ds.done()} == {1, 3} and ds.stale("smoke") == 1
-    X, y = ds.training_data("smoke")
+    assert {k[-1] for k in ds.done(exclude=is_stale)} == {1, 3} and len(ds.done()) == 3
+    X, y = ds.training_data("smoke", exclude=is_stale)
     assert y.tolist() == pytest.approx([0.801, 0.803])  # seed 2 left out
     only_old = Dataset(tmp_path / "old.csv")
     only_old.append({**_row(2), "fidelity": "smoke", "fidelity_settings": json.dumps(before)})
     with pytest.raises(DataError, match="earlier settings"):
-        only_old.training_data("smoke")
+        only_old.training_data("smoke", exclude=is_stale)
     # a level that is not a named one ('tiny' here) is never stale
     ds.append({**_row(4), "fidelity_settings": json.dumps(before)})
-    assert (0.5, 0.3, 0.2, "tiny", 4) in ds.done()
+    assert (0.5, 0.3, 0.2, "tiny", 4) in ds.done(exclude=is_stale)

@@ -109,7 +109,7 @@ def test_blend_within_roundoff_is_kept_unchanged_and_within_tolerance_renormalis
 def test_parse_accepts_a_total_within_the_tolerance_and_no_other(parts):
     s = sum(parts)
     text = ":".join(repr(v) for v in parts)
-    within = abs(s - 100.0) <= 0.5
+    within = abs(s - 100.0) <= 0.5 or abs(s - 1.0) <= 0.005  # percentages, or fractions (either total)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", MeltcastWarning)
         if within:

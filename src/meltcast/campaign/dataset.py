@@ -111,17 +111,14 @@ class Dataset:
             out.append(row)
         return out
 
-    def done(self) -> set:
-        """Keys (:func:`run_key`) of the successful runs, less those made at earlier settings of a
-        level that has been redefined since (:func:`is_stale`): a campaign runs those again."""
+    def done(self, exclude=None) -> set:
+        """Keys (:func:`run_key`) of the successful runs, less the rows ``exclude(row)`` is true
+        for (:func:`meltcast.campaign.runs.is_stale`: runs of a level redefined since, which a
+        campaign runs again)."""
         rows = self.rows()
         names = self.names or CLASS_COLUMNS
         return {run_key([r[n] for n in names], r["fidelity"], r["seed"]) for r in rows
-                if r["status"] == "ok" and not is_stale(r)}
-
-    def stale(self, fidelity: str) -> int:
-        """How many successful runs at level ``fidelity`` were made at its earlier settings."""
-        return sum(1 for r in self.rows() if r["status"] == "ok" and r["fidelity"] == fidelity and is_stale(r))
+                if r["status"] == "ok" and not (exclude and exclude(r))}
 
     def check_writable(self) -> None:
         """Refuse (one line) a dataset that must not be written: the shipped one."""
@@ -163,29 +160,20 @@ class Dataset:
             f.flush()
             os.fsync(f.fileno())
 
-    def training_data(self, fidelity: str = "campaign", materials: str | None = None
+    def training_data(self, fidelity: str = "campaign", materials: str | None = None, exclude=None
                       ) -> tuple[np.ndarray, np.ndarray]:
         """``X (n, k)`` mass fractions and ``y (n,)`` transferred Phi_m of the successful runs;
-        ``materials``: the fingerprint the runs must have been made for (None: the study's HMX)."""
+        ``materials``: the fingerprint the runs must have been made for (None: the study's HMX);
+        ``exclude(row)``: rows to leave out (:func:`meltcast.campaign.runs.is_stale`)."""
         if self.path is not None and not self.path.exists():
             raise DataError(f"dataset {self.path} does not exist")
-        return _training(self.rows(), self.names or CLASS_COLUMNS, fidelity, materials, self.where)
+        return _training(self.rows(), self.names or CLASS_COLUMNS, fidelity, materials, self.where, exclude)
 
 
-def is_stale(row: dict) -> bool:
-    """Whether ``row`` was made at a named level of :data:`meltcast.campaign.FIDELITIES` whose
-    definition has changed since (its recorded ``fidelity_settings`` differ; see
-    :meth:`meltcast.campaign.runs.Fidelity.matches`). Rows of other names are never stale."""
-    from meltcast.campaign.runs import FIDELITIES
-
-    fid = FIDELITIES.get(row.get("fidelity"))
-    return fid is not None and not fid.matches(row.get("fidelity_settings"))
-
-
-def _training(rows, names, fidelity, materials, where):
+def _training(rows, names, fidelity, materials, where, exclude=None):
     rows = [r for r in rows if r["status"] == "ok" and r["fidelity"] == fidelity and math.isfinite(r["phi_m"])]
-    n_stale = sum(1 for r in rows if is_stale(r))
-    rows = [r for r in rows if not is_stale(r)]  # a redefined level trains on what it means now
+    n_stale = sum(1 for r in rows if exclude and exclude(r))
+    rows = [r for r in rows if not (exclude and exclude(r))]  # a redefined level trains on what it means now
     if n_stale and not rows:
         raise DataError(f"{where} holds {n_stale} runs at fidelity {fidelity!r}, all made at its earlier settings "
                         f"(the level has been redefined since); run them again with meltcast campaign")
@@ -217,7 +205,7 @@ class CombinedDataset(Dataset):
     def append(self, row: dict) -> None:
         self.check_writable()
 
-    def training_data(self, fidelity: str = "campaign", materials: str | None = None
+    def training_data(self, fidelity: str = "campaign", materials: str | None = None, exclude=None
                       ) -> tuple[np.ndarray, np.ndarray]:
         for p in self.parts:  # a missing part is an error, not an empty one
             if p.path is not None and not p.path.exists():
@@ -226,7 +214,7 @@ class CombinedDataset(Dataset):
         names = {p.names or CLASS_COLUMNS for p in self.parts}
         if len(names) > 1:
             raise DataError(f"datasets {self.where} hold blends of different classes: {sorted(names)}")
-        return _training(rows, names.pop(), fidelity, materials, self.where)
+        return _training(rows, names.pop(), fidelity, materials, self.where, exclude)
 
 
 class SQLDataset(Dataset):

@@ -128,6 +128,14 @@ FIDELITIES = {
 }
 
 
+def is_stale(row: dict) -> bool:
+    """Whether a dataset ``row`` was made at a named level of :data:`FIDELITIES` whose definition
+    has changed since (its recorded ``fidelity_settings`` differ, :meth:`Fidelity.matches`): such
+    a run is neither done nor trained on. Rows of other level names are never stale."""
+    fid = FIDELITIES.get(row.get("fidelity"))
+    return fid is not None and not fid.matches(row.get("fidelity_settings"))
+
+
 def reduced_classes(classes: Sequence[ParticleClass], c: float) -> tuple[ParticleClass, ...]:
     """The classes with every log-size difference multiplied by ``c`` about the first (coarse)
     class's d50: ``d50 -> d_ref (d50 / d_ref)^c`` and ``sigma -> c sigma``."""
@@ -258,8 +266,8 @@ def run_campaign(dataset: Dataset, blends: Iterable[Sequence[float]], seeds: Seq
     :func:`run_blend`. Returns counts."""
     from meltcast.campaign.executor import drive
 
-    done = dataset.done()
-    stale = dataset.stale(fidelity.name)
+    done = dataset.done(exclude=is_stale)
+    stale = sum(1 for r in dataset.rows() if r["status"] == "ok" and r["fidelity"] == fidelity.name and is_stale(r))
     if checkpoint_dir is not None:  # before any run: a folder that cannot be made is refused now
         from meltcast.paths import writable_dir
 

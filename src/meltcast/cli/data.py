@@ -70,7 +70,9 @@ def _run_surrogate(a) -> int:
 
         parts = [open_dataset(s, names=mat.names) for s in specs]
         ds = parts[0] if len(parts) == 1 else CombinedDataset(parts)
-    X, y = ds.training_data(a.fidelity, None if mat.is_default else mat.classes_fingerprint)
+    from meltcast.campaign.runs import is_stale
+
+    X, y = ds.training_data(a.fidelity, None if mat.is_default else mat.classes_fingerprint, exclude=is_stale)
     model, table = select_surrogate(X, y, seed=a.seed, classes=mat.classes)
     model.meta_.update(dataset=" + ".join(str(s) for s in specs), fidelity=a.fidelity, n_runs=int(y.size))
     from meltcast._version import code_version
@@ -97,6 +99,7 @@ def _run_surrogate(a) -> int:
 
 def _run_campaign(a) -> int:
     from meltcast.campaign import FIDELITIES, design, run_campaign
+    from meltcast.campaign.runs import is_stale
     from meltcast.campaign.dataset import open_dataset, open_datasets
     from meltcast.campaign.executor import get_executor
 
@@ -118,9 +121,9 @@ def _run_campaign(a) -> int:
         from meltcast.models.surrogate import adaptive_blends
 
         if mat.is_default:  # what the shipped surrogate learned from plus the runs added since
-            X, y = open_datasets([SHIPPED, a.dataset]).training_data(fid.name)
+            X, y = open_datasets([SHIPPED, a.dataset]).training_data(fid.name, exclude=is_stale)
         else:
-            X, y = ds.training_data(fid.name, mat.classes_fingerprint)
+            X, y = ds.training_data(fid.name, mat.classes_fingerprint, exclude=is_stale)
         blends = adaptive_blends(X, y, a.adaptive, seed=a.design_seed, classes=mat.classes)
         seeds = a.seeds[:1]
     else:
