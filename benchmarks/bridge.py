@@ -186,8 +186,7 @@ def report(runs: Path) -> int:
         out["binary_cohesive"].append(row)
     # the binaries have no rolling resistance: compare them with the monosized pour of the same
     # contact (1 mm spheres, friction 0.3, benchmarks/dem_cohesion.py bond, Bo 0, seed 0)
-    coh = [json.loads(s) for s in (RES / "dem_cohesion.jsonl").read_text().splitlines() if s.strip()]
-    mono0 = float(next(r["phi_core"] for r in coh if r["key"] == {"kind": "bond", "B": 0.0, "n": 2000, "seed": 0}))
+    mono0 = _mono0()
     xs = np.linspace(0.4, 1.0, 61)
     bcurves = {}
     for K in (4.75, 9.0):
@@ -316,22 +315,14 @@ def modified_matrix(d, beta, bo, p: float = 1.0, B0: float = math.inf) -> np.nda
     two corrections the binary DEM points at: the size ratios raised to ``p`` in both interaction
     functions (``a(dj/di) -> a((dj/di)^p)``, ``b(di/dj) -> b((di/dj)^p)``; p > 1 makes the
     interactions fade faster with size ratio, so that fines fill voids better, while equal sizes
-    still interact fully), then cohesive fines loosening a coarser bin as if they were its size,
-    ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j + B0)`` (``bo`` the bins' Bond numbers; ``B0`` = inf:
-    no such term). p = 1, B0 = inf is the CPM."""
-    d, beta, bo = (np.asarray(v, float) for v in (d, beta, bo))
-    di, dj = d[:, None], d[None, :]
-    finer, coarser = dj < di, dj > di
-    xf = np.where(finer, dj / di, 1.0)  # small over large, <= 1
-    xc = np.where(coarser, di / dj, 1.0)
-    a = np.sqrt(1 - (1 - xf ** _exponent(p, xf)) ** 1.02)
-    if math.isfinite(B0):
-        a = a + (1 - a) * (bo / (bo + B0))[None, :]
-    w = 1 - (1 - xc ** _exponent(p, xc)) ** 1.5
-    bi, bj = beta[:, None], beta[None, :]
-    M = np.where(coarser, 1 - bi + w * bi * (1 - 1 / bj), 1 - a * bi / bj)
-    np.fill_diagonal(M, 0.0)
-    return M
+    still interact fully; ``p`` a number or ``(r1, n)``, :func:`_exponent`), then cohesive fines
+    loosening a coarser bin as if they were its size, ``a_ij -> a_ij + (1 - a_ij) Bo_j / (Bo_j +
+    B0)`` (``bo`` the bins' Bond numbers; ``B0`` = inf: no such term). p = 1, B0 = inf is the CPM."""
+    from meltcast.models.cpm import cpm_interaction_matrix
+
+    bo = np.asarray(bo, float)
+    return cpm_interaction_matrix(d, beta, ratio_exponent=lambda x: _exponent(p, x),
+                                  loosening=bo / (bo + B0) if math.isfinite(B0) else None)
 
 
 def _exponent(p, x):
@@ -392,9 +383,14 @@ def _binary_rows() -> tuple[list[dict], float]:
     # a run repeated (to record its core composition) counts once: the latest row
     last = {(r["ratio"], r["xc"], r.get("bond"), r.get("rolling_friction", 0.0), r["seed"]): r for r in rows}
     rows = list(last.values())
+    return rows, _mono0()
+
+
+def _mono0() -> float:
+    """The monosized pour of the non-adhesive binaries' contact: 1 mm spheres, friction 0.3, no
+    rolling resistance (``benchmarks/dem_cohesion.py bond``, Bo 0, seed 0)."""
     coh = [json.loads(s) for s in (RES / "dem_cohesion.jsonl").read_text().splitlines() if s.strip()]
-    mono0 = float(next(r["phi_core"] for r in coh if r["key"] == {"kind": "bond", "B": 0.0, "n": 2000, "seed": 0}))
-    return rows, mono0
+    return float(next(r["phi_core"] for r in coh if r["key"] == {"kind": "bond", "B": 0.0, "n": 2000, "seed": 0}))
 
 
 def _binary_cpm(r: dict, resp, mono0: float, K: float, pw: float = 1.0, B0: float = math.inf) -> float:
@@ -497,7 +493,7 @@ def binaries() -> int:
                                            pw, B0) for Bq, g in zip(B, np.asarray(gammas, float))])
             return B, Ms
 
-    X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3]])
+    X = np.array(LINE)
     y = np.array([MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]])
     refs = Blend.references()
     XR = np.array([r.mass_fractions for r in refs])

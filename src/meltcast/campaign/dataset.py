@@ -172,8 +172,11 @@ class Dataset:
 
 def _training(rows, names, fidelity, materials, where, exclude=None):
     rows = [r for r in rows if r["status"] == "ok" and r["fidelity"] == fidelity and math.isfinite(r["phi_m"])]
-    n_stale = sum(1 for r in rows if exclude and exclude(r))
-    rows = [r for r in rows if not (exclude and exclude(r))]  # a redefined level trains on what it means now
+    if exclude is not None:  # a redefined level trains on what it means now
+        kept = [r for r in rows if not exclude(r)]
+        n_stale, rows = len(rows) - len(kept), kept
+    else:
+        n_stale = 0
     if n_stale and not rows:
         raise DataError(f"{where} holds {n_stale} runs at fidelity {fidelity!r}, all made at its earlier settings "
                         f"(the level has been redefined since); run them again with meltcast campaign")

@@ -59,7 +59,8 @@ class CompactionIndex:
     VIBRATION_COMPRESSION = 9.0
 
 
-def cpm_interaction_matrix(d: np.ndarray, beta: np.ndarray) -> np.ndarray:
+def cpm_interaction_matrix(d: np.ndarray, beta: np.ndarray, *, ratio_exponent=None,
+                           loosening=None) -> np.ndarray:
     """(m, m) float: the matrix M with ``gamma_i = beta_i / (1 - (M @ y)_i)``.
 
     Parameters
@@ -68,6 +69,13 @@ def cpm_interaction_matrix(d: np.ndarray, beta: np.ndarray) -> np.ndarray:
         Bin diameters (any unit, > 0).
     beta : (m,) float
         Residual packing densities of the monosized bins, in (0, 1).
+    ratio_exponent : callable, optional
+        A correction under study (``benchmarks/bridge.py binaries``), not de Larrard's: maps the
+        (m, m) size ratios ``x`` (smaller over larger, <= 1) to exponents ``p`` and evaluates both
+        interaction functions at ``x^p``. None: de Larrard's functions.
+    loosening : (m,) float, optional
+        Also under study: a share ``s_j`` in [0, 1] by which a finer bin j loosens a coarser one
+        as if it were of its size, ``a_ij -> a_ij + (1 - a_ij) s_j``. None: none.
     """
     d = np.asarray(d, dtype=float)
     beta = np.asarray(beta, dtype=float)
@@ -79,7 +87,12 @@ def cpm_interaction_matrix(d: np.ndarray, beta: np.ndarray) -> np.ndarray:
     coarser = dj > di
     ratio_f = np.where(finer, dj / di, 1.0)  # d_j / d_i for finer j
     ratio_c = np.where(coarser, di / dj, 1.0)  # d_i / d_j for coarser j
+    if ratio_exponent is not None:
+        ratio_f = ratio_f ** ratio_exponent(ratio_f)
+        ratio_c = ratio_c ** ratio_exponent(ratio_c)
     a = np.sqrt(1.0 - (1.0 - ratio_f) ** 1.02)
+    if loosening is not None:
+        a = a + (1.0 - a) * np.asarray(loosening, dtype=float)[None, :]
     b = 1.0 - (1.0 - ratio_c) ** 1.50
     m_coarser = 1.0 - bi + b * bi * (1.0 - 1.0 / bj)
     m_finer = 1.0 - a * bi / bj
