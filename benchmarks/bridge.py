@@ -778,6 +778,12 @@ def _ladder_chart(table, stiffer=()) -> None:
     fig.savefig(FIGS / "dem_bridge_ladder.png", dpi=120)
 
 
+def _fail(message: str) -> None:
+    """Bad input: one line on stderr and exit status 2, as the meltcast commands give it."""
+    print(f"bridge.py: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 def main() -> int:
     from meltcast.hugepages import reexec
 
@@ -834,16 +840,21 @@ def main() -> int:
         if a.report:
             return ladder_report()
         if a.resume_any_code and not a.checkpoint_dir:
-            sys.exit("bridge.py: --resume-any-code resumes the checkpoints of a --checkpoint-dir DIR; none was given")
+            _fail("--resume-any-code resumes the checkpoints of a --checkpoint-dir DIR; none was given")
         blends = None if a.blends is None else [[float(v) for v in b.split(":")] for b in a.blends.split(",")]
         levels, seeds = [float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")]
         if a.peek:
             if not a.checkpoint_dir:
-                sys.exit("bridge.py: --peek reads the checkpoints of a --checkpoint-dir DIR; none was given")
+                _fail("--peek reads the checkpoints of a --checkpoint-dir DIR; none was given")
             return ladder_peek(levels, seeds, a.youngs_modulus, a.checkpoint_dir, blends)
         return ladder(levels, seeds, a.workers, a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code)
     return report(a.runs)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from meltcast.errors import MeltcastError
+
+    try:
+        sys.exit(main())
+    except MeltcastError as e:  # bad input: one line, as the meltcast commands give it; nothing written
+        _fail(str(e))
