@@ -64,12 +64,15 @@ MEASURED = {"G-1": 0.7932, "G-5": 0.8293, "G-9": 0.7981}  # science.md (tapped)
 
 
 def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed: int,
-           bond: float | None = None, rolling: float | None = None, lateral_mm: float = 4.0) -> dict:
+           bond: float | None = None, rolling: float | None = None, lateral_mm: float = 4.0,
+           taps: int = 0) -> dict:
     """Monosized coarse (1 mm) and fine (1/ratio mm) spheres, coarse volume fraction ``xc``, poured
     into a periodic box ``lateral_mm`` wide (default 4 mm) (friction 0.3, rolling resistance 0.1 where ``bond`` is given); phi_core
     1 coarse diameter from floor and surface. ``bond``: the fines' Bond number (one surface energy
     for both sizes, so the coarse get ``bond / ratio^2``); None: no adhesion. ``rolling``: rolling
-    resistance (default 0.1 with adhesion, else 0)."""
+    resistance (default 0.1 with adhesion, else 0). ``taps`` > 0: then tapped ``taps`` times
+    (3 mm drops at 250 taps/min, :func:`meltcast.dem.pack.pack`'s ``tap`` protocol, no early
+    stop); the row gains ``taps`` and the ``tap_curve`` (tap 0: the poured bed)."""
     import dataclasses
 
     from meltcast.dem.pack import pack
@@ -81,9 +84,9 @@ def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed:
     rolling = rolling if rolling is not None else (0.1 if bond else 0.0)
     t0 = time.perf_counter()
     r = pack(blend=Blend(np.array([xc, 1 - xc]), classes=(c3, c2)), n_particles=n_coarse + nf, friction=0.3,
-             protocol="pour", seed=seed, t_max=t_max, lateral_mm=lateral_mm, core_margin=1.0, youngs_modulus=E,
+             seed=seed, t_max=t_max, lateral_mm=lateral_mm, core_margin=1.0, youngs_modulus=E,
              phi_init=0.2, bond_number=bond or None,
-             rolling_friction=rolling)
+             rolling_friction=rolling, **_tap_settings(taps))
     # the coarse share of the solid in the core slab (1 coarse diameter from floor and surface):
     # fines that percolate through the coarse skeleton during the pour change it from xc
     from meltcast.dem.measure import slab_volume
@@ -95,7 +98,15 @@ def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed:
     return {"xc": xc, "ratio": ratio, "n_coarse": n_coarse, "N": n_coarse + nf, "bond": bond,
             "rolling_friction": rolling, "phi_core": r.phi_core, "xc_core": v_c / v_all,
             "phi_bulk": r.phi_bulk, "steps": r.n_steps, "wall_s": time.perf_counter() - t0, "E": E,
-            "seed": seed, "lateral_mm": lateral_mm, "warnings": r.warnings, "version": r.version}
+            "seed": seed, "lateral_mm": lateral_mm, "warnings": r.warnings, "version": r.version,
+            **({"taps": r.n_taps, "tap_curve": [h for h in r.history if "tap" in h]} if taps else {})}
+
+
+def _tap_settings(taps: int) -> dict:
+    """``pack`` keywords of exactly ``taps`` 3 mm drops (no early stop; none: a pour)."""
+    if not taps:
+        return {"protocol": "pour"}
+    return {"protocol": "tap", "tap_height_mm": 3.0, "tap_reads": (taps,), "tap_tol": 0.0, "max_taps": taps}
 
 
 def _rank(v):
@@ -920,6 +931,7 @@ def main() -> int:
     b.add_argument("--bond-number", type=float, default=None, help="the fines' Bond number (default: no adhesion)")
     b.add_argument("--rolling-friction", type=float, default=None, help="default 0.1 with adhesion, else 0")
     b.add_argument("--lateral-mm", type=float, default=4.0, help="width of the periodic box, mm")
+    b.add_argument("--taps", type=int, default=0, help="then tap this many times (3 mm drops; default 0: poured)")
     sub.add_parser("ceiling")
     bs = sub.add_parser("binaries")
     bs.add_argument("--ship", action="store_true",
@@ -944,7 +956,7 @@ def main() -> int:
     a = ap.parse_args()
     if a.what == "binary":
         row = binary(a.coarse, a.n_coarse, a.ratio, a.t_max, a.youngs_modulus, a.seed, a.bond_number,
-                     a.rolling_friction, a.lateral_mm)
+                     a.rolling_friction, a.lateral_mm, a.taps)
         RES.mkdir(parents=True, exist_ok=True)
         with open(BINARY, "a") as f:
             f.write(json.dumps(row) + "\n")

@@ -35,14 +35,31 @@ def listed_pairs(start, nbr):
     return list(zip(own.tolist(), nbr.tolist()))
 
 
-def assert_list_is(start, nbr, want):
-    """The CSR list holds exactly the pairs ``want`` (owner, partner), each once, rows sorted."""
+def gaps(start, nbr, spos, srad, L, per):
+    """Each listed pair's gap |x_i - x_j| - r_i - r_j (minimum image on periodic axes)."""
+    own = np.repeat(np.arange(start.size - 1), np.diff(start))
+    d = spos[own] - spos[nbr]
+    for a in range(3):
+        if per[a]:
+            d[:, a] -= L[a] * np.round(d[:, a] / L[a])
+    return np.sqrt(np.sum(d * d, axis=1)) - srad[own] - srad[nbr]
+
+
+def assert_list_is(start, nbr, want, spos, srad, L, per):
+    """The CSR list holds exactly the pairs ``want`` (owner, partner), each once, every row in
+    gap order (ties: partner index), so the pairs in contact lead."""
     got = listed_pairs(start, nbr)
     assert len(got) == len(set(got))  # no pair twice under one owner ...
     assert set(got) == want  # ... nor under both: the set holds each pair with its owner
     assert start[0] == 0 and np.all(np.diff(start) >= 0) and start[-1] == nbr.size
+    g = gaps(start, nbr, spos, srad, L, per)
+    long_rows = 0
     for i in range(start.size - 1):
-        assert np.all(np.diff(nbr[start[i]:start[i + 1]]) > 0)
+        a, b = start[i], start[i + 1]
+        dg, dj = np.diff(g[a:b]), np.diff(nbr[a:b])
+        assert np.all((dg > 0) | ((dg == 0) & (dj > 0)))
+        long_rows += b - a > 32  # the argsort path of the row sort
+    return long_rows
 
 
 def scene(ratio, n, per, seed, clumps=False, phi=0.3):
@@ -70,14 +87,14 @@ CASES = [(ratio, per, clumps) for ratio in (1.0, 7.5, 42.0)
 
 
 @pytest.mark.parametrize("ratio, per, clumps", CASES)
-def test_list_is_the_brute_force_pair_set_once_each_rows_sorted(ratio, per, clumps):
+def test_list_is_the_brute_force_pair_set_once_each_rows_in_gap_order(ratio, per, clumps):
     spos, r, sbody, L, skin = scene(ratio, 1200, per, seed=int(ratio * 10) + sum(per), clumps=clumps)
     start, nbr, hist = build_neighbours(spos, r, sbody, params(L, per, skin), *NONE)
     assert start.shape == (r.size + 1,) and start.dtype == np.int64 and nbr.dtype == np.int64
     assert hist.shape == (nbr.size, 3) and not hist.any()
     want = brute_pairs(spos, r, sbody, L, per, skin)
     assert len(want) > 200  # the scene has pairs to find
-    assert_list_is(start, nbr, want)
+    assert_list_is(start, nbr, want, spos, r, L, per)
     if clumps:
         assert not np.any(sbody[np.repeat(np.arange(r.size), np.diff(start))] == sbody[nbr])
 
@@ -90,7 +107,7 @@ def test_positions_outside_the_cell_and_off_origin(per):
     shift = np.array([-3.0, 2.5, -1.0]) * L  # whole periods on periodic axes, any shift elsewhere
     moved = spos + np.where(np.array(per) == 1, np.round(shift / L) * L, 0.37 * L)
     start, nbr, _ = build_neighbours(moved, r, sbody, params(L, per, skin), *NONE)
-    assert_list_is(start, nbr, brute_pairs(spos, r, sbody, L, per, skin))
+    assert_list_is(start, nbr, brute_pairs(spos, r, sbody, L, per, skin), spos, r, L, per)
 
 
 def test_two_cells_per_period_and_a_sparse_domain():
@@ -99,7 +116,7 @@ def test_two_cells_per_period_and_a_sparse_domain():
     spos, r, sbody, L, skin = scene(42.0, 300, (1, 1, 1), seed=7, phi=50.0)  # the least period
     assert L[0] < 3 * (2 * r.max() + skin)
     start, nbr, _ = build_neighbours(spos, r, sbody, params(L, (1, 1, 1), skin), *NONE)
-    assert_list_is(start, nbr, brute_pairs(spos, r, sbody, L, (1, 1, 1), skin))
+    assert_list_is(start, nbr, brute_pairs(spos, r, sbody, L, (1, 1, 1), skin), spos, r, L, (1, 1, 1))
     rng = np.random.default_rng(8)
     n = 400
     r = np.where(rng.random(n) < 0.5, 1.0, 20.0)
@@ -110,7 +127,31 @@ def test_two_cells_per_period_and_a_sparse_domain():
     start, nbr, _ = build_neighbours(spos, r, sbody, params(L, (0, 0, 0), 0.4), *NONE)
     want = brute_pairs(spos, r, sbody, L, (0, 0, 0), 0.4)
     assert len(want) > 20
-    assert_list_is(start, nbr, want)
+    assert_list_is(start, nbr, want, spos, r, L, (0, 0, 0))
+
+
+def test_a_coarse_sphere_among_many_fines_has_its_long_row_in_gap_order():
+    """Rows longer than the insertion sort's limit (a ratio-20 sphere among fines) take the
+    stable argsort: same pairs, gap order, and springs carried through it."""
+    rng = np.random.default_rng(3)
+    n = 1500
+    L = np.array([60.0, 60.0, 60.0])
+    spos = rng.random((n, 3)) * L
+    r = np.ones(n)
+    r[0] = 20.0
+    spos[0] = 0.5 * L
+    sbody = np.arange(n, dtype=np.int64)
+    p = params(L, (1, 1, 1), 0.4)
+    start, nbr, hist = build_neighbours(spos, r, sbody, p, *NONE)
+    assert assert_list_is(start, nbr, brute_pairs(spos, r, sbody, L, (1, 1, 1), 0.4), spos, r, L, (1, 1, 1)) >= 1
+    hist = rng.normal(size=hist.shape)
+    spring = dict(zip(listed_pairs(start, nbr), map(tuple, hist)))
+    moved = spos + rng.normal(scale=0.05, size=spos.shape)
+    s2, n2, h2 = build_neighbours(moved, r, sbody, p, start, nbr, hist)
+    pairs2 = listed_pairs(s2, n2)
+    kept = [k for k, pr in enumerate(pairs2) if pr in spring and pr[0] == 0]
+    assert len(kept) > 32
+    np.testing.assert_array_equal(h2[kept], np.array([spring[pairs2[k]] for k in kept]))
 
 
 def test_springs_carry_over_for_pairs_that_persist():

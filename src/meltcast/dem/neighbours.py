@@ -4,7 +4,8 @@ Pure ``@njit(cache=True)`` functions over flat arrays in SI units, called by
 :mod:`meltcast.dem.kernels` (inside the time loop, when some sphere has moved more than half the
 skin) and by :mod:`meltcast.dem.engine` (the first build). The list is CSR by sphere: ``start``
 ``(ns + 1,) int64``, ``nbr`` ``(n_pairs,) int64`` (every pair once, under the larger of its two
-spheres, ties under the lower index; neighbours of a sphere in increasing index order), and the
+spheres, ties under the lower index; neighbours of a sphere by increasing gap at the build, so the
+pairs in contact come first), and the
 tangential-spring history ``hist`` ``(n_pairs, 3) float64``, carried over from the previous list
 for pairs present in both. The force loop relies on the owner being the larger sphere (its
 overlap guard divides by the partner's radius).
@@ -329,14 +330,16 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     -------
     start : (ns + 1,) int64
     nbr : (n_pairs,) int64
-        Each pair once, under the larger sphere (ties: the lower index), rows in increasing
-        index order.
+        Each pair once, under the larger sphere (ties: the lower index), each row by increasing
+        gap ``|x_i - x_j| - r_i - r_j`` at the build (ties: partner index): pairs in contact
+        first.
     hist : (n_pairs, 3) float
         Tangential springs, m.
 
     Method: the multi-level grid of the module docstring; the search sweep collects the pairs
     as (owner, partner), over chunks of spheres in parallel (buffers sized from the old list), a
-    counting sort by owner makes the CSR, then each row is sorted and merged with the old row.
+    counting sort by owner makes the CSR, then each row is sorted by partner, merged with the old
+    row (the springs carried), and put in gap order.
     """
     ns = srad.size
     if ns == 0:
@@ -355,20 +358,86 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
         nbr[k] = prt[perm[k]]
     hist = np.zeros((nbr.size, 3))
     carry = old_start.size == ns + 1
+    wmax = 1
     for i in range(ns):
-        seg = nbr[start[i]:start[i + 1]]
+        wmax = max(wmax, start[i + 1] - start[i])
+    if carry:
+        for i in range(ns):
+            wmax = max(wmax, old_start[i + 1] - old_start[i])
+    okey = np.empty(wmax, np.int64)  # the old row's partners, sorted, and where each sits
+    oidx = np.empty(wmax, np.int64)
+    gkey = np.empty(wmax)
+    gidx = np.empty(wmax, np.int64)
+    rnbr = np.empty(wmax, np.int64)
+    rhist = np.empty((wmax, 3))
+    for i in range(ns):
+        s0 = start[i]
+        m = start[i + 1] - s0
+        seg = nbr[s0:s0 + m]
         seg.sort()
-        if not carry:
+        if carry:
+            # carry springs: the old row (in gap order) sorted by partner, then one merge
+            a0 = old_start[i]
+            mo = old_start[i + 1] - a0
+            for k in range(mo):
+                okey[k] = old_nbr[a0 + k]
+                oidx[k] = a0 + k
+            _sort_by(okey, oidx, mo)
+            a = 0
+            for q in range(s0, s0 + m):
+                j = nbr[q]
+                while a < mo and okey[a] < j:
+                    a += 1
+                if a < mo and okey[a] == j:
+                    o = oidx[a]
+                    hist[q, 0] = old_hist[o, 0]
+                    hist[q, 1] = old_hist[o, 1]
+                    hist[q, 2] = old_hist[o, 2]
+        if m < 2:
             continue
-        # carry springs: both segments sorted by j -> one merge
-        a = old_start[i]
-        a_end = old_start[i + 1]
-        for q in range(start[i], start[i + 1]):
-            j = nbr[q]
-            while a < a_end and old_nbr[a] < j:
-                a += 1
-            if a < a_end and old_nbr[a] == j:
-                hist[q, 0] = old_hist[a, 0]
-                hist[q, 1] = old_hist[a, 1]
-                hist[q, 2] = old_hist[a, 2]
+        # the row in gap order (ties: partner index), touching pairs first: the contact loop's
+        # contact test then runs in predictable stretches (benchmarks/dem_loop_split.py)
+        xi, yi, zi, ri = spos[i, 0], spos[i, 1], spos[i, 2], srad[i]
+        for k in range(m):
+            j = nbr[s0 + k]
+            dx = _min_image(xi - spos[j, 0], L[0], per[0])
+            dy = _min_image(yi - spos[j, 1], L[1], per[1])
+            dz = _min_image(zi - spos[j, 2], L[2], per[2])
+            gkey[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - ri - srad[j]
+            gidx[k] = k
+        _sort_by(gkey, gidx, m)
+        for k in range(m):
+            rnbr[k] = nbr[s0 + gidx[k]]
+            rhist[k, 0] = hist[s0 + gidx[k], 0]
+            rhist[k, 1] = hist[s0 + gidx[k], 1]
+            rhist[k, 2] = hist[s0 + gidx[k], 2]
+        for k in range(m):
+            nbr[s0 + k] = rnbr[k]
+            hist[s0 + k, 0] = rhist[k, 0]
+            hist[s0 + k, 1] = rhist[k, 1]
+            hist[s0 + k, 2] = rhist[k, 2]
     return start, nbr, hist
+
+
+@njit(cache=True, inline="always")
+def _sort_by(key, idx, m):
+    """Sort ``key[:m]`` ascending, ``idx[:m]`` along with it; ties keep their order (insertion
+    sort: rows hold a few pairs; long rows, of coarse spheres among many fines, by a stable
+    argsort)."""
+    if m > 32:
+        o = np.argsort(key[:m], kind="mergesort")
+        k2 = key[:m][o]
+        i2 = idx[:m][o]
+        key[:m] = k2
+        idx[:m] = i2
+        return
+    for a in range(1, m):
+        kv = key[a]
+        iv = idx[a]
+        b = a - 1
+        while b >= 0 and key[b] > kv:
+            key[b + 1] = key[b]
+            idx[b + 1] = idx[b]
+            b -= 1
+        key[b + 1] = kv
+        idx[b + 1] = iv
