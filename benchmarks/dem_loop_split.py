@@ -13,10 +13,12 @@ removed, alternated call batch by call batch (the minimum of ``--reps`` batches 
                     and goes on): the list sweep, minimum images and the apart branch;
 ``no spring rescale`` the tangential spring keeps its length unchanged when rotated into the
                     tangent plane (the one division and square root of the spring update);
-``rows by gap``     the shipped loop on the same list with every row reordered by gap, touching
-                    pairs first (how much the unpredictable contact test costs).
+``rows by index``   the shipped loop on the same list with every row in partner-index order
+                    instead of the shipped gap order (touching pairs first): what the gap order
+                    saves on the contact test's branch.
 
-The variants are for timing only (their forces are wrong, but for the last). Nothing here is
+The variants are for timing only (their forces are wrong, but for the last, which sums the same
+forces in another order). Nothing here is
 shipped; it tells which part of the loop a change would have to take down.
 """
 
@@ -88,8 +90,9 @@ def _bed(N: int) -> dict:
     return st
 
 
-def _rows_by_gap(st: dict):
-    """The list with every row reordered by gap (touching first), springs moved along."""
+def _rows_by_index(st: dict):
+    """The list with every row in partner-index order (springs moved along), and the share of
+    pairs in contact."""
     start, nbr, hist, spos, srad, p = st["start"], st["nbr"], st["hist"], st["spos"], st["srad"], st["params"]
     L = np.array([p.lx, p.ly, p.lz])
     per = np.array([p.per_x, p.per_y, p.per_z])
@@ -100,7 +103,7 @@ def _rows_by_gap(st: dict):
     nbr2, hist2 = nbr.copy(), hist.copy()
     for i in range(srad.size):
         a, b = start[i], start[i + 1]
-        o = np.argsort(gap[a:b], kind="stable")
+        o = np.argsort(nbr[a:b], kind="stable")
         nbr2[a:b] = nbr[a:b][o]
         hist2[a:b] = hist[a:b][o]
     return nbr2, hist2, float((gap < 0).mean())
@@ -114,7 +117,7 @@ def main() -> int:
     N = int(args[0]) if args else 2000
     reps = int(sys.argv[sys.argv.index("--reps") + 1]) if "--reps" in sys.argv else 15
     st = _bed(N)
-    nbr2, hist2, touching = _rows_by_gap(st)
+    nbr2, hist2, touching = _rows_by_index(st)
 
     def caller(mod, nbr, hist):
         work = mod.force_work(st["start"], nbr)
@@ -130,7 +133,7 @@ def main() -> int:
     calls = {"shipped loop": caller(K, st["nbr"], st["hist"])}
     for name, subs in VARIANTS:
         calls[name] = caller(_variant(name, subs), st["nbr"], st["hist"].copy())
-    calls["rows by gap"] = caller(K, nbr2, hist2)
+    calls["rows by index"] = caller(K, nbr2, hist2)
     for f in calls.values():
         f()  # compile / warm
     times = {k: [] for k in calls}
