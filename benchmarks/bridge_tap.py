@@ -41,6 +41,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 RES = ROOT / "benchmarks" / "results"
 ROWS = RES / "bridge_tap.jsonl"
+#: the first run (2026-12-21), made while a stale Numba cache rebuilt the list inside the time loop
+#: in the old row order: another chaotic realisation of the same runs, so the pair shows the
+#: run-to-run spread (its predictions were the blind ones, committed before its binaries ran)
+RUN1 = RES / "bridge_tap_run1.jsonl"
 PRED = RES / "bridge_tap_predictions.txt"
 FIG = ROOT / "docs" / "figures" / "dem_bridge_tap.png"
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -64,10 +68,11 @@ def _binary_keys():
         yield {"kind": "binary", "ratio": RATIO, "xc": XC, "bond": b}
 
 
-def _rows() -> list[dict]:
-    if not ROWS.exists():
+def _rows(path: Path | None = None) -> list[dict]:
+    path = ROWS if path is None else path
+    if not path.exists():
         return []
-    return [json.loads(line) for line in ROWS.read_text().splitlines() if line.strip()]
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def _done(key: dict, taps: int) -> bool:
@@ -176,8 +181,13 @@ def report(taps: int) -> int:
     bins = {b: _find(rows, {"kind": "binary", "ratio": RATIO, "xc": XC, "bond": b}) for b in BONDS}
     xcs = {b: r["xc_core"] for b, r in bins.items() if r is not None and r.get("xc_core")}
     pred = {p["bond"]: p for p in _predictions(rows, taps, xcs)}
-    print("| fines' Bo | taps | monos coarse / fine | binary DEM | CPM (shipped interaction) | CPM - DEM |")
-    print("|---|---|---|---|---|---|")
+    rows1 = _rows(RUN1)
+    bins1 = {b: _find(rows1, {"kind": "binary", "ratio": RATIO, "xc": XC, "bond": b}) for b in BONDS}
+    xcs1 = {b: r["xc_core"] for b, r in bins1.items() if r is not None and r.get("xc_core")}
+    pred1 = {p["bond"]: p for p in _predictions(rows1, taps, xcs1)}
+    print("| fines' Bo | taps | monos coarse / fine | binary DEM | CPM (shipped interaction) | CPM - DEM "
+          "| first run: DEM, CPM - DEM |")
+    print("|---|---|---|---|---|---|---|")
     table = []
     for b in BONDS:
         r, p = bins[b], pred.get(b)
@@ -185,9 +195,19 @@ def report(taps: int) -> int:
             continue
         for tap in sorted({0, min(10, taps), taps}):
             dem = _curve(r, tap)
-            table.append({"bond": b, "tap": tap, "dem": dem, "cpm": p[f"cpm_{tap}"], "mono": p[f"mono_{tap}"]})
+            r1, p1 = bins1.get(b), pred1.get(b)
+            dem1 = _curve(r1, tap) if r1 is not None else math.nan
+            cpm1 = p1[f"cpm_{tap}"] if p1 is not None else math.nan
+            table.append({"bond": b, "tap": tap, "dem": dem, "cpm": p[f"cpm_{tap}"], "mono": p[f"mono_{tap}"],
+                          "dem_run1": dem1, "cpm_run1": cpm1})
             print(f"| {b:g} | {tap} | {p[f'mono_{tap}'][0]:.3f} / {p[f'mono_{tap}'][1]:.3f} | {dem:.3f} | "
-                  f"{p[f'cpm_{tap}']:.3f} | {p[f'cpm_{tap}'] - dem:+.3f} |")
+                  f"{p[f'cpm_{tap}']:.3f} | {p[f'cpm_{tap}'] - dem:+.3f} | {dem1:.3f}, {cpm1 - dem1:+.3f} |")
+    for tap in sorted({0, taps}):
+        e = [x["cpm"] - x["dem"] for x in table if x["tap"] == tap]
+        e1 = [x["cpm_run1"] - x["dem_run1"] for x in table if x["tap"] == tap]
+        if e:
+            print(f"RMS CPM - DEM at {tap} taps: {math.sqrt(np.mean(np.square(e))):.4f} (first run "
+                  f"{math.sqrt(np.mean(np.square(e1))):.4f})")
     json.dump({"rows": table, "xc_core": xcs, "taps": taps}, open(RES / "bridge_tap.json", "w"), indent=1)
     if not table:
         return 0
