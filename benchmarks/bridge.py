@@ -99,7 +99,7 @@ def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed:
             "rolling_friction": rolling, "phi_core": r.phi_core, "xc_core": v_c / v_all,
             "phi_bulk": r.phi_bulk, "steps": r.n_steps, "wall_s": time.perf_counter() - t0, "E": E,
             "seed": seed, "lateral_mm": lateral_mm, "warnings": r.warnings, "version": r.version,
-            **({"taps": r.n_taps, "tap_curve": [h for h in r.history if "tap" in h]} if taps else {})}
+            **({"taps": r.n_taps, "tap_curve": r.tap_curve} if taps else {})}
 
 
 def _tap_settings(taps: int) -> dict:

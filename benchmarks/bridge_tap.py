@@ -75,9 +75,9 @@ def _rows(path: Path | None = None) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _done(key: dict, taps: int) -> bool:
-    """A row of ``key`` tapped at least ``taps`` times (its tap curve holds every tap)."""
-    return any(r["key"] == key and r.get("taps_asked", 0) >= taps for r in _rows())
+def _done(rows: list[dict], key: dict, taps: int) -> bool:
+    """``rows`` hold one of ``key`` tapped at least ``taps`` times (its tap curve holds every tap)."""
+    return any(r["key"] == key and r.get("taps_asked", 0) >= taps for r in rows)
 
 
 def _run_one(key: dict, taps: int) -> dict:
@@ -93,14 +93,15 @@ def _run_one(key: dict, taps: int) -> dict:
         r = pack(mono_mm=key["d_mm"], n_particles=N_MONO, seed=0, t_max=T_MAX, bond_number=key["bond"] or None,
                  threads=1, quiet=True, **SCENE, **bridge._tap_settings(taps))
         row = {"key": key, "taps_asked": taps, "phi_core": r.phi_core, "phi_bulk": r.phi_bulk, "taps": r.n_taps,
-               "tap_curve": [h for h in r.history if "tap" in h], "steps": r.n_steps, "warnings": r.warnings,
+               "tap_curve": r.tap_curve, "steps": r.n_steps, "warnings": r.warnings,
                "wall_s": time.perf_counter() - t0, "version": r.version}
     return row
 
 
 def run(stage: str, workers: int, taps: int) -> int:
+    rows = _rows()
     keys = [k for k in (list(_mono_keys()) if stage in ("mono", "all") else [])
-            + (list(_binary_keys()) if stage in ("binary", "all") else []) if not _done(k, taps)]
+            + (list(_binary_keys()) if stage in ("binary", "all") else []) if not _done(rows, k, taps)]
     if stage in ("binary", "all") and not PRED.exists():
         print("bridge_tap.py: run 'predict' (and commit its file) before the binaries", file=sys.stderr)
         return 2
@@ -153,6 +154,14 @@ def _predictions(rows, taps: int, xcs=None) -> list[dict]:
     return out
 
 
+def _binaries(rows, taps: int):
+    """The binary rows by Bond number, their core compositions, and the CPM predicted for each
+    at that composition (:func:`_predictions`)."""
+    bins = {b: _find(rows, {"kind": "binary", "ratio": RATIO, "xc": XC, "bond": b}) for b in BONDS}
+    xcs = {b: r["xc_core"] for b, r in bins.items() if r is not None and r.get("xc_core")}
+    return bins, xcs, {p["bond"]: p for p in _predictions(rows, taps, xcs)}
+
+
 def predict(taps: int) -> int:
     rows = _rows()
     pred = _predictions(rows, taps)
@@ -178,13 +187,8 @@ def report(taps: int) -> int:
     import matplotlib.pyplot as plt
 
     rows = _rows()
-    bins = {b: _find(rows, {"kind": "binary", "ratio": RATIO, "xc": XC, "bond": b}) for b in BONDS}
-    xcs = {b: r["xc_core"] for b, r in bins.items() if r is not None and r.get("xc_core")}
-    pred = {p["bond"]: p for p in _predictions(rows, taps, xcs)}
-    rows1 = _rows(RUN1)
-    bins1 = {b: _find(rows1, {"kind": "binary", "ratio": RATIO, "xc": XC, "bond": b}) for b in BONDS}
-    xcs1 = {b: r["xc_core"] for b, r in bins1.items() if r is not None and r.get("xc_core")}
-    pred1 = {p["bond"]: p for p in _predictions(rows1, taps, xcs1)}
+    bins, xcs, pred = _binaries(rows, taps)
+    bins1, _, pred1 = _binaries(_rows(RUN1), taps)
     print("| fines' Bo | taps | monos coarse / fine | binary DEM | CPM (shipped interaction) | CPM - DEM "
           "| first run: DEM, CPM - DEM |")
     print("|---|---|---|---|---|---|---|")

@@ -74,7 +74,7 @@ def _run(key: dict, **kw) -> None:
     row = {"key": key, "phi_core": r.phi_core, "phi_bulk": r.phi_bulk, "n_steps": r.n_steps,
            "wall_s": time.perf_counter() - t0, "n_particles": r.n_particles, "warnings": r.warnings,
            "adhesion": r.settings.get("adhesion"), "n_taps": r.n_taps,
-           "tap_curve": [h for h in r.history if "tap" in h] or None,
+           "tap_curve": r.tap_curve or None,
            "wall_correction": r.settings.get("wall_correction"), "version": r.version}
     _append(row)
     print(key, f"phi_core {r.phi_core:.4f} phi_bulk {r.phi_bulk:.4f} taps {r.n_taps} "

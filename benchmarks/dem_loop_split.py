@@ -146,7 +146,7 @@ def main() -> int:
     npairs = st["nbr"].size
     base = min(times["shipped loop"])
     print(f"N = {N}, {npairs} list pairs, {touching:.0%} touching; minimum of {reps} x 100 calls, 1 thread")
-    print(f"| variant | us per call | of the shipped loop |\n|---|---|---|")
+    print("| variant | us per call | of the shipped loop |\n|---|---|---|")
     for k, v in times.items():
         print(f"| {k} | {1e6 * min(v):.1f} | {min(v) / base:.2f} |")
     r, dist = min(times["reactions only"]), min(times["distances only"])

@@ -130,7 +130,7 @@ def _run_pack(a) -> int:
     else:
         print(f"  phi_core: none (no core region, see the warning)   phi_bulk = {res.phi_bulk:.4f}")
     if res.protocol == "tap":
-        curve = [h for h in res.history if "tap" in h]
+        curve = res.tap_curve
         print(f"  {res.n_taps} taps (stopping tap); phi_bulk {curve[0]['phi_bulk']:.4f} poured -> "
               f"{curve[-1]['phi_bulk']:.4f} tapped")
     if a.save:

@@ -445,6 +445,12 @@ class PackResult:
     #: result (:meth:`to_dict`): a resumed run's result equals an uninterrupted one's.
     checkpoint: dict = field(default_factory=dict, repr=False)
 
+    @property
+    def tap_curve(self) -> list:
+        """``phi_core`` and ``phi_bulk`` after every tap (tap 0: the poured bed); empty unless
+        the protocol was ``tap``."""
+        return [h for h in self.history if "tap" in h]
+
     def to_dict(self, with_particles: bool = False) -> dict:
         """JSON-ready dict; values that are not finite (``phi_core`` without a core) are None."""
         adh = self.settings.get("adhesion") or {}
@@ -452,7 +458,7 @@ class PackResult:
              "n_steps": self.n_steps, "dt": self.dt, "wall_s": self.wall_s,
              "psteps_per_s": self.psteps_per_s, "protocol": self.protocol, "seed": self.seed,
              "z_surf": self.z_surf, "n_taps": self.n_taps,
-             "tap_curve": [h for h in self.history if "tap" in h] if self.protocol == "tap" else None,
+             "tap_curve": self.tap_curve if self.protocol == "tap" else None,
              "stopping_tap": self.n_taps if self.protocol == "tap" else None,
              "surface_energy": adh.get("surface_energy", 0.0), "bond_number": adh.get("bond_number", 0.0),
              "profile": {"z": self.profile_z.tolist(), "phi": self.profile_phi.tolist()},
