@@ -162,12 +162,19 @@ def _binaries(rows, taps: int):
     return bins, xcs, {p["bond"]: p for p in _predictions(rows, taps, xcs)}
 
 
+def _missing(rows, keys, taps: int) -> list[dict]:
+    """The ``keys`` that ``rows`` hold no run of, tapped at least ``taps`` times."""
+    return [k for k in keys if not _done(rows, k, taps)]
+
+
 def predict(taps: int) -> int:
     rows = _rows()
-    pred = _predictions(rows, taps)
-    if len(pred) < len(BONDS):
-        print("bridge_tap.py: the mono stage is not complete", file=sys.stderr)
+    missing = _missing(rows, _mono_keys(), taps)
+    if missing:  # nothing written: the committed predictions stay as they are
+        print(f"bridge_tap.py: {len(missing)} of the 6 monos have no run of {taps} taps or more "
+              f"(run 'run --stage mono --taps {taps}' first)", file=sys.stderr)
         return 2
+    pred = _predictions(rows, taps)
     lines = [f"# bridge_tap.py predict, {time.strftime('%Y-%m-%d %H:%M')} UTC: the shipped interaction's CPM of the",
              f"# ratio-{RATIO} binaries at {XC:.0%} coarse (nominal), from this scene's monosized beds, poured and after",
              f"# {taps} taps, written before the binaries ran"]
@@ -187,6 +194,10 @@ def report(taps: int) -> int:
     import matplotlib.pyplot as plt
 
     rows = _rows()
+    missing = _missing(rows, [*_mono_keys(), *_binary_keys()], taps)
+    if missing:  # nothing written
+        print(f"bridge_tap.py: {len(missing)} of the 9 runs have no run of {taps} taps or more", file=sys.stderr)
+        return 2
     bins, xcs, pred = _binaries(rows, taps)
     bins1, _, pred1 = _binaries(_rows(RUN1), taps)
     print("| fines' Bo | taps | monos coarse / fine | binary DEM | CPM (shipped interaction) | CPM - DEM "
@@ -253,6 +264,9 @@ def main() -> int:
     for p in (r, sub.add_parser("predict"), sub.add_parser("report")):
         p.add_argument("--taps", type=int, default=10)
     a = ap.parse_args()
+    if a.taps < 1:
+        print(f"bridge_tap.py: --taps {a.taps} must be a whole number >= 1", file=sys.stderr)
+        return 2
     if a.what == "run":
         return run(a.stage, a.workers, a.taps)
     if a.what == "predict":
