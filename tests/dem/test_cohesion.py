@@ -105,12 +105,25 @@ def _critical_velocity_reference(e=0.5):
             f = 0.0
         return [v, -f / ms]
 
-    def sticks(v0):
-        sol = solve_ivp(rhs, (0, 2e-3), [-dpo * 0.999, v0], max_step=2e-7, rtol=1e-9, atol=1e-14)
-        return sol.y[0, -1] > -dpo  # still within reach at the end: bound
+    def escaped(t, y):  # the gap has opened past the adhesive range: the pair is apart for good
+        return y[0] + dpo
 
+    def recaptured(t, y):  # separating, the pull of the adhesive tail turns the pair back
+        return y[1]
+
+    escaped.terminal, escaped.direction = True, -1
+    # once turned back inside the range it can never leave: the tail is conservative and the
+    # contact only dissipates, so the next bounce starts with less energy than this one
+    recaptured.terminal, recaptured.direction = True, 1
+
+    def sticks(v0):
+        sol = solve_ivp(rhs, (0, 2e-3), [-dpo * 0.999, v0], max_step=2e-7, rtol=1e-9, atol=1e-14,
+                        events=(escaped, recaptured))
+        return sol.t_events[0].size == 0  # never escaped: bound
+
+    # 16 halvings of the log-bracket pin v_c to 0.015 % (the test probes 0.85 and 1.2 v_c)
     lo, hi = 1e-4, 1.0
-    for _ in range(30):
+    for _ in range(16):
         mid = math.sqrt(lo * hi)
         lo, hi = (mid, hi) if sticks(mid) else (lo, mid)
     return math.sqrt(lo * hi), dpo
