@@ -392,15 +392,26 @@ def _loosening_scan(b, V) -> list[dict]:
 
 
 def _binary_rows() -> tuple[list[dict], float]:
-    """The trustworthy binary DEM rows (beds of 120 coarse spheres) and the monosized packing of
-    the non-adhesive binaries' contact (1 mm spheres, friction 0.3, no rolling resistance)."""
+    """The trustworthy binary DEM rows (4 mm boxes, beds at least :data:`MIN_SOLID_MM` of solid
+    tall) and the monosized packing of the non-adhesive binaries' contact (1 mm spheres, friction
+    0.3, no rolling resistance)."""
     rows = [json.loads(s) for s in BINARY.read_text().splitlines() if s.strip()] if BINARY.exists() else []
-    rows = [r for r in rows if r.get("n_coarse") == 120 and r.get("lateral_mm", 4.0) == 4.0
+    rows = [r for r in rows if r.get("lateral_mm", 4.0) == 4.0 and _solid_mm(r) >= MIN_SOLID_MM
             and r.get("phi_core") is not None and math.isfinite(r["phi_core"])]
     # a run repeated (to record its core composition) counts once: the latest row
     last = {(r["ratio"], r["xc"], r.get("bond"), r.get("rolling_friction", 0.0), r["seed"]): r for r in rows}
     rows = list(last.values())
     return rows, _mono0()
+
+
+# A binary bed's solid volume over its box's floor, mm: the 40-coarse beds (1.5-2.2 mm, a core of
+# one thin slice) are left out, the 120-coarse ones (4.4-7.9 mm) and fines-rich beds of 60 coarse
+# spheres (6.5 mm at 30 % coarse) are kept.
+MIN_SOLID_MM = 4.0
+
+
+def _solid_mm(r: dict) -> float:
+    return r["n_coarse"] * math.pi / 6.0 / r["xc"] / r.get("lateral_mm", 4.0) ** 2
 
 
 def _mono0() -> float:
