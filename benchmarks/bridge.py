@@ -5,6 +5,7 @@ S-3/S-2 size ratio.
     python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes)
     python benchmarks/bridge.py report                               # numbers + chart
     python benchmarks/bridge.py ceiling                              # what shapes the bridge can make
+    python benchmarks/bridge.py sensitivity                          # three more mechanisms against LOO
     python benchmarks/bridge.py binaries                             # the CPM fitted to the binary DEM
     python benchmarks/bridge.py ladder [--levels 0.25,0.4,0.45]       # DEM on the G-1/G-5/G-9 line vs c
 
@@ -330,6 +331,157 @@ def ceiling() -> int:
     fig.tight_layout()
     FIGS.mkdir(parents=True, exist_ok=True)
     fig.savefig(FIGS / "dem_bridge_ceiling.png", dpi=120)
+    return 0
+
+
+def sensitivity() -> int:
+    """Three mechanisms, each a plausible source of the peak at G-5 the bridge lacks, put into the
+    shipped bridge one at a time and calibrated as shipped (posterior grid, discrepancy prior), to
+    see whether any of them lowers the leave-one-out error (docs/validation.md, "Three more
+    mechanisms"). None is fitted to the measurements; each is scanned over a plausible range:
+
+    - **Pour against tap.** De Larrard's compaction index belongs to the protocol (K 4.1 for a
+      pour, 4.75 for vibration, 9 for vibration under load) and his virtual packing ``beta`` to
+      the material. The DEM beds are pours, the measurements tapped: here the interaction is
+      refitted to the binaries and ``beta`` read from the monosized pours at K 4.1, then the
+      blends are predicted at K 4.1, 4.75 or 9 (the shipped bridge uses 4.75 for all three).
+    - **Particle shapes.** The response is of spheres; the study's S-3 is ellipsoidal (which packs
+      denser: 0.717 against 0.638 for our frictionless ellipsoid clumps), its S-2 a dendritic
+      polyhedron (looser, the CPM default assumes 0.60 against 0.64). Each class's residual
+      packing scaled by a factor, S-3 by 1-1.10, S-2 by 0.90-1.05.
+    - **A cohesive wall effect.** The shipped interaction lets cohesive fines loosen a coarser
+      size (``B0``) but leaves the coarse grains' wall effect on a cohesive fine matrix as for
+      free fines. Here the wall effect of a coarser size on a bin of Bond number ``Bo`` becomes
+      ``b + (1 - b) Bo/(Bo + Bw)``, ``Bw`` 30 to infinity (none); the fines-rich binary DEM at
+      ratio 5.5 and Bo 100 (``bridge.py binary --coarse 0.3 --n-coarse 60 --bond-number 100``)
+      says which ``Bw`` the DEM supports.
+
+    Writes ``benchmarks/results/bridge_sensitivity.json`` and
+    ``docs/figures/dem_bridge_sensitivity.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meltcast.materials import Blend
+    from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
+    from meltcast.models.cpm import cpm_packing_density
+    from meltcast.models.interaction import BinaryInteraction, fit_binary_interaction, load_interaction
+
+    shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    resp, K = shipped.response, shipped.K
+    inter = load_interaction("shipped")
+    rows, mono0 = _binary_rows()
+    runs = [_run(r, resp, mono0) for r in rows]
+    Xm = np.array([Blend.parse(n).mass_fractions for n in MEASURED])
+    ym = np.array(list(MEASURED.values()))
+    refs = Blend.references()
+    XR = np.array([b.mass_fractions for b in refs])
+
+    class Grid(BridgeGrid):
+        """The bridge's bins, ``beta`` read from the monosized packings at compaction index
+        ``k_beta`` (default: the prediction's) and scaled per class by ``factors``."""
+
+        k_beta: float | None = None
+        factors = np.ones(3)
+
+        def betas(self, gammas, frictions):
+            kb = self.K if self.k_beta is None else self.k_beta
+            base = super().betas(gammas, frictions) * (1.0 + kb) / kb * self.K / (1.0 + self.K)
+            return base * self.factors[np.argmax(self.W, axis=0)][None, :]
+
+    class CohesiveWall(BinaryInteraction):
+        """The shipped interaction plus the cohesive wall effect of :func:`sensitivity`."""
+
+        Bw = math.inf
+
+        def matrices(self, d, betas, bos=None):
+            M = super().matrices(d, betas, bos)
+            if bos is None or math.isinf(self.Bw):
+                return M
+            d = np.asarray(d, float)
+            B = np.atleast_2d(np.asarray(betas, float))
+            coarser = d[None, :] > d[:, None]
+            rc = np.where(coarser, d[:, None] / d[None, :], 1.0)
+            b = 1.0 - (1.0 - rc ** self.exponent(rc)) ** 1.50
+            bo = np.atleast_2d(np.asarray(bos, float))
+            w = (bo / (bo + self.Bw))[:, :, None]  # the dominant (finer) bin i's own Bond number
+            extra = (1.0 - b)[None] * w * B[:, :, None] * (1.0 - 1.0 / B[:, None, :])
+            return M + np.where(coarser[None], extra, 0.0)
+
+    def calibrated(interaction, k_pred=K, k_beta=None, factors=(1.0, 1.0, 1.0)) -> dict:
+        cal = BridgeCalibration(resp, K=k_pred, interaction=interaction)
+        g = Grid(resp, cal.classes, k_pred, cal.n_bins, cal.span, interaction)
+        g.k_beta, g.factors = k_beta, np.asarray(factors, float)
+        cal.grid, cal._prepared = g, g.prepare(10.0**cal.lg, cal.mu)
+        cal.fit(Xm, ym)
+        loo, m = cal.loo(), cal.predict(XR)
+        return {"loo_rmse": loo["loo_rmse"], "loo_errors": [e["error"] for e in loo["loo"]],
+                "top": [refs[i].name for i in np.argsort(-m)[:3]],
+                "log10_gamma": cal.posterior_summary()["params"]["log10_surface_energy"]}
+
+    def show(name, r):
+        errs = ", ".join(f"{e:+.3f}" for e in r["loo_errors"])
+        print(f"  {name:34s} LOO {r['loo_rmse']:.4f} ({errs})  top {', '.join(r['top'])}  "
+              f"log10 gamma {r['log10_gamma']:+.2f}")
+
+    out: dict = {"measured": MEASURED, "shipped": calibrated(inter)}
+    show("shipped", out["shipped"])
+    print("pour against tap (interaction and beta at K 4.1):")
+    pour, rep = fit_binary_interaction(runs, 4.1)
+    out["pour_vs_tap"] = {"interaction_at_4.1": {**pour.describe(), "rms": rep["rms"]}, "cases": []}
+    for kt in (4.1, 4.75, 9.0):
+        r = {"K_predict": kt, **calibrated(pour, kt, 4.1)}
+        out["pour_vs_tap"]["cases"].append(r)
+        show(f"predicted at K {kt:g}", r)
+    print("particle shapes (residual packing of S-3, S-2 scaled):")
+    out["shapes"] = []
+    for f3 in (1.0, 1.05, 1.10):
+        for f2 in (0.90, 0.95, 1.0, 1.05):
+            r = {"S-3": f3, "S-2": f2, **calibrated(inter, factors=(f3, f2, 1.0))}
+            out["shapes"].append(r)
+            show(f"S-3 x {f3:.2f}, S-2 x {f2:.2f}", r)
+    print("cohesive wall effect:")
+    out["cohesive_wall"] = []
+    fines_rich = [r for r in rows if r["xc"] <= 0.4]
+    for bw in (math.inf, 1000.0, 300.0, 100.0, 30.0):
+        it = CohesiveWall(inter.r1, inter.n, inter.B0)
+        it.Bw = bw
+        binaries = []
+        for r in fines_rich:
+            run = _run(r, resp, mono0)
+            binaries.append({"ratio": r["ratio"], "xc_core": run.x_coarse, "bond": r.get("bond"),
+                             "seed": r["seed"], "dem": r["phi_core"], "cpm": float(it.binary(run, K)[0])})
+        res = {"Bw": None if math.isinf(bw) else bw, **calibrated(it), "fines_rich_binaries": binaries}
+        out["cohesive_wall"].append(res)
+        show(f"Bw {bw:g}", res)
+        for b in binaries:
+            print(f"      binary ratio {b['ratio']:g}, core {b['xc_core']:.3f} coarse, Bo {b['bond'] or 0:g}: "
+                  f"DEM {b['dem']:.4f}, CPM {b['cpm']:.4f}")
+    RES.mkdir(parents=True, exist_ok=True)
+    (RES / "bridge_sensitivity.json").write_text(json.dumps(out, indent=1))
+    fig, axs = plt.subplots(1, 3, figsize=(12, 3.8), sharey=True)
+    goal, base = 0.012, out["shipped"]["loo_rmse"]
+    c = out["pour_vs_tap"]["cases"]
+    axs[0].plot([v["K_predict"] for v in c], [v["loo_rmse"] for v in c], "o-")
+    axs[0].set_xlabel("K of the prediction (interaction, beta at K 4.1)")
+    for f3 in (1.0, 1.05, 1.10):
+        c = [v for v in out["shapes"] if v["S-3"] == f3]
+        axs[1].plot([v["S-2"] for v in c], [v["loo_rmse"] for v in c], "o-", label=f"S-3 x {f3:.2f}")
+    axs[1].set_xlabel("S-2 residual packing factor")
+    axs[1].legend(fontsize=7)
+    c = out["cohesive_wall"]
+    axs[2].semilogx([v["Bw"] or 1e5 for v in c], [v["loo_rmse"] for v in c], "o-")
+    axs[2].set_xlabel("Bw of the cohesive wall effect (1e5: none)")
+    for ax in axs:
+        ax.axhline(base, color="0.5", ls=":", label="shipped")
+        ax.axhline(goal, color="k", ls="--", label="goal 0.012")
+    axs[0].set_ylabel("LOO RMS over G-1, G-5, G-9")
+    axs[0].legend(fontsize=7)
+    fig.suptitle("Three more mechanisms in the shipped bridge: none brings the LOO error down", fontsize=10)
+    fig.tight_layout()
+    FIGS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(FIGS / "dem_bridge_sensitivity.png", dpi=120)
     return 0
 
 
@@ -944,6 +1096,7 @@ def main() -> int:
     b.add_argument("--lateral-mm", type=float, default=4.0, help="width of the periodic box, mm")
     b.add_argument("--taps", type=int, default=0, help="then tap this many times (3 mm drops; default 0: poured)")
     sub.add_parser("ceiling")
+    sub.add_parser("sensitivity")
     bs = sub.add_parser("binaries")
     bs.add_argument("--ship", action="store_true",
                     help="also write the fitted interaction to surrogate/hmx_interaction.json (what meltcast ships)")
@@ -975,6 +1128,8 @@ def main() -> int:
         return 0
     if a.what == "ceiling":
         return ceiling()
+    if a.what == "sensitivity":
+        return sensitivity()
     if a.what == "binaries":
         return binaries(ship=a.ship, markdown=a.markdown)
     if a.what == "ladder":
