@@ -365,7 +365,6 @@ def sensitivity() -> int:
 
     from meltcast.materials import Blend
     from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
-    from meltcast.models.cpm import cpm_packing_density
     from meltcast.models.interaction import BinaryInteraction, fit_binary_interaction, load_interaction
 
     shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
