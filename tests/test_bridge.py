@@ -66,6 +66,33 @@ def test_response_interpolates_and_holds_the_plateau():
     assert mean.shape == sd.shape == (2,) and np.all(sd >= 0)
 
 
+def test_saved_response_is_scikit_learn_s_gp_without_importing_it():
+    """A response loaded from its theta is evaluated in numpy: the same mean and latent std as
+    scikit-learn's regressor with that kernel, and loading the shipped bridge (what ``optimize``
+    does) leaves scikit-learn unimported."""
+    import subprocess
+    import sys
+
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    fitted = MonoResponse(_rows(drop=0.2, slope_mu=0.08))
+    r = MonoResponse.from_dict(json.loads(json.dumps(fitted.to_dict())))
+    np.testing.assert_array_equal(r.theta_, fitted.theta_)
+    k = (ConstantKernel() * RBF([1.0, 1.0]) + WhiteKernel()).clone_with_theta(r.theta_)
+    gp = GaussianProcessRegressor(k, optimizer=None).fit(r.Z_, np.array([x["phi_core"] for x in r.rows]) - r.mean_)
+    rng = np.random.default_rng(3)
+    bo, mu = 10.0 ** rng.uniform(-1, 3.4, 50), rng.uniform(0.15, 0.6, 50)
+    mean, sd = r.predict(bo, mu, return_std=True)
+    m_ref, s_ref = gp.predict(np.stack([np.log10(1 + bo), mu], axis=1), return_std=True)
+    np.testing.assert_allclose(mean, m_ref + r.mean_, atol=1e-12)
+    np.testing.assert_allclose(sd, np.sqrt(np.maximum(s_ref**2 - r.noise_var_, 0.0)), atol=1e-9)
+    assert np.ptp(sd) > 0  # the std is not trivially constant
+    code = "import sys; from meltcast.models.bridge import load_bridge; load_bridge(); print('sklearn' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_bridge_without_adhesion_is_the_cpm_with_the_dem_monosized_packing():
     """gamma = 0: every bin packs at phi_DEM(Bo=0, mu); the bridge is then the plain CPM with that
     phi_mono for all classes."""

@@ -80,13 +80,19 @@ def bond_number(d_um, surface_energy: float, density: float) -> np.ndarray:
 
 class MonoResponse:
     """Emulator of the DEM's monosized poured packing ``phi(Bo, mu)``: a GP over
-    ``z = (log10(1 + Bo), mu)`` (constant x anisotropic RBF + white noise, scikit-learn), fitted
-    to calibration runs (rows with ``bond``, ``friction``, ``phi_core``)."""
+    ``z = (log10(1 + Bo), mu)`` (constant x anisotropic RBF + white noise), fitted to calibration
+    runs (rows with ``bond``, ``friction``, ``phi_core``).
 
-    def __init__(self, rows: Sequence[dict], theta=None):
-        from sklearn.gaussian_process import GaussianProcessRegressor
-        from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+    The hyperparameters are fitted by scikit-learn (maximum marginal likelihood, 5 starts) when
+    ``theta`` is not given; a saved response (``theta`` given, as every ``optimize`` loads it) is
+    conditioned and evaluated in numpy alone, the same equations as scikit-learn's
+    ``GaussianProcessRegressor`` (Rasmussen & Williams 2006, Algorithm 2.1, jitter 1e-10 on the
+    diagonal), so that loading a model does not import scikit-learn (a second of ``optimize``)."""
 
+    #: jitter on the training covariance's diagonal, as scikit-learn's ``alpha`` default
+    JITTER = 1e-10
+
+    def __init__(self, rows: Sequence[dict], theta=None, kernel: str | None = None):
         rows = list(rows)
         if len(rows) < 3:
             raise DataError(f"the DEM response needs >= 3 runs, got {len(rows)}")
@@ -99,20 +105,56 @@ class MonoResponse:
         self.z_max = Z.max(axis=0)
         self.z_min = Z.min(axis=0)
         self.mean_ = float(y.mean())
-        k = (ConstantKernel(1e-3, (1e-6, 1.0)) * RBF([1.0, 0.3], ((0.2, 20.0), (0.05, 10.0)))
-             + WhiteKernel(1e-5, (1e-7, 1e-3)))
-        if theta is not None:
-            k = k.clone_with_theta(np.asarray(theta, float))
-        self.gp_ = GaussianProcessRegressor(k, optimizer=None if theta is not None else "fmin_l_bfgs_b",
-                                            n_restarts_optimizer=0 if theta is not None else 4, random_state=0)
+        if theta is None:
+            theta, kernel = self._fit_theta(Z, y - self.mean_)
+        theta = np.asarray(theta, float)
+        if theta.shape != (4,) or not np.all(np.isfinite(theta)):
+            raise DataError(f"the DEM response's theta must be 4 finite numbers, got {theta.tolist()!r}")
+        self.theta_ = theta
+        self.kernel_str_ = kernel if kernel is not None else self._describe(theta)
+        self.signal_var_, self.noise_var_ = float(np.exp(theta[0])), float(np.exp(theta[3]))
+        self.length_scale_ = np.exp(theta[1:3])
+        self.Z_ = Z
+        K = self._k(Z, Z) + (self.noise_var_ + self.JITTER) * np.eye(len(Z))
+        self.L_ = np.linalg.cholesky(K)
+        self.alpha_ = self._solve_lower_t(self._solve_lower(y - self.mean_))
+
+    @staticmethod
+    def _fit_theta(Z, y):
+        """Hyperparameters by scikit-learn's maximum marginal likelihood (the only use of it here)."""
         import warnings
 
         from sklearn.exceptions import ConvergenceWarning
+        from sklearn.gaussian_process import GaussianProcessRegressor
+        from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
+        k = (ConstantKernel(1e-3, (1e-6, 1.0)) * RBF([1.0, 0.3], ((0.2, 20.0), (0.05, 10.0)))
+             + WhiteKernel(1e-5, (1e-7, 1e-3)))
+        gp = GaussianProcessRegressor(k, optimizer="fmin_l_bfgs_b", n_restarts_optimizer=4, random_state=0)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            self.gp_.fit(Z, y - self.mean_)
-        self.noise_var_ = float(self.gp_.kernel_.k2.noise_level)
+            gp.fit(Z, y)
+        return gp.kernel_.theta, str(gp.kernel_)
+
+    @staticmethod
+    def _describe(theta) -> str:
+        c, l0, l1, w = np.exp(np.asarray(theta, float))
+        return f"{math.sqrt(c):.3g}**2 * RBF(length_scale=[{l0:.3g}, {l1:.3g}]) + WhiteKernel(noise_level={w:.3g})"
+
+    def _k(self, A, B) -> np.ndarray:
+        """The signal part of the kernel (constant x anisotropic RBF) between rows of A and B."""
+        d = (A[:, None, :] - B[None, :, :]) / self.length_scale_
+        return self.signal_var_ * np.exp(-0.5 * np.einsum("ijk,ijk->ij", d, d))
+
+    def _solve_lower(self, b):
+        from scipy.linalg import solve_triangular
+
+        return solve_triangular(self.L_, b, lower=True)
+
+    def _solve_lower_t(self, b):
+        from scipy.linalg import solve_triangular
+
+        return solve_triangular(self.L_, b, lower=True, trans="T")
 
     def predict(self, bond, friction, return_std: bool = False):
         """Mean (and latent std) of the poured monosized packing at Bond numbers ``bond`` and
@@ -123,18 +165,21 @@ class MonoResponse:
         z0 = np.clip(np.log10(1.0 + b), self.z_min[0], self.z_max[0])
         z1 = np.clip(m, self.z_min[1], self.z_max[1])
         Z = np.stack([z0.ravel(), z1.ravel()], axis=1)
+        Ks = self._k(Z, self.Z_)
+        mu = Ks @ self.alpha_
         if not return_std:
-            return (self.mean_ + self.gp_.predict(Z)).reshape(b.shape)
-        mu, sd = self.gp_.predict(Z, return_std=True)
-        sd = np.sqrt(np.maximum(sd**2 - self.noise_var_, 0.0))
+            return (self.mean_ + mu).reshape(b.shape)
+        V = self._solve_lower(Ks.T)
+        # latent: the prior's signal variance less what the runs explain (no white noise)
+        sd = np.sqrt(np.maximum(self.signal_var_ - np.einsum("ij,ij->j", V, V), 0.0))
         return (self.mean_ + mu).reshape(b.shape), sd.reshape(b.shape)
 
     def to_dict(self) -> dict:
-        return {"rows": self.rows, "theta": self.gp_.kernel_.theta.tolist(), "kernel": str(self.gp_.kernel_)}
+        return {"rows": self.rows, "theta": self.theta_.tolist(), "kernel": self.kernel_str_}
 
     @classmethod
     def from_dict(cls, d: dict) -> "MonoResponse":
-        return cls(d["rows"], theta=d["theta"])
+        return cls(d["rows"], theta=d["theta"], kernel=d.get("kernel"))
 
 
 @dataclass(frozen=True)
