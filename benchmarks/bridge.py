@@ -5,7 +5,7 @@ S-3/S-2 size ratio.
     python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes)
     python benchmarks/bridge.py report                               # numbers + chart
     python benchmarks/bridge.py ceiling                              # what shapes the bridge can make
-    python benchmarks/bridge.py sensitivity                          # three more mechanisms against LOO
+    python benchmarks/bridge.py sensitivity                          # four more mechanisms against LOO
     python benchmarks/bridge.py binaries                             # the CPM fitted to the binary DEM
     python benchmarks/bridge.py ladder [--levels 0.25,0.4,0.45]       # DEM on the G-1/G-5/G-9 line vs c
 
@@ -335,10 +335,10 @@ def ceiling() -> int:
 
 
 def sensitivity() -> int:
-    """Three mechanisms, each a plausible source of the peak at G-5 the bridge lacks, put into the
+    """Four mechanisms, each a plausible source of the peak at G-5 the bridge lacks, put into the
     shipped bridge one at a time and calibrated as shipped (posterior grid, discrepancy prior), to
-    see whether any of them lowers the leave-one-out error (docs/validation.md, "Three more
-    mechanisms"). None is fitted to the measurements; each is scanned over a plausible range:
+    see whether any of them lowers the leave-one-out error (docs/validation.md, "The fines-rich
+    side, and four more mechanisms"). None is fitted to the measurements; each is scanned over a plausible range:
 
     - **Pour against tap.** De Larrard's compaction index belongs to the protocol (K 4.1 for a
       pour, 4.75 for vibration, 9 for vibration under load) and his virtual packing ``beta`` to
@@ -355,6 +355,13 @@ def sensitivity() -> int:
       ``b + (1 - b) Bo/(Bo + Bw)``, ``Bw`` 30 to infinity (none); the fines-rich binary DEM at
       ratio 5.5 and Bo 100 (``bridge.py binary --coarse 0.3 --n-coarse 60 --bond-number 100``)
       says which ``Bw`` the DEM supports.
+    - **Cohesive fines compacted by the coarse grains they carry.** Where the fines are the
+      skeleton (the dominant bin of the CPM), the coarse grains dispersed in them weigh on them,
+      as a tap does; where the coarse form the skeleton, the fines in its voids are sheltered.
+      The residual packing of a bin *in its own dominant-class formula* (its row of the
+      interaction matrix, its share of the compaction sum) rises from its cohesive value toward
+      its non-cohesive one by ``kappa Y``, ``Y`` the blend's volume share of bins more than twice
+      its size; ``kappa`` 0-2, ``B0`` refitted to the cohesive binaries at each ``kappa``.
 
     Writes ``benchmarks/results/bridge_sensitivity.json`` and
     ``docs/figures/dem_bridge_sensitivity.png``."""
@@ -408,10 +415,65 @@ def sensitivity() -> int:
             extra = (1.0 - b)[None] * w * B[:, :, None] * (1.0 - 1.0 / B[:, None, :])
             return M + np.where(coarser[None], extra, 0.0)
 
-    def calibrated(interaction, k_pred=K, k_beta=None, factors=(1.0, 1.0, 1.0)) -> dict:
+    def carried(y, Bq, B0q, Ms, d, kappa, k):
+        """(q,) Phi of grading ``y`` (m,) under ``q`` residual packings ``Bq`` (their non-cohesive
+        values ``B0q``) and matrices ``Ms``, each bin's own row and compaction share taken at
+        ``Bq + kappa Y (B0q - Bq)`` (the cohesive-compaction mechanism above)."""
+        m = y.size
+        Y = np.array([y[d > 2.0 * d[i]].sum() for i in range(m)])
+        Bp = Bq + kappa * Y[None, :] * np.maximum(B0q - Bq, 0.0)
+        r = (Bp / Bq)[:, :, None]
+        coarser = (d[None, :] > d[:, None])[None]
+        # row i of M holds beta_i linearly: 1 - b_i + b b_i (1 - 1/b_j) (coarser j), 1 - a b_i/b_j (finer)
+        Mp = np.where(coarser, 1.0 - Bp[:, :, None] + (Ms - 1.0 + Bq[:, :, None]) * r, 1.0 - (1.0 - Ms) * r)
+        Mp[:, np.arange(m), np.arange(m)] = 0.0
+        present = y > 0.0
+        denom = 1.0 - Mp @ y
+        t = np.where(present & (denom > 0.0), denom / Bp, 0.0)
+        c = np.where(present, y / Bp, 0.0)
+        lo = t.max(axis=1)
+        hi = lo + c.sum(axis=1) / k
+        for _ in range(60):  # the CPM's compaction equation by bisection, as cpm_packing_density
+            mid = 0.5 * (lo + hi)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dense = np.where(present, c / (mid[:, None] - t), 0.0).sum(axis=1) > k
+            lo, hi = np.where(dense, mid, lo), np.where(dense, hi, mid)
+        return 1.0 / hi
+
+    class CarriedGrid(BridgeGrid):
+        """The bridge's bins with the cohesive-compaction mechanism (non-cohesive packings kept
+        beside the cohesive ones in the prepared ``beta``)."""
+
+        kappa = 0.0
+
+        def prepare(self, gammas, frictions):
+            Bq = self.betas(gammas, frictions)
+            B0q = self.betas(np.zeros_like(np.asarray(gammas, float)), frictions)
+            return np.concatenate([Bq, B0q], axis=1), self.interaction.matrices(self.d, Bq, self.bonds(gammas))
+
+        def predict(self, V, gammas=None, frictions=None, prepared=None):
+            BB, Ms = prepared if prepared is not None else self.prepare(gammas, frictions)
+            m = self.d.size
+            return np.stack([carried(y, BB[:, :m], BB[:, m:], Ms, self.d, self.kappa, self.K)
+                             for y in np.atleast_2d(V) @ self.W])
+
+    def carried_binary(r, interaction, kappa) -> float:
+        run = _run(r, resp, mono0)
+        beta = np.array(run.phi_mono) * (1.0 + K) / K
+        beta0 = resp.predict(np.zeros(2), 0.3) * (1.0 + K) / K
+        d = np.array([1.0, 1.0 / run.ratio])
+        M = interaction.matrix(d, beta, np.array(run.bond))
+        return float(carried(np.array([run.x_coarse, 1.0 - run.x_coarse]), beta[None], beta0[None], M[None], d,
+                             kappa, K)[0])
+
+    def calibrated(interaction, k_pred=K, k_beta=None, factors=(1.0, 1.0, 1.0), kappa=None) -> dict:
         cal = BridgeCalibration(resp, K=k_pred, interaction=interaction)
-        g = Grid(resp, cal.classes, k_pred, cal.n_bins, cal.span, interaction)
-        g.k_beta, g.factors = k_beta, np.asarray(factors, float)
+        if kappa is None:
+            g = Grid(resp, cal.classes, k_pred, cal.n_bins, cal.span, interaction)
+            g.k_beta, g.factors = k_beta, np.asarray(factors, float)
+        else:
+            g = CarriedGrid(resp, cal.classes, k_pred, cal.n_bins, cal.span, interaction)
+            g.kappa = kappa
         cal.grid, cal._prepared = g, g.prepare(10.0**cal.lg, cal.mu)
         cal.fit(Xm, ym)
         loo, m = cal.loo(), cal.predict(XR)
@@ -457,9 +519,28 @@ def sensitivity() -> int:
         for b in binaries:
             print(f"      binary ratio {b['ratio']:g}, core {b['xc_core']:.3f} coarse, Bo {b['bond'] or 0:g}: "
                   f"DEM {b['dem']:.4f}, CPM {b['cpm']:.4f}")
+    print("cohesive fines compacted by the coarse grains they carry (B0 refitted to the cohesive binaries):")
+    out["carried_compaction"] = []
+    coh = [r for r in rows if r.get("bond")]
+    for kappa in (0.0, 0.5, 1.0, 1.5, 2.0):
+        fits = []
+        for B0 in np.logspace(0, 4, 33):
+            it = BinaryInteraction(inter.r1, inter.n, float(B0))
+            e = np.array([carried_binary(r, it, kappa) - r["phi_core"] for r in coh])
+            fits.append((float(np.sqrt(np.mean(e**2))), float(B0), e))
+        rms, B0, e = min(fits, key=lambda f: f[0])
+        res = {"kappa": kappa, "B0": B0, "binary_rms_cohesive": rms,
+               "binary_errors": [{"ratio": r["ratio"], "xc": r["xc"], "bond": r["bond"], "seed": r["seed"],
+                                  "error": float(v)} for r, v in zip(coh, e)],
+               **calibrated(BinaryInteraction(inter.r1, inter.n, B0), kappa=kappa)}
+        out["carried_compaction"].append(res)
+        show(f"kappa {kappa:g} (B0 {B0:.3g}, binaries RMS {rms:.4f})", res)
+        for r, v in zip(coh, e):
+            if r["xc"] <= 0.4:
+                print(f"      binary ratio {r['ratio']:g}, {r['xc']:g} coarse, Bo {r['bond']:g}: CPM - DEM {v:+.4f}")
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_sensitivity.json").write_text(json.dumps(out, indent=1))
-    fig, axs = plt.subplots(1, 3, figsize=(12, 3.8), sharey=True)
+    fig, axs = plt.subplots(1, 4, figsize=(15, 3.8), sharey=True)
     goal, base = 0.012, out["shipped"]["loo_rmse"]
     c = out["pour_vs_tap"]["cases"]
     axs[0].plot([v["K_predict"] for v in c], [v["loo_rmse"] for v in c], "o-")
@@ -472,12 +553,18 @@ def sensitivity() -> int:
     c = out["cohesive_wall"]
     axs[2].semilogx([v["Bw"] or 1e5 for v in c], [v["loo_rmse"] for v in c], "o-")
     axs[2].set_xlabel("Bw of the cohesive wall effect (1e5: none)")
+    c = out["carried_compaction"]
+    axs[3].plot([v["kappa"] for v in c], [v["loo_rmse"] for v in c], "o-", label="LOO")
+    axs[3].plot([v["kappa"] for v in c], [v["binary_rms_cohesive"] for v in c], "s--", color="C3",
+                label="cohesive binaries RMS")
+    axs[3].set_xlabel("kappa, compaction of carrying cohesive fines")
+    axs[3].legend(fontsize=7)
     for ax in axs:
         ax.axhline(base, color="0.5", ls=":", label="shipped")
         ax.axhline(goal, color="k", ls="--", label="goal 0.012")
     axs[0].set_ylabel("LOO RMS over G-1, G-5, G-9")
     axs[0].legend(fontsize=7)
-    fig.suptitle("Three more mechanisms in the shipped bridge: none brings the LOO error down", fontsize=10)
+    fig.suptitle("Four more mechanisms in the shipped bridge: none brings the LOO error down", fontsize=10)
     fig.tight_layout()
     FIGS.mkdir(parents=True, exist_ok=True)
     fig.savefig(FIGS / "dem_bridge_sensitivity.png", dpi=120)
@@ -738,7 +825,7 @@ def binaries(ship: bool = False, markdown: bool = False) -> int:
     # the fitted form as meltcast ships it (surrogate/hmx_interaction.json), with its provenance
     shipped = out["schemes"][-1]
     meta = {"fit": rep, "runs_file": "benchmarks/results/" + BINARY.name,
-            "scene": "binary pours of 1 mm spheres (120) and fines at the given ratio, 4 mm periodic box, "
+            "scene": "binary pours of 1 mm spheres (120; 60 in the fines-rich beds of 20-30 % coarse) and fines at the given ratio, 4 mm periodic box, "
                      "friction 0.3 (rolling 0.1 with adhesion), E 50 MPa, phi_core (benchmarks/bridge.py binary)",
             "mono_packing": {"non_cohesive": mono0, "cohesive": "the bridge's MonoResponse at friction 0.3"},
             "ternary_dem_check": [{k: r[k] for k in ("c", "provisional", "cpm_rms", "fitted_rms")}
