@@ -3,6 +3,7 @@
 import json
 import os
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,28 +192,31 @@ def test_local_pool_never_forks_the_driver(tmp_path):
 
 
 def test_killed_campaign_resumes_and_loses_nothing(tmp_path, cli_env):
+    """SIGKILL mid-campaign, then the same command: every blend once, the rows written before the
+    kill untouched. The two-class beads example keeps it to five blends of about a second each."""
     import signal
     import time
 
     path = tmp_path / "k.csv"
-    cmd = [script("meltcast"), "campaign", "--dataset", str(path), "--fidelity", "smoke", "--n-space", "0",
-           "--seeds", "1", "--workers", "1", "--quiet"]
+    beads = Path(__file__).resolve().parents[1] / "examples" / "beads" / "beads.toml"
+    cmd = [script("meltcast"), "campaign", "--materials", str(beads), "--dataset", str(path), "--fidelity", "smoke",
+           "--n-space", "0", "--seeds", "1", "--workers", "1", "--quiet"]
     p = subprocess.Popen(cmd, env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     t0 = time.time()
-    while not (path.exists() and len(Dataset(path).rows()) >= 3):
+    while not (path.exists() and len(Dataset(path).rows()) >= 2):
         assert p.poll() is None and time.time() - t0 < 120
-        time.sleep(0.1)
+        time.sleep(0.05)
     p.send_signal(signal.SIGKILL)  # no chance to clean up: the worst case
     p.wait()
     kept = Dataset(path).rows()
-    assert 3 <= len(kept) < 22
+    assert 2 <= len(kept) < 5
     out = subprocess.run(cmd + ["--json"], env=cli_env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
-    assert d["skipped"] == len(kept) and d["ok"] == 22 - len(kept)
+    assert d["skipped"] == len(kept) and d["ok"] == 5 - len(kept)
     rows = Dataset(path).rows()
-    keys = {(r["S-3"], r["S-2"], r["S-1"]) for r in rows}
-    assert len(rows) == len(keys) == 22
+    keys = {(r["coarse-1mm"], r["fine-0.1mm"]) for r in rows}
+    assert len(rows) == len(keys) == 5
     assert rows[: len(kept)] == kept  # what was written before the kill is untouched
 
 

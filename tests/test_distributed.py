@@ -76,10 +76,16 @@ def test_a_task_that_kills_its_workers_is_retried_once_then_recorded():
 
 
 def test_unreachable_scheduler_is_one_line(cli_env, tmp_path):
-    out = subprocess.run([script("meltcast"), "campaign", "--scheduler", "tcp://127.0.0.1:9", "--dataset",
-                          str(tmp_path / "x.csv"), "--n-space", "0"], capture_output=True, text=True, env=cli_env,
+    cmd = [script("meltcast"), "campaign", "--scheduler", "tcp://127.0.0.1:9", "--dataset", str(tmp_path / "x.csv"),
+           "--n-space", "0"]
+    # a short wait for the scheduler (the default is 10 s)
+    out = subprocess.run(cmd, capture_output=True, text=True, env={**cli_env, "MELTCAST_DASK_TIMEOUT": "1"},
                          timeout=120)
     assert out.returncode == 2 and "cannot reach Dask scheduler" in out.stderr and out.stderr.count("\n") == 1
+    bad = subprocess.run(cmd, capture_output=True, text=True, env={**cli_env, "MELTCAST_DASK_TIMEOUT": "-3"},
+                         timeout=120)
+    assert bad.returncode == 2 and "MELTCAST_DASK_TIMEOUT = '-3'" in bad.stderr and bad.stderr.count("\n") == 1
+    assert not (tmp_path / "x.csv").exists()
 
 
 def test_two_optimize_processes_share_one_postgres_study(pg, cli_env, tmp_path):

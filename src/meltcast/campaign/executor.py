@@ -19,6 +19,7 @@ never for an exception raised by the task itself, which would only raise again).
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -180,9 +181,24 @@ class DaskExecutor:
             self._cluster.close()
 
 
+def _connect_timeout() -> float:
+    """Seconds to wait for a remote Dask scheduler: ``$MELTCAST_DASK_TIMEOUT``, default 10."""
+    raw = os.environ.get("MELTCAST_DASK_TIMEOUT", "").strip()
+    if not raw:
+        return 10.0
+    try:
+        t = float(raw)
+    except ValueError:
+        t = math.nan
+    if not (math.isfinite(t) and t > 0):
+        raise MeltcastError(f"MELTCAST_DASK_TIMEOUT = {raw!r} must be a number of seconds > 0")
+    return t
+
+
 def get_executor(scheduler: str | None = None, workers: int | None = None):
     """The executor for ``scheduler`` (default: ``$MELTCAST_SCHEDULER``, else ``local``):
-    ``local`` (processes on this machine), ``local-dask`` or ``tcp://HOST:PORT`` (Dask)."""
+    ``local`` (processes on this machine), ``local-dask`` or ``tcp://HOST:PORT`` (Dask; waits
+    ``$MELTCAST_DASK_TIMEOUT`` seconds, default 10, for a remote scheduler)."""
     scheduler = scheduler or os.environ.get("MELTCAST_SCHEDULER") or "local"
     if scheduler == "local":
         return LocalExecutor(workers)
@@ -191,7 +207,7 @@ def get_executor(scheduler: str | None = None, workers: int | None = None):
             import distributed  # noqa: F401
         except ImportError:
             raise MeltcastError("the Dask executor needs dask[distributed] (pip install 'dask[distributed]')") from None
-        return DaskExecutor(scheduler, workers)
+        return DaskExecutor(scheduler, workers, timeout=_connect_timeout())
     raise MeltcastError(f"unknown scheduler {scheduler!r}; expected local, local-dask or tcp://HOST:PORT")
 
 
