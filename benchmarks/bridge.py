@@ -372,6 +372,7 @@ def sensitivity() -> int:
 
     from meltcast.materials import Blend
     from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
+    from meltcast.models.cpm import cpm_packing_density_many
     from meltcast.models.interaction import BinaryInteraction, fit_binary_interaction, load_interaction
 
     shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
@@ -408,11 +409,11 @@ def sensitivity() -> int:
             d = np.asarray(d, float)
             B = np.atleast_2d(np.asarray(betas, float))
             coarser = d[None, :] > d[:, None]
-            rc = np.where(coarser, d[:, None] / d[None, :], 1.0)
-            b = 1.0 - (1.0 - rc ** self.exponent(rc)) ** 1.50
             bo = np.atleast_2d(np.asarray(bos, float))
             w = (bo / (bo + self.Bw))[:, :, None]  # the dominant (finer) bin i's own Bond number
-            extra = (1.0 - b)[None] * w * B[:, :, None] * (1.0 - 1.0 / B[:, None, :])
+            # for coarser j, M_ij = 1 - b_i + b b_i (1 - 1/b_j): raising b by (1 - b) w adds
+            # w (1 - b) b_i (1 - 1/b_j) = w (1 - M_ij - b_i/b_j), read off the matrix itself
+            extra = w * (1.0 - M - B[:, :, None] / B[:, None, :])
             return M + np.where(coarser[None], extra, 0.0)
 
     def carried(y, Bq, B0q, Ms, d, kappa, k):
@@ -427,18 +428,8 @@ def sensitivity() -> int:
         # row i of M holds beta_i linearly: 1 - b_i + b b_i (1 - 1/b_j) (coarser j), 1 - a b_i/b_j (finer)
         Mp = np.where(coarser, 1.0 - Bp[:, :, None] + (Ms - 1.0 + Bq[:, :, None]) * r, 1.0 - (1.0 - Ms) * r)
         Mp[:, np.arange(m), np.arange(m)] = 0.0
-        present = y > 0.0
-        denom = 1.0 - Mp @ y
-        t = np.where(present & (denom > 0.0), denom / Bp, 0.0)
-        c = np.where(present, y / Bp, 0.0)
-        lo = t.max(axis=1)
-        hi = lo + c.sum(axis=1) / k
-        for _ in range(60):  # the CPM's compaction equation by bisection, as cpm_packing_density
-            mid = 0.5 * (lo + hi)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                dense = np.where(present, c / (mid[:, None] - t), 0.0).sum(axis=1) > k
-            lo, hi = np.where(dense, mid, lo), np.where(dense, hi, mid)
-        return 1.0 / hi
+        # the per-bin packings are this grading's own, so it is solved alone
+        return cpm_packing_density_many(y[None, :], Bp, Mp, k)[0]
 
     class CarriedGrid(BridgeGrid):
         """The bridge's bins with the cohesive-compaction mechanism (non-cohesive packings kept

@@ -100,8 +100,8 @@ def _run_one(key: dict, taps: int) -> dict:
 
 def run(stage: str, workers: int, taps: int) -> int:
     rows = _rows()
-    keys = [k for k in (list(_mono_keys()) if stage in ("mono", "all") else [])
-            + (list(_binary_keys()) if stage in ("binary", "all") else []) if not _done(rows, k, taps)]
+    keys = _missing(rows, (list(_mono_keys()) if stage in ("mono", "all") else [])
+                    + (list(_binary_keys()) if stage in ("binary", "all") else []), taps)
     if stage in ("binary", "all") and not PRED.exists():
         print("bridge_tap.py: run 'predict' (and commit its file) before the binaries", file=sys.stderr)
         return 2
