@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the two-class example materials file (1 mm and 0.1 mm glass beads in a wax)
+BEADS = ROOT / "examples" / "beads" / "beads.toml"
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -3,7 +3,6 @@
 import json
 import os
 import subprocess
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from meltcast.errors import DataError, MeltcastError
 from meltcast.campaign.executor import LocalExecutor, get_executor
 from meltcast.materials import HMX_CLASSES, Blend
 
-from .conftest import script
+from .conftest import BEADS, script
 
 TINY = Fidelity("tiny", size_exponent=0.15, n_particles=300, lateral_dmax=3.0)
 
@@ -198,8 +197,7 @@ def test_killed_campaign_resumes_and_loses_nothing(tmp_path, cli_env):
     import time
 
     path = tmp_path / "k.csv"
-    beads = Path(__file__).resolve().parents[1] / "examples" / "beads" / "beads.toml"
-    cmd = [script("meltcast"), "campaign", "--materials", str(beads), "--dataset", str(path), "--fidelity", "smoke",
+    cmd = [script("meltcast"), "campaign", "--materials", str(BEADS), "--dataset", str(path), "--fidelity", "smoke",
            "--n-space", "0", "--seeds", "1", "--workers", "1", "--quiet"]
     p = subprocess.Popen(cmd, env=cli_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     t0 = time.time()

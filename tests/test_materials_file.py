@@ -2,7 +2,6 @@
 fingerprint refusal, suggest, export and studies."""
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +13,8 @@ from meltcast.materials_file import MaterialsError, default_materials, load_mate
 from meltcast.models import CPMModel
 from meltcast.simplex import SimplexMap
 
-ROOT = Path(__file__).resolve().parents[1]
-BEADS = ROOT / "examples" / "beads" / "beads.toml"
+from .conftest import BEADS, ROOT
+
 FOUR = ROOT / "examples" / "four" / "four.toml"
 HMX_MEASURED = ROOT / "surrogate" / "hmx_measured.csv"
 
