@@ -6,9 +6,25 @@ from pathlib import Path
 
 import pytest
 
+#: most pytest-xdist workers ``-n auto`` starts (pyproject.toml's addopts): each runs its own DEM
+#: scenes, Dask clusters and PostgreSQL servers, and more than four buys little on this suite
+MAX_WORKERS = 4
+
 ROOT = Path(__file__).resolve().parents[1]
 #: the two-class example materials file (1 mm and 0.1 mm glass beads in a wax)
 BEADS = ROOT / "examples" / "beads" / "beads.toml"
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per core this process may run on (its affinity, which a CI
+    container limits, not the host's core count), at most :data:`MAX_WORKERS`. On this project's
+    2-core machine kind, two workers ran a fresh clone's suite in 412 s, while its tests' own
+    durations add up to 792 s (2026-12-21)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, MAX_WORKERS))
 
 
 @pytest.fixture(autouse=True, scope="session")
