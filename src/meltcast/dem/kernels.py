@@ -79,7 +79,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from meltcast.dem.neighbours import _min_image, build_neighbours, counting_sort
+from meltcast.dem.neighbours import _min_image, build_neighbours, counting_sort, image_scale
 
 ST_OK = 0
 ST_NONFINITE = 1
@@ -396,8 +396,9 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     """
     rstart, rpair, pbuf, touch, sov = work
     ns = srad.size
-    L0, L1, L2 = p.lx, p.ly, p.lz
-    p0, p1, p2 = p.per_x, p.per_y, p.per_z
+    w0, iw0 = image_scale(p.lx, p.per_x)
+    w1, iw1 = image_scale(p.ly, p.per_y)
+    w2, iw2 = image_scale(p.lz, p.per_z)
     mu = p.mu
     muroll = p.mu_roll
     dt = p.dt
@@ -417,9 +418,9 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
         for q in range(start[i], start[i + 1]):
             j = nbr[q]
             rj = srad[j]
-            dx = _min_image(xi - spos[j, 0], L0, p0)
-            dy = _min_image(yi - spos[j, 1], L1, p1)
-            dz = _min_image(zi - spos[j, 2], L2, p2)
+            dx = _min_image(xi - spos[j, 0], w0, iw0)
+            dy = _min_image(yi - spos[j, 1], w1, iw1)
+            dz = _min_image(zi - spos[j, 2], w2, iw2)
             r2 = dx * dx + dy * dy + dz * dz
             rs = ri + rj
             if not (r2 < rs * rs):
@@ -629,13 +630,16 @@ def contact_energy(spos, srad, sadh, start, nbr, walls, p, t):
     adh = p.adh != 0.0
     el = 0.0
     ad = 0.0
+    w0, iw0 = image_scale(p.lx, p.per_x)
+    w1, iw1 = image_scale(p.ly, p.per_y)
+    w2, iw2 = image_scale(p.lz, p.per_z)
     for i in range(srad.size):
         ri = srad[i]
         for q in range(start[i], start[i + 1]):
             j = nbr[q]
-            dx = _min_image(spos[i, 0] - spos[j, 0], p.lx, p.per_x)
-            dy = _min_image(spos[i, 1] - spos[j, 1], p.ly, p.per_y)
-            dz = _min_image(spos[i, 2] - spos[j, 2], p.lz, p.per_z)
+            dx = _min_image(spos[i, 0] - spos[j, 0], w0, iw0)
+            dy = _min_image(spos[i, 1] - spos[j, 1], w1, iw1)
+            dz = _min_image(spos[i, 2] - spos[j, 2], w2, iw2)
             rs = ri + srad[j]
             d = rs - math.sqrt(dx * dx + dy * dy + dz * dz)
             R = ri * srad[j] / rs
@@ -889,6 +893,9 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
     vmax2 = p.v_max * p.v_max
     L = np.array([p.lx, p.ly, p.lz])
     per = np.array([p.per_x, p.per_y, p.per_z])
+    w0, iw0 = image_scale(p.lx, p.per_x)
+    w1, iw1 = image_scale(p.ly, p.per_y)
+    w2, iw2 = image_scale(p.lz, p.per_z)
     sforce = np.zeros((ns, 3))
     storque = np.zeros((ns, 3))
     status = ST_OK
@@ -923,9 +930,9 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
         # Verlet list: rebuild when any sphere moved more than half the skin
         dmax2 = 0.0
         for s in range(ns):
-            dx = _min_image(spos[s, 0] - ref[s, 0], L[0], per[0])
-            dy = _min_image(spos[s, 1] - ref[s, 1], L[1], per[1])
-            dz = _min_image(spos[s, 2] - ref[s, 2], L[2], per[2])
+            dx = _min_image(spos[s, 0] - ref[s, 0], w0, iw0)
+            dy = _min_image(spos[s, 1] - ref[s, 1], w1, iw1)
+            dz = _min_image(spos[s, 2] - ref[s, 2], w2, iw2)
             d2 = dx * dx + dy * dy + dz * dz
             if d2 > dmax2:
                 dmax2 = d2
