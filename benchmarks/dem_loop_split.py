@@ -13,6 +13,8 @@ removed, alternated call batch by call batch (the minimum of ``--reps`` batches 
                     and goes on): the list sweep, minimum images and the apart branch;
 ``no spring rescale`` the tangential spring keeps its length unchanged when rotated into the
                     tangent plane (the one division and square root of the spring update);
+``branchy image``   the contact loop's minimum image in its former form (``if periodic: if dx >
+                    L/2: dx -= L ...``, before 2026-12-21) instead of the branch-free one;
 ``rows by index``   the shipped loop on the same list with every row in partner-index order
                     instead of the shipped gap order (touching pairs first): what the gap order
                     saves on the contact test's branch.
@@ -48,6 +50,19 @@ VARIANTS = [
                          "            if touch[q] == 0:\n                touch[q] = 1\n            fxi += r2\n            continue\n"
                          "            dist = math.sqrt(r2)")]),
     ("no spring rescale", [("        sc = math.sqrt(old2 / new2)", "        sc = 1.0")]),
+    ("branchy image", [("            dx = _min_image(xi - spos[j, 0], w0, iw0)\n"
+                        "            dy = _min_image(yi - spos[j, 1], w1, iw1)\n"
+                        "            dz = _min_image(zi - spos[j, 2], w2, iw2)",
+                        "            dx = _branchy_image(xi - spos[j, 0], p.lx, p.per_x)\n"
+                        "            dy = _branchy_image(yi - spos[j, 1], p.ly, p.per_y)\n"
+                        "            dz = _branchy_image(zi - spos[j, 2], p.lz, p.per_z)"),
+                       ("\n@njit(cache=True)\ndef force_work(",
+                        "\n@njit(cache=True, inline=\"always\")\ndef _branchy_image(dx, L, per):\n"
+                        "    if per != 0.0:\n        h = 0.5 * L\n        if dx > h:\n            dx -= L\n"
+                        "            if dx > h:\n                dx -= L * math.floor(dx / L + 0.5)\n"
+                        "        elif dx < -h:\n            dx += L\n            if dx < -h:\n"
+                        "                dx -= L * math.floor(dx / L + 0.5)\n    return dx\n\n\n"
+                        "@njit(cache=True)\ndef force_work(")]),
 ]
 
 
