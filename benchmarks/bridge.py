@@ -2,7 +2,7 @@
 reference blends, leave-one-out against the measurements, and a binary DEM check at the true
 S-3/S-2 size ratio.
 
-    python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes)
+    python benchmarks/bridge.py binary --coarse 0.7 --n-coarse 120   # one binary DEM run (minutes; --checkpoint F resumable)
     python benchmarks/bridge.py report                               # numbers + chart
     python benchmarks/bridge.py ceiling                              # what shapes the bridge can make
     python benchmarks/bridge.py sensitivity                          # four more mechanisms against LOO
@@ -66,14 +66,16 @@ MEASURED = {"G-1": 0.7932, "G-5": 0.8293, "G-9": 0.7981}  # science.md (tapped)
 
 def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed: int,
            bond: float | None = None, rolling: float | None = None, lateral_mm: float = 4.0,
-           taps: int = 0) -> dict:
+           taps: int = 0, checkpoint: Path | None = None) -> dict:
     """Monosized coarse (1 mm) and fine (1/ratio mm) spheres, coarse volume fraction ``xc``, poured
     into a periodic box ``lateral_mm`` wide (default 4 mm) (friction 0.3, rolling resistance 0.1 where ``bond`` is given); phi_core
     1 coarse diameter from floor and surface. ``bond``: the fines' Bond number (one surface energy
     for both sizes, so the coarse get ``bond / ratio^2``); None: no adhesion. ``rolling``: rolling
     resistance (default 0.1 with adhesion, else 0). ``taps`` > 0: then tapped ``taps`` times
     (3 mm drops at 250 taps/min, :func:`meltcast.dem.pack.pack`'s ``tap`` protocol, no early
-    stop); the row gains ``taps`` and the ``tap_curve`` (tap 0: the poured bed)."""
+    stop); the row gains ``taps`` and the ``tap_curve`` (tap 0: the poured bed). ``checkpoint``:
+    a file that keeps the run's state every few minutes (:func:`meltcast.dem.pack.pack`); the same
+    call resumes it, and the row's ``wall_s`` is then the last leg's."""
     import dataclasses
 
     from meltcast.dem.pack import pack
@@ -87,7 +89,8 @@ def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed:
     r = pack(blend=Blend(np.array([xc, 1 - xc]), classes=(c3, c2)), n_particles=n_coarse + nf, friction=0.3,
              seed=seed, t_max=t_max, lateral_mm=lateral_mm, core_margin=1.0, youngs_modulus=E,
              phi_init=0.2, bond_number=bond or None,
-             rolling_friction=rolling, **_tap_settings(taps))
+             rolling_friction=rolling, checkpoint=None if checkpoint is None else str(checkpoint),
+             **_tap_settings(taps))
     # the coarse share of the solid in the core slab (1 coarse diameter from floor and surface):
     # fines that percolate through the coarse skeleton during the pour change it from xc
     from meltcast.dem.measure import slab_volume
@@ -1172,6 +1175,8 @@ def main() -> int:
     b.add_argument("--rolling-friction", type=float, default=None, help="default 0.1 with adhesion, else 0")
     b.add_argument("--lateral-mm", type=float, default=4.0, help="width of the periodic box, mm")
     b.add_argument("--taps", type=int, default=0, help="then tap this many times (3 mm drops; default 0: poured)")
+    b.add_argument("--checkpoint", type=Path, default=None,
+                   help="keep the run's state in this file every few minutes; the same command resumes it")
     sub.add_parser("ceiling")
     sub.add_parser("sensitivity")
     bs = sub.add_parser("binaries")
@@ -1196,8 +1201,14 @@ def main() -> int:
     r.add_argument("--interaction", default="shipped", help="shipped (default), cpm (de Larrard's) or FILE.json")
     a = ap.parse_args()
     if a.what == "binary":
-        row = binary(a.coarse, a.n_coarse, a.ratio, a.t_max, a.youngs_modulus, a.seed, a.bond_number,
-                     a.rolling_friction, a.lateral_mm, a.taps)
+        try:
+            row = binary(a.coarse, a.n_coarse, a.ratio, a.t_max, a.youngs_modulus, a.seed, a.bond_number,
+                         a.rolling_friction, a.lateral_mm, a.taps, a.checkpoint)
+        except KeyboardInterrupt:
+            held = a.checkpoint is not None and a.checkpoint.is_file()
+            print("bridge.py: interrupted; " + (f"{a.checkpoint} holds the run so far, the same command resumes it"
+                                                if held else "nothing was kept (no --checkpoint)"), file=sys.stderr)
+            return 130
         RES.mkdir(parents=True, exist_ok=True)
         with open(BINARY, "a") as f:
             f.write(json.dumps(row) + "\n")
