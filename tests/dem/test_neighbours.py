@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from meltcast.dem.engine import kernel_params
 from meltcast.dem.neighbours import build_neighbours
@@ -197,3 +199,18 @@ def test_chunks_without_room_search_again_and_find_every_pair(k):
     want = brute_pairs(spos, srad, sbody, L, per, skin)
     assert len(got) == len(set(got)) == len(want) > 64 * 3  # k = 1, 3: more than the first room allowed
     assert set(got) == want
+
+
+@settings(max_examples=300, deadline=None)
+@given(dx=st.floats(-3.0, 3.0), L=st.floats(0.1, 10.0))
+def test_the_minimum_image_is_the_nearest_image_and_a_closed_axis_keeps_the_separation(dx, L):
+    from meltcast.dem.neighbours import _min_image, image_scale
+
+    dx *= L
+    w, iw = image_scale(L, 1.0)
+    m = _min_image(dx, w, iw)
+    k = (dx - m) / L
+    assert abs(k - round(k)) < 1e-9  # moved by whole periods only
+    assert abs(m) <= 0.5 * L * (1 + 1e-12)  # to the nearest image
+    w, iw = image_scale(L, 0.0)
+    assert _min_image(dx, w, iw) == dx  # a closed axis: unchanged, to the bit
