@@ -1205,9 +1205,13 @@ def main() -> int:
             row = binary(a.coarse, a.n_coarse, a.ratio, a.t_max, a.youngs_modulus, a.seed, a.bond_number,
                          a.rolling_friction, a.lateral_mm, a.taps, a.checkpoint)
         except KeyboardInterrupt:
-            held = a.checkpoint is not None and a.checkpoint.is_file()
-            print("bridge.py: interrupted; " + (f"{a.checkpoint} holds the run so far, the same command resumes it"
-                                                if held else "nothing was kept (no --checkpoint)"), file=sys.stderr)
+            if a.checkpoint is None:
+                kept = "nothing was kept (no --checkpoint)"
+            elif a.checkpoint.is_file():
+                kept = f"{a.checkpoint} holds the run so far, the same command resumes it"
+            else:
+                kept = f"nothing was kept (interrupted before the first write of {a.checkpoint})"
+            print(f"bridge.py: interrupted; {kept}", file=sys.stderr)
             return 130
         RES.mkdir(parents=True, exist_ok=True)
         with open(BINARY, "a") as f:
