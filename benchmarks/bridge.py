@@ -966,6 +966,42 @@ def _ladder_check(mono0: float, K: float, pw, label: str = "") -> list[dict]:
     return out
 
 
+def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0: float = 0.602,
+                  interaction: str = "shipped", span: float = 2.0, n_bins: int = 15) -> np.ndarray:
+    """What the shipped bridge predicts for the ladder's scene at level ``c`` (G-1, G-5, G-9,
+    volume = mass fractions): the CPM at the scene's compressed sizes (PSD cut at ``span`` sigma
+    as the DEM's), every bin's residual packing from the bridge's DEM response at the Bond number
+    that bin has at its *true* size (the scene gives each sphere that Bond number, friction 0.3),
+    and the interaction (``shipped`` or ``cpm``) with its cohesive loosening at the same Bond
+    numbers. A scene without rolling resistance (``rolling`` 0) has no response (the response is of
+    the calibration contact, rolling 0.1): every bin is then at ``mono0``, the plain contact's
+    monosized pour, as in the non-cohesive ternary check."""
+    from meltcast.campaign.runs import reduced_classes
+    from meltcast.materials import HMX_CLASSES
+    from meltcast.models.base import _class_grid
+    from meltcast.models.bridge import bond_number, load_bridge
+    from meltcast.models.cpm import cpm_packing_density
+    from meltcast.models.interaction import load_interaction
+
+    shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    inter = load_interaction(interaction)
+    d, owner, W = _class_grid(reduced_classes(HMX_CLASSES, c), n_bins, span)
+    ref = HMX_CLASSES[0].d50_um
+    d_true = ref * (d / ref) ** (1.0 / c)
+    rho = np.array([k.density for k in HMX_CLASSES])[owner]
+    bo = bond_number(d_true, surface_energy, 1.0) / rho if surface_energy else np.zeros(d.size)
+    if rolling:
+        ph = shipped.response.predict(bo, np.full(d.size, 0.3))
+    elif surface_energy:
+        raise SystemExit("bridge.py: the bridge's DEM response is of rolling resistance 0.1; a cohesive "
+                         "scene without it has no prediction")
+    else:
+        ph = np.full(d.size, mono0)
+    beta = np.clip(ph, 0.05, 0.95) * (1.0 + shipped.K) / shipped.K
+    M = inter.matrices(d, beta[None, :], bo[None, :])[0]
+    return cpm_packing_density(np.array(LINE) @ W, beta, M, shipped.K)
+
+
 #: size exponent -> spheres a run: G-9 (the fewest coarse spheres) keeps 200 / 68 / 50 / ~40 coarse
 #: ones at c = 0.25 / 0.4 / 0.45 / 0.5 (``insert.sample_diameters`` counts)
 LADDER_N = {0.25: 2500, 0.4: 6000, 0.45: 9000, 0.5: 22000, 0.55: 30000}
@@ -974,16 +1010,26 @@ LINE = ((0.4, 0.5, 0.1), (0.5, 0.3, 0.2), (0.6, 0.1, 0.3))
 LADDER_E = 5e7  #: the ladder's contact modulus, Pa (the calibration design's)
 
 
-def ladder_fidelity(c: float, youngs_modulus: float = LADDER_E):
+def ladder_fidelity(c: float, youngs_modulus: float = LADDER_E, surface_energy: float | None = None,
+                    rolling: float = 0.0):
     """The ladder's level ``c``: named ``ladder-c<c>``, plus ``-E<modulus>`` for a contact other
-    than the default 50 MPa (so rows of two stiffnesses never mix)."""
+    than the default 50 MPa (so rows of two stiffnesses never mix), ``-g<gamma>`` for adhesion
+    (the surface energy in J/m^2, every sphere at its true size's Bond number) and ``-r<coef>``
+    for rolling resistance."""
     from meltcast.campaign import Fidelity
 
     n = LADDER_N.get(c) or int(2500 * (c / 0.25) ** 3)
-    name = f"ladder-c{c:g}" + ("" if youngs_modulus == LADDER_E else f"-E{youngs_modulus:.0e}")
+    name = (f"ladder-c{c:g}" + ("" if youngs_modulus == LADDER_E else f"-E{youngs_modulus:.0e}")
+            + ("" if surface_energy is None else f"-g{surface_energy:.2g}") + (f"-r{rolling:g}" if rolling else ""))
     # a narrower periodic box (3 coarse diameters) for a deeper bed: at 4, G-9 (30 % fines,
     # the fewest coarse spheres) was too shallow for a core at c = 0.4 with 5,000 spheres
-    return Fidelity(name, size_exponent=c, n_particles=n, youngs_modulus=youngs_modulus, lateral_dmax=3.0)
+    return Fidelity(name, size_exponent=c, n_particles=n, youngs_modulus=youngs_modulus, lateral_dmax=3.0,
+                    surface_energy=surface_energy, rolling_friction=rolling)
+
+
+def _plain_level(fidelity_name: str) -> bool:
+    """Whether a ladder level is of the plain scene (no adhesion, no rolling resistance)."""
+    return "-g" not in fidelity_name and "-r" not in fidelity_name
 
 
 def _level(fidelity_name: str) -> float:
@@ -991,7 +1037,7 @@ def _level(fidelity_name: str) -> float:
 
 
 def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None, blends=None,
-           resume_any_code=False) -> int:
+           resume_any_code=False, surface_energy=None, rolling=0.0) -> int:
     from meltcast.campaign import run_campaign
     from meltcast.campaign.dataset import Dataset
     from meltcast.campaign.executor import get_executor
@@ -1004,7 +1050,7 @@ def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None,
     ex = get_executor("local", workers)
     try:
         for c in levels:
-            fid = ladder_fidelity(c, youngs_modulus)
+            fid = ladder_fidelity(c, youngs_modulus, surface_energy, rolling)
             out = run_campaign(ds, todo, seeds, fid, ex, quiet=False, checkpoint_dir=checkpoint_dir,
                                resume_any_code=resume_any_code)
             print(f"c = {c:g}: {out}")
@@ -1013,7 +1059,8 @@ def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None,
     return ladder_report()
 
 
-def ladder_peek(levels, seeds, youngs_modulus, checkpoint_dir, blends=None) -> int:
+def ladder_peek(levels, seeds, youngs_modulus, checkpoint_dir, blends=None, surface_energy=None,
+                rolling=0.0) -> int:
     """The ladder's runs still in progress, measured from their checkpoints without stepping
     (``pack --peek``): provisional rows, printed and appended to ``bridge_ladder_peek.jsonl``
     (never to the ladder's dataset), with the simulated time and the stop rule's last reading."""
@@ -1023,7 +1070,7 @@ def ladder_peek(levels, seeds, youngs_modulus, checkpoint_dir, blends=None) -> i
     out = RES / "bridge_ladder_peek.jsonl"
     found = 0
     for c in levels:
-        fid = ladder_fidelity(c, youngs_modulus)
+        fid = ladder_fidelity(c, youngs_modulus, surface_energy, rolling)
         for b in todo:
             for s in seeds:
                 path = checkpoint_path(checkpoint_dir, b, fid.name, s)
@@ -1194,6 +1241,9 @@ def main() -> int:
                      help="keep each run's state here (a killed run resumes where it was)")
     lad.add_argument("--peek", action="store_true",
                      help="measure the runs in --checkpoint-dir as they stand (provisional; nothing is stepped)")
+    lad.add_argument("--surface-energy", type=float, default=None,
+                     help="adhesion, J/m^2 (every sphere at its true size's Bond number; default none)")
+    lad.add_argument("--rolling-friction", type=float, default=0.0, help="rolling resistance (default 0)")
     lad.add_argument("--resume-any-code", action="store_true",
                      help="resume checkpoints that other DEM sources wrote (the rows' version lists the codes)")
     r = sub.add_parser("report")
@@ -1234,8 +1284,10 @@ def main() -> int:
         if a.peek:
             if not a.checkpoint_dir:
                 _fail("--peek reads the checkpoints of a --checkpoint-dir DIR; none was given")
-            return ladder_peek(levels, seeds, a.youngs_modulus, a.checkpoint_dir, blends)
-        return ladder(levels, seeds, a.workers, a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code)
+            return ladder_peek(levels, seeds, a.youngs_modulus, a.checkpoint_dir, blends, a.surface_energy,
+                               a.rolling_friction)
+        return ladder(levels, seeds, a.workers, a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code,
+                      a.surface_energy, a.rolling_friction)
     return report(a.runs, a.interaction)
 
 

@@ -71,6 +71,9 @@ class Fidelity:
     #: sphere's true size (``size_exponent``).
     bond_number: float | None = None
     surface_energy: float | None = None
+    #: rolling resistance coefficient of every contact (:class:`meltcast.dem.pack.ContactSettings`);
+    #: 0: none, the campaign's scene
+    rolling_friction: float = 0.0
     #: ``tap`` protocol: the USP read schedule (``RunSettings.tap_reads``) and the most taps
     tap_reads: tuple = (10, 500, 1250, 2500)
     max_taps: int = 10_000
@@ -181,7 +184,8 @@ def run_blend(fractions: Sequence[float], fidelity: Fidelity, seed: int, threads
                clump_max_spheres=fidelity.clump_max_spheres, lateral_min_dmax=fidelity.lateral_dmax,
                dt_scale=fidelity.dt_scale, size_exponent=fidelity.size_exponent,
                bond_number=fidelity.bond_number, surface_energy=fidelity.surface_energy,
-               tap_reads=tuple(fidelity.tap_reads), max_taps=fidelity.max_taps,
+               rolling_friction=fidelity.rolling_friction, tap_reads=tuple(fidelity.tap_reads),
+               max_taps=fidelity.max_taps,
                **({} if fidelity.youngs_modulus is None else {"youngs_modulus": fidelity.youngs_modulus}),
                threads=P.current_threads(),  # pack's own default is 1
                checkpoint=checkpoint, resume_any_code=resume_any_code, peek=peek)
