@@ -937,7 +937,8 @@ def _ladder_check(mono0: float, K: float, pw, label: str = "") -> list[dict]:
     from meltcast.models.cpm import cpm_packing_density
 
     levels = {r["c"]: {"dem": r["dem"], "provisional": False}
-              for r in json.loads((RES / "bridge_ladder.json").read_text()) if r.get("complete")}
+              for r in json.loads((RES / "bridge_ladder.json").read_text())
+              if r.get("complete") and _plain_level(r["fidelity"]) and "-E" not in r["fidelity"]}
     peek = RES / "bridge_ladder_peek.jsonl"
     if peek.exists():
         last = {}
@@ -1137,10 +1138,85 @@ def ladder_report() -> int:
               f"{fmt(r['cpm_curvature'])} slope {fmt(r['cpm_slope'])} G-5 - G-9 {fmt(r['cpm_g5_minus_g9'])} | "
               f"{r['wall_s']:.0f} s a run")
     (RES / "bridge_ladder.json").write_text(json.dumps(table, indent=1))
-    default = [r for r in table if "-E" not in r["fidelity"] and r["complete"]]  # the line: the 50 MPa levels
+    # the line: the plain scene's 50 MPa levels
+    default = [r for r in table if "-E" not in r["fidelity"] and _plain_level(r["fidelity"]) and r["complete"]]
     if len(default) >= 2:
-        _ladder_chart(default, [r for r in table if "-E" in r["fidelity"]])
+        _ladder_chart(default, [r for r in table if "-E" in r["fidelity"] and _plain_level(r["fidelity"])])
+    cohesive_check([r for r in table if not _plain_level(r["fidelity"])])
     return 0
+
+
+def cohesive_check(table: list[dict]) -> list[dict]:
+    """The ternary check of the bridge's cohesive part: each ladder level run with rolling
+    resistance (and adhesion, every sphere at its true size's Bond number) against
+    :func:`ladder_bridge` at the same scene, with the shipped interaction and with de Larrard's.
+    Writes ``bridge_ladder_cohesive.json`` and ``docs/figures/dem_bridge_ladder_cohesive.png``."""
+    out = []
+    for r in table:
+        m = re.search(r"-g([0-9.e+-]+?)(?:-r|$)", r["fidelity"])
+        g = float(m.group(1)) if m else None
+        m = re.search(r"-r([0-9.]+)", r["fidelity"])
+        roll = float(m.group(1)) if m else 0.0
+        row = {"fidelity": r["fidelity"], "c": r["c"], "surface_energy": g, "rolling_friction": roll,
+               "n_seeds": r["n_seeds"], "dem": r["dem"], "complete": r["complete"], "wall_s": r["wall_s"]}
+        dem = np.array([np.nan if v is None else v for v in r["dem"]])
+        for tag in ("shipped", "cpm"):
+            P = ladder_bridge(r["c"], g, roll, interaction=tag)
+            ok = np.isfinite(dem)
+            row[tag] = P.tolist()
+            row[f"{tag}_error"] = (P - dem).tolist()
+            row[f"{tag}_rms"] = float(np.sqrt(np.mean((P[ok] - dem[ok]) ** 2)))
+            row[f"{tag}_curvature"] = float(P[1] - (P[0] + P[2]) / 2)
+            row[f"{tag}_slope"] = float(P[2] - P[0])
+        row["dem_curvature"], row["dem_slope"] = r["dem_curvature"], r["dem_slope"]
+        out.append(row)
+        fmt = lambda v: "  n/a  " if v is None else f"{v:+.4f}"  # noqa: E731
+        shown = " / ".join("-" if not np.isfinite(v) else f"{v:.3f}" for v in dem)
+        print(f"cohesive ternary check {r['fidelity']}: DEM {shown} "
+              f"(curvature {fmt(row['dem_curvature'])}, slope {fmt(row['dem_slope'])}) | shipped bridge "
+              f"{' / '.join(f'{v:.3f}' for v in row['shipped'])} RMS {row['shipped_rms']:.3f} (curvature "
+              f"{row['shipped_curvature']:+.4f}, slope {row['shipped_slope']:+.4f}) | de Larrard's functions RMS "
+              f"{row['cpm_rms']:.3f}")
+    if out:
+        (RES / "bridge_ladder_cohesive.json").write_text(json.dumps(out, indent=1))
+        _cohesive_chart(out)
+    return out
+
+
+def _cohesive_chart(out: list[dict]) -> None:
+    """DEM (markers) against the shipped bridge (dashed) and de Larrard's functions (dotted) on
+    the measured line, one colour per scene; the measured tapped densities for the shape."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(3)
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.2))
+    for k, r in enumerate(sorted(out, key=lambda r: (r["c"], r["surface_energy"] or 0.0))):
+        g = r["surface_energy"]
+        lab = f"c {r['c']:g}, " + ("no adhesion" if not g else f"gamma {g:.2g} J/m^2") + f", rolling {r['rolling_friction']:g}"
+        col = f"C{k}"
+        dem = np.array([np.nan if v is None else v for v in r["dem"]])
+        axs[0].plot(x, dem, "o-", color=col, label=f"DEM: {lab}")
+        axs[0].plot(x, r["shipped"], "--", color=col, label="shipped bridge, same scene")
+        axs[0].plot(x, r["cpm"], ":", color=col)
+        axs[1].plot(x, dem - np.nanmean(dem), "o-", color=col, label=f"DEM: {lab}")
+        axs[1].plot(x, np.array(r["shipped"]) - np.mean(r["shipped"]), "--", color=col)
+    meas = np.array([MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]])
+    axs[1].plot(x, meas - meas.mean(), "kD-", label="measured (tapped), true sizes")
+    for ax in axs:
+        ax.set_xticks(x, ["G-1 40:50:10", "G-5 50:30:20", "G-9 60:10:30"])
+        ax.grid(alpha=0.3)
+    axs[0].set_ylabel("phi (core)")
+    axs[0].set_title("ternary DEM (markers), shipped bridge (dashed), de Larrard's functions (dotted)", fontsize=9)
+    axs[1].set_ylabel("phi minus the line's mean")
+    axs[1].set_title("the shape along the line", fontsize=9)
+    axs[0].legend(fontsize=7)
+    axs[1].legend(fontsize=7)
+    fig.suptitle("Cohesion in a ternary DEM on the measured line: does the bridge's cohesive part hold?", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(FIGS / "dem_bridge_ladder_cohesive.png", dpi=120)
 
 
 def _ladder_chart(table, stiffer=()) -> None:
