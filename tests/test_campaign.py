@@ -266,6 +266,25 @@ def test_an_adhesive_fidelity_packs_looser_and_records_its_surface_energy():
     assert FIDELITIES["campaign-adhesive"].surface_energy == HMX_SURFACE_ENERGY
 
 
+def test_a_level_with_rolling_resistance_runs_it_and_records_it():
+    import dataclasses
+
+    from meltcast.campaign import FIDELITIES
+    from meltcast.campaign.runs import run_blend
+
+    plain = FIDELITIES["smoke"]
+    rolling = dataclasses.replace(plain, name="smoke-rolling", rolling_friction=0.3)
+    a = run_blend([0.5, 0.3, 0.2], rolling, 1)
+    b = run_blend([0.5, 0.3, 0.2], plain, 1)
+    assert json.loads(a["fidelity_settings"])["rolling_friction"] == 0.3
+    # the same seed and cloud, only the contact differs: rolling resistance props the bed open
+    # (0.585 against 0.626 here when written)
+    assert a["phi_core"] < b["phi_core"] - 0.01
+    # a row recorded before the field existed is a run without rolling resistance
+    older = {k: v for k, v in plain.as_dict().items() if k != "rolling_friction"}
+    assert plain.matches(older) and not dataclasses.replace(plain, rolling_friction=0.3).matches(older)
+
+
 def test_runs_of_a_redefined_level_are_neither_done_nor_trained_on(tmp_path):
     from meltcast.campaign import FIDELITIES
     from meltcast.campaign.runs import is_stale
