@@ -375,7 +375,6 @@ def sensitivity() -> int:
 
     from meltcast.materials import Blend
     from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
-    from meltcast.models.cpm import cpm_packing_density_many
     from meltcast.models.interaction import BinaryInteraction, fit_binary_interaction, load_interaction
 
     shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
@@ -419,20 +418,7 @@ def sensitivity() -> int:
             extra = w * (1.0 - M - B[:, :, None] / B[:, None, :])
             return M + np.where(coarser[None], extra, 0.0)
 
-    def carried(y, Bq, B0q, Ms, d, kappa, k):
-        """(q,) Phi of grading ``y`` (m,) under ``q`` residual packings ``Bq`` (their non-cohesive
-        values ``B0q``) and matrices ``Ms``, each bin's own row and compaction share taken at
-        ``Bq + kappa Y (B0q - Bq)`` (the cohesive-compaction mechanism above)."""
-        m = y.size
-        Y = np.array([y[d > 2.0 * d[i]].sum() for i in range(m)])
-        Bp = Bq + kappa * Y[None, :] * np.maximum(B0q - Bq, 0.0)
-        r = (Bp / Bq)[:, :, None]
-        coarser = (d[None, :] > d[:, None])[None]
-        # row i of M holds beta_i linearly: 1 - b_i + b b_i (1 - 1/b_j) (coarser j), 1 - a b_i/b_j (finer)
-        Mp = np.where(coarser, 1.0 - Bp[:, :, None] + (Ms - 1.0 + Bq[:, :, None]) * r, 1.0 - (1.0 - Ms) * r)
-        Mp[:, np.arange(m), np.arange(m)] = 0.0
-        # the per-bin packings are this grading's own, so it is solved alone
-        return cpm_packing_density_many(y[None, :], Bp, Mp, k)[0]
+    carried = carried_phi
 
     class CarriedGrid(BridgeGrid):
         """The bridge's bins with the cohesive-compaction mechanism (non-cohesive packings kept
@@ -967,8 +953,28 @@ def _ladder_check(mono0: float, K: float, pw, label: str = "") -> list[dict]:
     return out
 
 
+def carried_phi(y, Bq, B0q, Ms, d, kappa, k):
+    """:func:`sensitivity`'s cohesive fines compacted by the coarse grains they carry: (q,) Phi of
+    grading ``y`` (m,) under ``q`` residual packings ``Bq`` (their non-cohesive values ``B0q``)
+    and matrices ``Ms``, each bin's own row and compaction share taken at
+    ``Bq + kappa Y (B0q - Bq)``, ``Y`` the grading's share of bins more than twice its size."""
+    from meltcast.models.cpm import cpm_packing_density_many
+
+    m = y.size
+    Y = np.array([y[d > 2.0 * d[i]].sum() for i in range(m)])
+    Bp = Bq + kappa * Y[None, :] * np.maximum(B0q - Bq, 0.0)
+    r = (Bp / Bq)[:, :, None]
+    coarser = (d[None, :] > d[:, None])[None]
+    # row i of M holds beta_i linearly: 1 - b_i + b b_i (1 - 1/b_j) (coarser j), 1 - a b_i/b_j (finer)
+    Mp = np.where(coarser, 1.0 - Bp[:, :, None] + (Ms - 1.0 + Bq[:, :, None]) * r, 1.0 - (1.0 - Ms) * r)
+    Mp[:, np.arange(m), np.arange(m)] = 0.0
+    # the per-bin packings are this grading's own, so it is solved alone
+    return cpm_packing_density_many(y[None, :], Bp, Mp, k)[0]
+
+
 def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0: float = 0.602,
-                  interaction: str = "shipped", span: float = 2.0, n_bins: int = 15) -> np.ndarray:
+                  interaction: str = "shipped", span: float = 2.0, n_bins: int = 15,
+                  kappa: float = 0.0, B0: float | None = None) -> np.ndarray:
     """What the shipped bridge predicts for the ladder's scene at level ``c`` (G-1, G-5, G-9,
     volume = mass fractions): the CPM at the scene's compressed sizes (PSD cut at ``span`` sigma
     as the DEM's), every bin's residual packing from the bridge's DEM response at the Bond number
@@ -976,7 +982,9 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     and the interaction (``shipped`` or ``cpm``) with its cohesive loosening at the same Bond
     numbers. A scene without rolling resistance (``rolling`` 0) has no response (the response is of
     the calibration contact, rolling 0.1): every bin is then at ``mono0``, the plain contact's
-    monosized pour, as in the non-cohesive ternary check."""
+    monosized pour, as in the non-cohesive ternary check. ``kappa`` > 0: with
+    :func:`carried_phi`'s compaction of cohesive fines by the coarse they carry, the interaction's
+    ``B0`` replaced by ``B0`` (the value refitted to the cohesive binaries at that ``kappa``)."""
     from meltcast.campaign.runs import reduced_classes
     from meltcast.materials import HMX_CLASSES
     from meltcast.models.base import _class_grid
@@ -999,8 +1007,19 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     else:
         ph = np.full(d.size, mono0)
     beta = np.clip(ph, 0.05, 0.95) * (1.0 + shipped.K) / shipped.K
+    if kappa:
+        from meltcast.models.interaction import BinaryInteraction
+
+        inter = BinaryInteraction(inter.r1, inter.n, inter.B0 if B0 is None else B0)
     M = inter.matrices(d, beta[None, :], bo[None, :])[0]
-    return cpm_packing_density(np.array(LINE) @ W, beta, M, shipped.K)
+    if not kappa:
+        return cpm_packing_density(np.array(LINE) @ W, beta, M, shipped.K)
+    if not rolling:
+        raise SystemExit("bridge.py: the compaction of carried fines needs the response (rolling 0.1)")
+    beta0 = np.clip(shipped.response.predict(np.zeros(d.size), np.full(d.size, 0.3)), 0.05, 0.95)
+    beta0 = beta0 * (1.0 + shipped.K) / shipped.K
+    return np.array([carried_phi(y, beta[None], beta0[None], M[None], d, kappa, shipped.K)[0]
+                     for y in np.array(LINE) @ W])
 
 
 #: size exponent -> spheres a run: G-9 (the fewest coarse spheres) keeps 200 / 68 / 50 / ~40 coarse
