@@ -982,9 +982,10 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     and the interaction (``shipped`` or ``cpm``) with its cohesive loosening at the same Bond
     numbers. A scene without rolling resistance (``rolling`` 0) has no response (the response is of
     the calibration contact, rolling 0.1): every bin is then at ``mono0``, the plain contact's
-    monosized pour, as in the non-cohesive ternary check. ``kappa`` > 0: with
-    :func:`carried_phi`'s compaction of cohesive fines by the coarse they carry, the interaction's
-    ``B0`` replaced by ``B0`` (the value refitted to the cohesive binaries at that ``kappa``)."""
+    monosized pour, as in the non-cohesive ternary check. ``B0``: the interaction's cohesive
+    loosening replaced (inf: none). ``kappa`` > 0: with :func:`carried_phi`'s compaction of
+    cohesive fines by the coarse they carry (pass the ``B0`` refitted to the cohesive binaries at
+    that ``kappa``)."""
     from meltcast.campaign.runs import reduced_classes
     from meltcast.materials import HMX_CLASSES
     from meltcast.models.base import _class_grid
@@ -1007,10 +1008,10 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     else:
         ph = np.full(d.size, mono0)
     beta = np.clip(ph, 0.05, 0.95) * (1.0 + shipped.K) / shipped.K
-    if kappa:
+    if B0 is not None:
         from meltcast.models.interaction import BinaryInteraction
 
-        inter = BinaryInteraction(inter.r1, inter.n, inter.B0 if B0 is None else B0)
+        inter = BinaryInteraction(inter.r1, inter.n, B0)
     M = inter.matrices(d, beta[None, :], bo[None, :])[0]
     if not kappa:
         return cpm_packing_density(np.array(LINE) @ W, beta, M, shipped.K)
@@ -1179,12 +1180,16 @@ def cohesive_check(table: list[dict]) -> list[dict]:
         row = {"fidelity": r["fidelity"], "c": r["c"], "surface_energy": g, "rolling_friction": roll,
                "n_seeds": r["n_seeds"], "dem": r["dem"], "complete": r["complete"], "wall_s": r["wall_s"]}
         dem = np.array([np.nan if v is None else v for v in r["dem"]])
-        for tag in ("shipped", "cpm"):
-            P = ladder_bridge(r["c"], g, roll, interaction=tag)
+        for tag, kw in (("shipped", {}), ("cpm", {"interaction": "cpm"}), ("no_loosening", {"B0": math.inf})):
+            P = ladder_bridge(r["c"], g, roll, **kw)
             ok = np.isfinite(dem)
             row[tag] = P.tolist()
             row[f"{tag}_error"] = (P - dem).tolist()
             row[f"{tag}_rms"] = float(np.sqrt(np.mean((P[ok] - dem[ok]) ** 2)))
+            # the shape alone: the error less its mean over the line (a level offset is what the
+            # calibration's offset takes up)
+            e = P[ok] - dem[ok]
+            row[f"{tag}_shape_rms"] = float(np.sqrt(np.mean((e - e.mean()) ** 2)))
             row[f"{tag}_curvature"] = float(P[1] - (P[0] + P[2]) / 2)
             row[f"{tag}_slope"] = float(P[2] - P[0])
         row["dem_curvature"], row["dem_slope"] = r["dem_curvature"], r["dem_slope"]
@@ -1194,8 +1199,9 @@ def cohesive_check(table: list[dict]) -> list[dict]:
         print(f"cohesive ternary check {r['fidelity']}: DEM {shown} "
               f"(curvature {fmt(row['dem_curvature'])}, slope {fmt(row['dem_slope'])}) | shipped bridge "
               f"{' / '.join(f'{v:.3f}' for v in row['shipped'])} RMS {row['shipped_rms']:.3f} (curvature "
-              f"{row['shipped_curvature']:+.4f}, slope {row['shipped_slope']:+.4f}) | de Larrard's functions RMS "
-              f"{row['cpm_rms']:.3f}")
+              f"{row['shipped_curvature']:+.4f}, slope {row['shipped_slope']:+.4f}; shape {row['shipped_shape_rms']:.3f}) "
+              f"| de Larrard's functions RMS {row['cpm_rms']:.3f} (shape {row['cpm_shape_rms']:.3f}) | shipped without "
+              f"the cohesive loosening RMS {row['no_loosening_rms']:.3f} (shape {row['no_loosening_shape_rms']:.3f})")
     if out:
         (RES / "bridge_ladder_cohesive.json").write_text(json.dumps(out, indent=1))
         _cohesive_chart(out)
