@@ -3,7 +3,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import example, given, strategies as st
 
 from meltcast.errors import CompositionError, MeltcastError, MeltcastWarning
 from meltcast.materials import (CLASS_NAMES, CLASS_ROLES, DNAN, HMX_CLASSES, REFERENCE_BLENDS, S1, S2, S3,
@@ -106,6 +106,7 @@ def test_blend_within_roundoff_is_kept_unchanged_and_within_tolerance_renormalis
 
 
 @given(st.lists(st.floats(0.0, 100.0), min_size=3, max_size=3).filter(lambda v: sum(v) > 1.0))
+@example([0.0, 0.0, 1.000000000001])
 def test_parse_accepts_a_total_within_the_tolerance_and_no_other(parts):
     s = sum(parts)
     text = ":".join(repr(v) for v in parts)
@@ -114,7 +115,9 @@ def test_parse_accepts_a_total_within_the_tolerance_and_no_other(parts):
         warnings.simplefilter("ignore", MeltcastWarning)
         if within:
             b = Blend.parse(text)
-            assert sum(b.fractions) == pytest.approx(1.0, abs=1e-12)
+            # a total within float round-off (1e-9) is left as given (test above), any other is
+            # renormalised; hypothesis found 0:0:1.000000000001, kept below as an example
+            assert sum(b.fractions) == pytest.approx(1.0, abs=1e-9)
             assert np.all(np.asarray(b.fractions) >= 0)
         else:
             with pytest.raises(CompositionError, match="sums to"):
