@@ -1,6 +1,7 @@
 """Campaigns: size-reduced classes, the design, the crash-safe dataset, resume, the executor."""
 
 import json
+import math
 import os
 import subprocess
 
@@ -283,6 +284,10 @@ def test_a_level_with_rolling_resistance_runs_it_and_records_it():
     # a row recorded before the field existed is a run without rolling resistance
     older = {k: v for k, v in plain.as_dict().items() if k != "rolling_friction"}
     assert plain.matches(older) and not dataclasses.replace(plain, rolling_friction=0.3).matches(older)
+    for field, bad in (("rolling_friction", -0.1), ("rolling_friction", math.nan), ("surface_energy", -1e-4),
+                       ("bond_number", -5.0)):
+        with pytest.raises(MeltcastError, match=r"must be a number >= 0"):
+            dataclasses.replace(plain, **{field: bad})
 
 
 def test_runs_of_a_redefined_level_are_neither_done_nor_trained_on(tmp_path):

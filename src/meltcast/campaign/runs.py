@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,6 +87,11 @@ class Fidelity:
             raise MeltcastError(f"size exponent {self.size_exponent!r} must lie in (0, 1]")
         if int(self.n_particles) != self.n_particles or self.n_particles < 100:
             raise MeltcastError(f"particles per run {self.n_particles!r} must be a whole number >= 100")
+        # checked here, before a campaign starts, not in each run (a bad value would fail every run)
+        for what, v in (("rolling resistance", self.rolling_friction), ("surface energy", self.surface_energy),
+                        ("Bond number", self.bond_number)):
+            if v is not None and not (isinstance(v, numbers.Real) and math.isfinite(v) and v >= 0):
+                raise MeltcastError(f"{what} {v!r} must be a number >= 0")
 
     def classes(self, base: Sequence[ParticleClass] = HMX_CLASSES) -> tuple[ParticleClass, ...]:
         return reduced_classes(base, self.size_exponent)
