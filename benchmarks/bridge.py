@@ -418,8 +418,6 @@ def sensitivity() -> int:
             extra = w * (1.0 - M - B[:, :, None] / B[:, None, :])
             return M + np.where(coarser[None], extra, 0.0)
 
-    carried = carried_phi
-
     class CarriedGrid(BridgeGrid):
         """The bridge's bins with the cohesive-compaction mechanism (non-cohesive packings kept
         beside the cohesive ones in the prepared ``beta``)."""
@@ -434,7 +432,7 @@ def sensitivity() -> int:
         def predict(self, V, gammas=None, frictions=None, prepared=None):
             BB, Ms = prepared if prepared is not None else self.prepare(gammas, frictions)
             m = self.d.size
-            return np.stack([carried(y, BB[:, :m], BB[:, m:], Ms, self.d, self.kappa, self.K)
+            return np.stack([carried_phi(y, BB[:, :m], BB[:, m:], Ms, self.d, self.kappa, self.K)
                              for y in np.atleast_2d(V) @ self.W])
 
     def carried_binary(r, interaction, kappa) -> float:
@@ -443,7 +441,7 @@ def sensitivity() -> int:
         beta0 = resp.predict(np.zeros(2), 0.3) * (1.0 + K) / K
         d = np.array([1.0, 1.0 / run.ratio])
         M = interaction.matrix(d, beta, np.array(run.bond))
-        return float(carried(np.array([run.x_coarse, 1.0 - run.x_coarse]), beta[None], beta0[None], M[None], d,
+        return float(carried_phi(np.array([run.x_coarse, 1.0 - run.x_coarse]), beta[None], beta0[None], M[None], d,
                              kappa, K)[0])
 
     def calibrated(interaction, k_pred=K, k_beta=None, factors=(1.0, 1.0, 1.0), kappa=None) -> dict:
@@ -924,7 +922,7 @@ def _ladder_check(mono0: float, K: float, pw, label: str = "") -> list[dict]:
 
     levels = {r["c"]: {"dem": r["dem"], "provisional": False}
               for r in json.loads((RES / "bridge_ladder.json").read_text())
-              if r.get("complete") and _plain_level(r["fidelity"]) and "-E" not in r["fidelity"]}
+              if r.get("complete") and _plain_level(r) and "-E" not in r["fidelity"]}
     peek = RES / "bridge_ladder_peek.jsonl"
     if peek.exists():
         last = {}
@@ -987,40 +985,35 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     cohesive fines by the coarse they carry (pass the ``B0`` refitted to the cohesive binaries at
     that ``kappa``)."""
     from meltcast.campaign.runs import reduced_classes
+    from meltcast.errors import MeltcastError
     from meltcast.materials import HMX_CLASSES
-    from meltcast.models.base import _class_grid
-    from meltcast.models.bridge import bond_number, load_bridge
+    from meltcast.models.bridge import BridgeGrid, bond_number, load_bridge
     from meltcast.models.cpm import cpm_packing_density
-    from meltcast.models.interaction import load_interaction
+    from meltcast.models.interaction import BinaryInteraction, load_interaction
 
     shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
     inter = load_interaction(interaction)
-    d, owner, W = _class_grid(reduced_classes(HMX_CLASSES, c), n_bins, span)
-    ref = HMX_CLASSES[0].d50_um
-    d_true = ref * (d / ref) ** (1.0 / c)
-    rho = np.array([k.density for k in HMX_CLASSES])[owner]
-    bo = bond_number(d_true, surface_energy, 1.0) / rho if surface_energy else np.zeros(d.size)
-    if rolling:
-        ph = shipped.response.predict(bo, np.full(d.size, 0.3))
-    elif surface_energy:
-        raise SystemExit("bridge.py: the bridge's DEM response is of rolling resistance 0.1; a cohesive "
-                         "scene without it has no prediction")
-    else:
-        ph = np.full(d.size, mono0)
-    beta = np.clip(ph, 0.05, 0.95) * (1.0 + shipped.K) / shipped.K
     if B0 is not None:
-        from meltcast.models.interaction import BinaryInteraction
-
         inter = BinaryInteraction(inter.r1, inter.n, B0)
-    M = inter.matrices(d, beta[None, :], bo[None, :])[0]
+    if kappa and not rolling:
+        raise MeltcastError("the compaction of carried fines needs the DEM response (rolling 0.1)")
+    grid = BridgeGrid(shipped.response, reduced_classes(HMX_CLASSES, c), shipped.K, n_bins, span, inter)
+    ref = HMX_CLASSES[0].d50_um
+    d_true = ref * (grid.d / ref) ** (1.0 / c)  # the bins' true sizes: their Bond numbers
+    bo = bond_number(d_true, surface_energy, grid.rho) if surface_energy else np.zeros(grid.d.size)
+    if rolling:
+        beta = grid.betas_at(bo[None, :], 0.3)[0]
+    elif surface_energy:
+        raise MeltcastError("the bridge's DEM response is of rolling resistance 0.1; a cohesive scene "
+                            "without it has no prediction")
+    else:
+        beta = np.full(grid.d.size, mono0 * (1.0 + shipped.K) / shipped.K)
+    M = inter.matrices(grid.d, beta[None, :], bo[None, :])[0]
+    Y = np.array(LINE) @ grid.W
     if not kappa:
-        return cpm_packing_density(np.array(LINE) @ W, beta, M, shipped.K)
-    if not rolling:
-        raise SystemExit("bridge.py: the compaction of carried fines needs the response (rolling 0.1)")
-    beta0 = np.clip(shipped.response.predict(np.zeros(d.size), np.full(d.size, 0.3)), 0.05, 0.95)
-    beta0 = beta0 * (1.0 + shipped.K) / shipped.K
-    return np.array([carried_phi(y, beta[None], beta0[None], M[None], d, kappa, shipped.K)[0]
-                     for y in np.array(LINE) @ W])
+        return cpm_packing_density(Y, beta, M, shipped.K)
+    beta0 = grid.betas_at(np.zeros((1, grid.d.size)), 0.3)[0]
+    return np.array([carried_phi(y, beta[None], beta0[None], M[None], grid.d, kappa, shipped.K)[0] for y in Y])
 
 
 #: size exponent -> spheres a run: G-9 (the fewest coarse spheres) keeps 200 / 68 / 50 / ~40 coarse
@@ -1048,9 +1041,10 @@ def ladder_fidelity(c: float, youngs_modulus: float = LADDER_E, surface_energy: 
                     surface_energy=surface_energy, rolling_friction=rolling)
 
 
-def _plain_level(fidelity_name: str) -> bool:
-    """Whether a ladder level is of the plain scene (no adhesion, no rolling resistance)."""
-    return "-g" not in fidelity_name and "-r" not in fidelity_name
+def _plain_level(level: dict) -> bool:
+    """Whether a row of the ladder's table is of the plain scene (no adhesion, no rolling
+    resistance, as its runs recorded them; a table written before those keys: plain)."""
+    return not level.get("surface_energy") and not level.get("rolling_friction")
 
 
 def _level(fidelity_name: str) -> float:
@@ -1139,7 +1133,10 @@ def ladder_report() -> int:
         c = [mean(rr, "cpm_reduced") for rr in per]
         t = [mean(rr, "phi_m") for rr in per]
         whole = all(per)  # curvature and slope need all three; a level still running has G-5 and one more
-        r = {"c": _level(fid), "fidelity": fid, "n_seeds": [len(rr) for rr in per], "dem": d, "cpm": c,
+        settings = json.loads(per[1][0].get("fidelity_settings") or "{}")  # the scene, as its runs recorded it
+        r = {"c": _level(fid), "fidelity": fid, "surface_energy": settings.get("surface_energy"),
+             "rolling_friction": settings.get("rolling_friction", 0.0), "n_seeds": [len(rr) for rr in per],
+             "dem": d, "cpm": c,
              "transferred": t, "complete": whole,
              "dem_curvature": d[1] - (d[0] + d[2]) / 2 if whole else None,
              "dem_slope": d[2] - d[0] if whole else None,
@@ -1159,10 +1156,10 @@ def ladder_report() -> int:
               f"{r['wall_s']:.0f} s a run")
     (RES / "bridge_ladder.json").write_text(json.dumps(table, indent=1))
     # the line: the plain scene's 50 MPa levels
-    default = [r for r in table if "-E" not in r["fidelity"] and _plain_level(r["fidelity"]) and r["complete"]]
+    default = [r for r in table if "-E" not in r["fidelity"] and _plain_level(r) and r["complete"]]
     if len(default) >= 2:
-        _ladder_chart(default, [r for r in table if "-E" in r["fidelity"] and _plain_level(r["fidelity"])])
-    cohesive_check([r for r in table if not _plain_level(r["fidelity"])])
+        _ladder_chart(default, [r for r in table if "-E" in r["fidelity"] and _plain_level(r)])
+    cohesive_check([r for r in table if not _plain_level(r)])
     return 0
 
 
@@ -1173,10 +1170,11 @@ def cohesive_check(table: list[dict]) -> list[dict]:
     Writes ``bridge_ladder_cohesive.json`` and ``docs/figures/dem_bridge_ladder_cohesive.png``."""
     out = []
     for r in table:
-        m = re.search(r"-g([0-9.e+-]+?)(?:-r|$)", r["fidelity"])
-        g = float(m.group(1)) if m else None
-        m = re.search(r"-r([0-9.]+)", r["fidelity"])
-        roll = float(m.group(1)) if m else 0.0
+        g, roll = r["surface_energy"], r["rolling_friction"]
+        if g and not roll:
+            print(f"cohesive ternary check {r['fidelity']}: no prediction (the bridge's DEM response is of "
+                  "rolling resistance 0.1)")
+            continue
         row = {"fidelity": r["fidelity"], "c": r["c"], "surface_energy": g, "rolling_friction": roll,
                "n_seeds": r["n_seeds"], "dem": r["dem"], "complete": r["complete"], "wall_s": r["wall_s"]}
         dem = np.array([np.nan if v is None else v for v in r["dem"]])

@@ -116,7 +116,7 @@ def test_parse_accepts_a_total_within_the_tolerance_and_no_other(parts):
         if within:
             b = Blend.parse(text)
             # a total within float round-off (1e-9) is left as given (test above), any other is
-            # renormalised; hypothesis found 0:0:1.000000000001, kept below as an example
+            # renormalised; hypothesis found 0:0:1.000000000001, kept as the @example
             assert sum(b.fractions) == pytest.approx(1.0, abs=1e-9)
             assert np.all(np.asarray(b.fractions) >= 0)
         else:

@@ -231,8 +231,14 @@ class BridgeGrid:
 
     def betas(self, gammas, frictions) -> np.ndarray:
         """(p, m) residual packing of every bin at each of the ``p`` parameter pairs."""
-        bo = self.bonds(gammas)
-        mu = np.broadcast_to(np.asarray(frictions, float)[:, None], bo.shape)
+        return self.betas_at(self.bonds(gammas), frictions)
+
+    def betas_at(self, bonds, frictions) -> np.ndarray:
+        """(p, m) residual packing of the bins at Bond numbers ``bonds`` (p, m) and ``p``
+        frictions: the DEM response's monosized packing, ``beta = phi (1 + K) / K``. (A
+        size-compressed scene gives its bins the Bond numbers of their true sizes, not of ``d``.)"""
+        bo = np.atleast_2d(np.asarray(bonds, float))
+        mu = np.broadcast_to(np.asarray(frictions, float).reshape(-1)[:, None], bo.shape)
         phi = self.response.predict(bo, mu)
         return np.clip(phi, 0.05, 0.95) * (1.0 + self.K) / self.K
 
