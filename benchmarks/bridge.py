@@ -1136,7 +1136,7 @@ def ladder_report() -> int:
         settings = json.loads(per[1][0].get("fidelity_settings") or "{}")  # the scene, as its runs recorded it
         r = {"c": _level(fid), "fidelity": fid, "surface_energy": settings.get("surface_energy"),
              "rolling_friction": settings.get("rolling_friction", 0.0), "n_seeds": [len(rr) for rr in per],
-             "dem": d, "cpm": c,
+             "dem": d, "dem_seeds": [[float(r["phi_core"]) for r in rr] for rr in per], "cpm": c,
              "transferred": t, "complete": whole,
              "dem_curvature": d[1] - (d[0] + d[2]) / 2 if whole else None,
              "dem_slope": d[2] - d[0] if whole else None,
@@ -1159,7 +1159,8 @@ def ladder_report() -> int:
     default = [r for r in table if "-E" not in r["fidelity"] and _plain_level(r) and r["complete"]]
     if len(default) >= 2:
         _ladder_chart(default, [r for r in table if "-E" in r["fidelity"] and _plain_level(r)])
-    cohesive_check([r for r in table if not _plain_level(r)])
+    cohesive = cohesive_check([r for r in table if not _plain_level(r)])
+    transfer_check([r for r in table if not _plain_level(r) and r["complete"]], cohesive)
     return 0
 
 
@@ -1204,6 +1205,110 @@ def cohesive_check(table: list[dict]) -> list[dict]:
         (RES / "bridge_ladder_cohesive.json").write_text(json.dumps(out, indent=1))
         _cohesive_chart(out)
     return out
+
+
+def transfer_check(table: list[dict], cohesive: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
+    """What-if of design (b) with the bridge as the carrier: the measured line's leave-one-out
+    error of the shipped calibration when the bridge's shape at G-1, G-5 and G-9 is corrected by
+    its miss on the cohesive ternary DEM of one ladder level,
+
+        Phi(true) = bridge(true; theta) + delta,   delta = DEM(c) - bridge(c)   (each blend),
+
+    with ``bridge(c)`` the bridge at the scene (:func:`ladder_bridge`, its recorded adhesion and
+    rolling resistance). This is the campaign's transfer (CPM(true) + DEM(c) - CPM(c)) with the
+    bridge, which carries the Bond numbers and the void filling of the true sizes, in the place
+    of the plain CPM; it assumes that the bridge's miss at level c is its miss at the true sizes,
+    and ``delta`` is known only at the ladder's three blends (so nothing here can be shipped: the
+    nine blends and the simplex would need the scene run there). ``delta`` does not depend on the
+    parameters, so the corrected model's leave-one-out equals that of the calibration fitted to
+    ``measured - delta``, which is how it is computed (the same fit, discrepancy GP and its
+    ``gp_std`` choice, as the shipped calibration). The seeds' scatter is carried by a bootstrap
+    (each blend's seeds resampled with replacement; ``n_boot`` draws, seeded): the 16-84 %
+    range of the LOO RMS. Writes ``bridge_transfer.json`` and ``docs/figures/dem_bridge_transfer.png``."""
+    from meltcast.campaign.calibrate import RunLog, training_rows
+    from meltcast.materials import Blend
+    from meltcast.models.bridge import BridgeCalibration, MonoResponse
+    from meltcast.models.interaction import load_interaction
+
+    pred = {r["fidelity"]: np.array(r["shipped"]) for r in cohesive}
+    todo = [r for r in table if r["fidelity"] in pred]
+    if not todo:
+        return []
+    Xm = np.array([Blend.parse(n).mass_fractions for n in MEASURED])
+    ym = np.array(list(MEASURED.values()))
+    resp = MonoResponse(training_rows(RunLog(ROOT / "surrogate" / "hmx_calibration_runs.jsonl"), "campaign"))
+    cal = BridgeCalibration(resp, interaction=load_interaction("shipped"))
+
+    def loo(shift):
+        out = cal.fit(Xm, ym - shift).loo()
+        return out["loo_rmse"], [e["error"] for e in out["loo"]]
+
+    base, base_err = loo(np.zeros(3))
+    rng = np.random.default_rng(seed)
+    out = []
+    for r in todo:
+        seeds = [np.array(v) for v in r["dem_seeds"]]
+        dem = np.array([v.mean() for v in seeds])
+        se = np.array([v.std(ddof=1) / math.sqrt(v.size) if v.size > 1 else math.nan for v in seeds])
+        delta = dem - pred[r["fidelity"]]
+        rmse, err = loo(delta)
+        boot = [loo(np.array([rng.choice(v, v.size).mean() for v in seeds]) - pred[r["fidelity"]])[0]
+                for _ in range(n_boot if min(v.size for v in seeds) > 1 else 0)]
+        row = {"fidelity": r["fidelity"], "c": r["c"], "surface_energy": r["surface_energy"],
+               "rolling_friction": r["rolling_friction"], "n_seeds": [int(v.size) for v in seeds],
+               "dem": dem.tolist(), "dem_se": se.tolist(), "bridge_at_scene": pred[r["fidelity"]].tolist(),
+               "delta": delta.tolist(), "delta_curvature": float(delta[1] - (delta[0] + delta[2]) / 2),
+               "delta_slope": float(delta[2] - delta[0]), "loo_rmse": rmse, "loo_errors": err,
+               "loo_rmse_boot_16_84": [float(np.percentile(boot, 16)), float(np.percentile(boot, 84))] if boot else None}
+        out.append(row)
+        band = ("" if not boot else f" (seeds' bootstrap 16-84 %: {row['loo_rmse_boot_16_84'][0]:.4f}-"
+                f"{row['loo_rmse_boot_16_84'][1]:.4f})")
+        print(f"transfer what-if {r['fidelity']} (seeds {row['n_seeds']}): delta "
+              f"{' / '.join(f'{v:+.4f}' for v in delta)} (curvature {row['delta_curvature']:+.4f}, slope "
+              f"{row['delta_slope']:+.4f}) -> LOO {rmse:.4f}{band}, errors {' / '.join(f'{v:+.4f}' for v in err)}; "
+              f"shipped LOO {base:.4f}")
+    (RES / "bridge_transfer.json").write_text(json.dumps({"shipped_loo_rmse": base, "shipped_loo_errors": base_err,
+                                                          "levels": out, "n_boot": n_boot, "seed": seed}, indent=1))
+    _transfer_chart(out, base, base_err)
+    return out
+
+
+def _transfer_chart(out: list[dict], base: float, base_err: list[float]) -> None:
+    """The LOO error at each measured blend, shipped against corrected by each level's delta
+    (left), and the deltas with the seeds' standard errors (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(3)
+    names = ["G-1 40:50:10", "G-5 50:30:20", "G-9 60:10:30"]
+    fig, axs = plt.subplots(1, 2, figsize=(12, 4.2))
+    n = len(out) + 1
+    wdt = 0.8 / n
+    axs[0].bar(x - 0.4 + wdt / 2, base_err, wdt, color="0.5", label=f"shipped bridge (LOO {base:.4f})")
+    for k, r in enumerate(sorted(out, key=lambda r: (r["c"], r["surface_energy"] or 0.0))):
+        g = r["surface_energy"]
+        lab = f"c {r['c']:g}, " + ("no adhesion" if not g else f"gamma {g:.2g}") + f", seeds {min(r['n_seeds'])}"
+        band = r["loo_rmse_boot_16_84"]
+        tag = f" (LOO {r['loo_rmse']:.4f}" + (f", {band[0]:.3f}-{band[1]:.3f}" if band else "") + ")"
+        axs[0].bar(x - 0.4 + (k + 1.5) * wdt, r["loo_errors"], wdt, color=f"C{k}", label=lab + tag)
+        se = np.nan_to_num(np.array(r["dem_se"], float))
+        axs[1].errorbar(x + 0.05 * (k - len(out) / 2), r["delta"], yerr=se, fmt="o-", color=f"C{k}", capsize=3,
+                        label=lab)
+    axs[0].axhspan(-0.012, 0.012, color="g", alpha=0.08, label="+-0.012 (the LOO goal, as RMS)")
+    axs[0].set_ylabel("leave-one-out error (predicted - measured)")
+    axs[0].set_title("each measured blend predicted from the other two", fontsize=9)
+    axs[1].axhline(0.0, color="k", lw=0.8)
+    axs[1].set_ylabel("delta = DEM(c) - bridge(c)")
+    axs[1].set_title("the bridge's miss on the ternary DEM with rolling resistance (+- the seeds' standard error)", fontsize=9)
+    for ax in axs:
+        ax.set_xticks(x, names)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("What-if: the shipped calibration with its shape corrected by the ternary DEM's miss", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(FIGS / "dem_bridge_transfer.png", dpi=120)
 
 
 def _cohesive_chart(out: list[dict]) -> None:
