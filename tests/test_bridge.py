@@ -178,6 +178,23 @@ def test_shipped_bridge_loads_and_ranks_with_std():
     assert m.meta_.get("n_runs", 0) >= 15  # the provenance of the shipped calibration
 
 
+def test_refit_keeps_every_setting_and_leaves_the_original_alone():
+    # the kriging believer of `suggest` refits the user's calibration: on the same measurements
+    # it must be the same model (it once fell back to de Larrard's interaction functions)
+    m = load_bridge()
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    before = m.predict(X)
+    r = m.refit(m.X_, m.y_)
+    assert r is not m and r.interaction.describe() == m.interaction.describe()
+    assert np.array_equal(r.predict(X), before)
+    from meltcast.study.suggest import _refit
+
+    assert np.array_equal(_refit(m, m.X_, m.y_).predict(X), before)
+    r2 = m.refit(m.X_[:2], m.y_[:2])
+    assert not np.allclose(r2.predict(X), before)
+    assert np.array_equal(m.predict(X), before) and m.y_.size == 3
+
+
 def test_run_log_resumes_and_cuts_a_torn_line(tmp_path):
     from meltcast.campaign.calibrate import RunLog
 

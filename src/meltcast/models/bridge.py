@@ -50,6 +50,7 @@ values are in :class:`DiscrepancyPrior` with the reasons.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -381,6 +382,14 @@ class BridgeCalibration(PhiModel):
         self.keep_, self.keep_w_ = _resample(self.w_, self.MAX_POINTS)
         self.source_ = str(source)
         return self
+
+    def refit(self, X, y, source: str = "") -> "BridgeCalibration":
+        """A new calibration with every setting of this one (response, K, prior, classes, bins,
+        interaction) fitted to ``X``, ``y``; this one is left as it was. The grid and its
+        prepared CPM depend on the settings alone, so they are shared, not rebuilt."""
+        new = copy.copy(self)
+        new.meta_ = {}
+        return new.fit(X, y, source=source)
 
     def _predict_grid(self, X: np.ndarray, idx: np.ndarray, X_tr, alpha) -> tuple[np.ndarray, np.ndarray]:
         """(n, q) means and (n,) variance of the corrected model at grid points ``idx``."""

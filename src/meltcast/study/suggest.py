@@ -97,9 +97,7 @@ def _refit(model, X, y, source=""):
     from meltcast.models.calibration import CalibratedModel
 
     if isinstance(model, BridgeCalibration):
-        m = BridgeCalibration(model.response, K=model.K, prior=model.prior, classes=model.classes,
-                              n_bins=model.n_bins, span=model.span)
-        return m.fit(X, y, source=source)
+        return model.refit(X, y, source=source)
     if isinstance(model, CalibratedModel):
         return CalibratedModel(model.base, form=model.form, noise=model.noise).fit(X, y, source=source)
     raise MeltcastError(f"the {model.name} model cannot be refitted to measurements")
