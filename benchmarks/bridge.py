@@ -64,6 +64,13 @@ BINARY = RES / "bridge_binary.jsonl"
 MEASURED = {"G-1": 0.7932, "G-5": 0.8293, "G-9": 0.7981}  # science.md (tapped)
 
 
+def _measured() -> tuple[np.ndarray, np.ndarray]:
+    """The measured line as arrays: ``(X (3, 3) mass fractions, y (3,) tapped Phi_m)``."""
+    from meltcast.materials import Blend
+
+    return np.array([Blend.parse(n).mass_fractions for n in MEASURED]), np.array(list(MEASURED.values()))
+
+
 def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed: int,
            bond: float | None = None, rolling: float | None = None, lateral_mm: float = 4.0,
            taps: int = 0, checkpoint: Path | None = None) -> dict:
@@ -141,8 +148,7 @@ def report(runs: Path, interaction: str = "shipped") -> int:
     refs = Blend.references()
     XR = np.array([b.mass_fractions for b in refs])
     names = [b.name for b in refs]
-    Xm = np.array([Blend.parse(n).mass_fractions for n in MEASURED])
-    ym = np.array(list(MEASURED.values()))
+    Xm, ym = _measured()
     out: dict = {"runs": str(runs.relative_to(ROOT)) if runs.is_relative_to(ROOT) else str(runs)}
 
     stiff = training_rows(log, "campaign")
@@ -382,8 +388,7 @@ def sensitivity() -> int:
     inter = load_interaction("shipped")
     rows, mono0 = _binary_rows()
     runs = [_run(r, resp, mono0) for r in rows]
-    Xm = np.array([Blend.parse(n).mass_fractions for n in MEASURED])
-    ym = np.array(list(MEASURED.values()))
+    Xm, ym = _measured()
     refs = Blend.references()
     XR = np.array([b.mass_fractions for b in refs])
 
@@ -1207,6 +1212,13 @@ def cohesive_check(table: list[dict]) -> list[dict]:
     return out
 
 
+def _scene_label(r: dict) -> str:
+    """A rolling ladder level in a legend: its compression, adhesion and rolling resistance."""
+    g = r["surface_energy"]
+    return (f"c {r['c']:g}, " + ("no adhesion" if not g else f"gamma {g:.2g} J/m^2")
+            + f", rolling {r['rolling_friction']:g}")
+
+
 def transfer_check(table: list[dict], cohesive: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
     """What-if of design (b) with the bridge as the carrier: the measured line's leave-one-out
     error of the shipped calibration when the bridge's shape at G-1, G-5 and G-9 is corrected by
@@ -1225,22 +1237,17 @@ def transfer_check(table: list[dict], cohesive: list[dict], n_boot: int = 1000, 
     ``gp_std`` choice, as the shipped calibration). The seeds' scatter is carried by a bootstrap
     (each blend's seeds resampled with replacement; ``n_boot`` draws, seeded): the 16-84 %
     range of the LOO RMS. Writes ``bridge_transfer.json`` and ``docs/figures/dem_bridge_transfer.png``."""
-    from meltcast.campaign.calibrate import RunLog, training_rows
-    from meltcast.materials import Blend
-    from meltcast.models.bridge import BridgeCalibration, MonoResponse
-    from meltcast.models.interaction import load_interaction
+    from meltcast.models.bridge import load_bridge
 
     pred = {r["fidelity"]: np.array(r["shipped"]) for r in cohesive}
     todo = [r for r in table if r["fidelity"] in pred]
     if not todo:
         return []
-    Xm = np.array([Blend.parse(n).mass_fractions for n in MEASURED])
-    ym = np.array(list(MEASURED.values()))
-    resp = MonoResponse(training_rows(RunLog(ROOT / "surrogate" / "hmx_calibration_runs.jsonl"), "campaign"))
-    cal = BridgeCalibration(resp, interaction=load_interaction("shipped"))
+    Xm, ym = _measured()
+    shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
 
     def loo(shift):
-        out = cal.fit(Xm, ym - shift).loo()
+        out = shipped.refit(Xm, ym - shift).loo()
         return out["loo_rmse"], [e["error"] for e in out["loo"]]
 
     base, base_err = loo(np.zeros(3))
@@ -1283,13 +1290,12 @@ def _transfer_chart(out: list[dict], base: float, base_err: list[float]) -> None
 
     x = np.arange(3)
     names = ["G-1 40:50:10", "G-5 50:30:20", "G-9 60:10:30"]
-    fig, axs = plt.subplots(1, 2, figsize=(12, 4.2))
+    fig, axs = plt.subplots(1, 2, figsize=(12, 6.2))
     n = len(out) + 1
     wdt = 0.8 / n
     axs[0].bar(x - 0.4 + wdt / 2, base_err, wdt, color="0.5", label=f"shipped bridge (LOO {base:.4f})")
     for k, r in enumerate(sorted(out, key=lambda r: (r["c"], r["surface_energy"] or 0.0))):
-        g = r["surface_energy"]
-        lab = f"c {r['c']:g}, " + ("no adhesion" if not g else f"gamma {g:.2g}") + f", seeds {min(r['n_seeds'])}"
+        lab = f"{_scene_label(r)}, seeds {min(r['n_seeds'])}"
         band = r["loo_rmse_boot_16_84"]
         tag = f" (LOO {r['loo_rmse']:.4f}" + (f", {band[0]:.3f}-{band[1]:.3f}" if band else "") + ")"
         axs[0].bar(x - 0.4 + (k + 1.5) * wdt, r["loo_errors"], wdt, color=f"C{k}", label=lab + tag)
@@ -1301,11 +1307,11 @@ def _transfer_chart(out: list[dict], base: float, base_err: list[float]) -> None
     axs[0].set_title("each measured blend predicted from the other two", fontsize=9)
     axs[1].axhline(0.0, color="k", lw=0.8)
     axs[1].set_ylabel("delta = DEM(c) - bridge(c)")
-    axs[1].set_title("the bridge's miss on the ternary DEM with rolling resistance (+- the seeds' standard error)", fontsize=9)
+    axs[1].set_title("the bridge's miss on the rolling ternary DEM (+- the seeds' standard error)", fontsize=9)
     for ax in axs:
         ax.set_xticks(x, names)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1))
     fig.suptitle("What-if: the shipped calibration with its shape corrected by the ternary DEM's miss", fontsize=10)
     fig.tight_layout()
     fig.savefig(FIGS / "dem_bridge_transfer.png", dpi=120)
@@ -1322,8 +1328,7 @@ def _cohesive_chart(out: list[dict]) -> None:
     x = np.arange(3)
     fig, axs = plt.subplots(1, 2, figsize=(12, 4.2))
     for k, r in enumerate(sorted(out, key=lambda r: (r["c"], r["surface_energy"] or 0.0))):
-        g = r["surface_energy"]
-        lab = f"c {r['c']:g}, " + ("no adhesion" if not g else f"gamma {g:.2g} J/m^2") + f", rolling {r['rolling_friction']:g}"
+        lab = _scene_label(r)
         col = f"C{k}"
         dem = np.array([np.nan if v is None else v for v in r["dem"]])
         axs[0].plot(x, dem, "o-", color=col, label=f"DEM: {lab}")
