@@ -11,6 +11,7 @@ import pytest
 
 from meltcast.campaign import Dataset, Fidelity, open_dataset, run_campaign
 from meltcast.campaign.executor import DaskExecutor, LocalExecutor, get_executor
+from meltcast.errors import MeltcastError
 
 from .conftest import script
 from .services import DaskCluster, Postgres
@@ -121,3 +122,51 @@ def test_two_optimize_processes_share_one_journal_file(cli_env, tmp_path):
 
     st = optuna.load_study(study_name="j", storage=JournalStorage(JournalFileBackend(str(journal))))
     assert sorted(t.number for t in st.trials) == list(range(20))
+
+
+def test_a_lost_scheduler_stops_the_campaign_and_keeps_its_rows(tmp_path):
+    """The runs did not fail, the cluster did: one error, no failed rows, and a rerun resumes."""
+    cluster = DaskCluster(2)
+    ds = Dataset(tmp_path / "dask.csv")
+    try:
+        ex = DaskExecutor(cluster.address)
+
+        def killer():  # the scheduler dies as soon as the first run is written
+            while not (ds.path.exists() and len(ds.rows()) >= 1):
+                time.sleep(0.05)
+            cluster.scheduler.kill()
+
+        th = threading.Thread(target=killer, daemon=True)
+        th.start()
+        with pytest.raises(MeltcastError, match=r"lost the Dask scheduler .* after \d+ of 6 runs"):
+            run_campaign(ds, BLENDS, [1], TINY, ex)
+        th.join(timeout=30)
+        ex.close()
+    finally:
+        cluster.stop()
+    rows = ds.rows()
+    assert 1 <= len(rows) < len(BLENDS) and all(r["status"] == "ok" for r in rows)
+    again = run_campaign(ds, BLENDS, [1], TINY, LocalExecutor(1))
+    assert again["skipped"] == len(rows) and again["ok"] == len(BLENDS) - len(rows)
+    local = Dataset(tmp_path / "local.csv")
+    run_campaign(local, BLENDS, [1], TINY, LocalExecutor(1))
+    assert _summary(ds) == _summary(local)
+
+
+def test_a_cluster_left_without_workers_is_one_line(cli_env, tmp_path):
+    cluster = DaskCluster(2)
+    try:
+        cluster.kill_worker(0)
+        cluster.kill_worker(1)
+        cmd = [script("meltcast"), "campaign", "--scheduler", cluster.address, "--dataset",
+               str(tmp_path / "x.csv"), "--n-space", "0"]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=120,
+                             env={**cli_env, "MELTCAST_DASK_WORKER_WAIT": "2"})
+        assert out.returncode == 2, out.stderr
+        assert "has had no worker for over 2 s" in out.stderr and out.stderr.count("\n") == 1, out.stderr
+        assert not (tmp_path / "x.csv").exists() or all(r["status"] == "ok" for r in Dataset(tmp_path / "x.csv").rows())
+        bad = subprocess.run(cmd, capture_output=True, text=True, timeout=120,
+                             env={**cli_env, "MELTCAST_DASK_WORKER_WAIT": "soon"})
+        assert bad.returncode == 2 and "MELTCAST_DASK_WORKER_WAIT = 'soon'" in bad.stderr
+    finally:
+        cluster.stop()

@@ -14,7 +14,9 @@ never for an exception raised by the task itself, which would only raise again).
   installed. A task whose worker dies is rescheduled by the scheduler; after
   ``distributed.scheduler.allowed-failures`` deaths (meltcast's ``local-dask`` sets it to 1, i.e.
   one retry; set the same on a cluster you run) it fails with ``KilledWorker`` and is recorded as
-  failed with that reason. Task exceptions are not retried.
+  failed with that reason. Task exceptions are not retried. A lost scheduler, or a cluster
+  left without workers for ``$MELTCAST_DASK_WORKER_WAIT`` seconds (default 300), stops the
+  campaign with a one-line error instead: those runs did not fail, the cluster did.
 """
 
 from __future__ import annotations
@@ -131,11 +133,14 @@ class DaskExecutor:
 
     name = "dask"
 
-    def __init__(self, address: str = "local-dask", workers: int | None = None, timeout: float = 10.0):
+    def __init__(self, address: str = "local-dask", workers: int | None = None, timeout: float = 10.0,
+                 worker_wait: float | None = None, poll: float = 2.0):
         import dask
         from distributed import Client, LocalCluster
 
         self.address = address
+        self.worker_wait = _env_seconds("MELTCAST_DASK_WORKER_WAIT", 300.0) if worker_wait is None else worker_wait
+        self.poll = poll
         self._cluster = None
         try:
             if address == "local-dask":
@@ -154,26 +159,95 @@ class DaskExecutor:
         return {"executor": self.name, "scheduler": self.address, "workers": self.workers}
 
     def run(self, tasks: Iterable[Task]) -> Iterator[tuple[Any, Any, str | None]]:
-        import uuid
+        """Submit every task and yield results as they finish. Two ways a cluster can stop
+        computing are raised (one line, :class:`MeltcastError`) instead of being recorded against
+        the runs, so the driver stops with its rows so far intact and a rerun resumes:
 
-        from distributed import as_completed
+        - the scheduler is lost (Dask then cancels every future);
+        - the cluster has had no worker for ``worker_wait`` seconds while tasks wait (workers that
+          ended, say at a batch system's wall time, and none came back). Remaining tasks are
+          cancelled on the scheduler."""
+        import uuid
+        from concurrent.futures import CancelledError
+
+        from distributed import TimeoutError as DaskTimeout
+        from distributed import wait as dask_wait
 
         tag = uuid.uuid4().hex[:8]
         futs = {}
         for i, (key, fn, args) in enumerate(tasks):
             futs[self.client.submit(fn, *args, key=f"meltcast-{tag}-{i}", pure=False)] = key
-        for fut in as_completed(list(futs)):
-            key = futs[fut]
-            try:
-                res = fut.result()
-            except Exception as exc:
-                name = type(exc).__name__
-                msg = f"worker died twice ({_one_line(exc)})" if name == "KilledWorker" else _one_line(exc)
-                yield key, None, msg
-                continue
-            finally:
-                fut.release()
-            yield key, res, None
+        pending = set(futs)
+        n_done = 0
+        no_workers_since = None
+        try:
+            while pending:
+                try:
+                    done, pending = dask_wait(pending, timeout=self.poll, return_when="FIRST_COMPLETED")
+                except DaskTimeout:  # nothing finished: is anyone still working?
+                    no_workers_since = self._check_workers(no_workers_since, n_done, len(futs))
+                    continue
+                except CancelledError as exc:  # Dask cancels every future when it loses the scheduler
+                    raise MeltcastError(self._lost(exc, n_done, len(futs))) from None
+                no_workers_since = None
+                for fut in done:
+                    key = futs[fut]
+                    try:
+                        res = fut.result()
+                    except CancelledError as exc:
+                        raise MeltcastError(self._lost(exc, n_done, len(futs))) from None
+                    except Exception as exc:
+                        name = type(exc).__name__
+                        msg = f"worker died twice ({_one_line(exc)})" if name == "KilledWorker" else _one_line(exc)
+                        n_done += 1
+                        yield key, None, msg
+                        continue
+                    finally:
+                        fut.release()
+                    n_done += 1
+                    yield key, res, None
+        finally:
+            if pending:  # stopped early (an error above, Ctrl-C, a consumer that stopped): free the cluster
+                try:
+                    self.client.cancel(list(pending))
+                except Exception:  # the scheduler may be gone; nothing left to free
+                    pass
+
+    def _lost(self, exc, n_done, n_all) -> str:
+        """The one-line error for a lost scheduler; stops the client's reconnection attempts (they
+        would print tracebacks after the error line)."""
+        import logging
+
+        text = str(exc)
+        reason = text.split("reason:", 1)[1].splitlines()[0].strip(" .") if "reason:" in text else "cancelled"
+        logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
+        try:
+            self.client.close(timeout=2)
+        except Exception:
+            pass
+        return (f"lost the Dask scheduler {self.address} ({reason}) after {n_done} of {n_all} runs; "
+                f"the rows so far are saved and a rerun resumes")
+
+    def _check_workers(self, since, n_done, n_all):
+        """Time since the cluster last had a worker (None while it has one); raises past
+        ``worker_wait`` seconds."""
+        import time
+
+        try:
+            n = len(self.client.nthreads())
+        except Exception as exc:  # the scheduler went away between polls
+            if self.client.status not in ("running", "connecting"):
+                raise MeltcastError(self._lost(exc, n_done, n_all)) from None
+            return since
+        if n:
+            return None
+        now = time.monotonic()
+        since = now if since is None else since
+        if now - since > self.worker_wait:
+            raise MeltcastError(f"the Dask cluster {self.address} has had no worker for over "
+                                f"{self.worker_wait:g} s (MELTCAST_DASK_WORKER_WAIT) after {n_done} of "
+                                f"{n_all} runs; the rows so far are saved and a rerun resumes")
+        return since
 
     def close(self) -> None:
         self.client.close()
@@ -181,18 +255,24 @@ class DaskExecutor:
             self._cluster.close()
 
 
-def _connect_timeout() -> float:
-    """Seconds to wait for a remote Dask scheduler: ``$MELTCAST_DASK_TIMEOUT``, default 10."""
-    raw = os.environ.get("MELTCAST_DASK_TIMEOUT", "").strip()
+def _env_seconds(name: str, default: float) -> float:
+    """A positive number of seconds from ``$name`` (``default`` where unset); anything else is a
+    one-line error."""
+    raw = os.environ.get(name, "").strip()
     if not raw:
-        return 10.0
+        return default
     try:
         t = float(raw)
     except ValueError:
         t = math.nan
     if not (math.isfinite(t) and t > 0):
-        raise MeltcastError(f"MELTCAST_DASK_TIMEOUT = {raw!r} must be a number of seconds > 0")
+        raise MeltcastError(f"{name} = {raw!r} must be a number of seconds > 0")
     return t
+
+
+def _connect_timeout() -> float:
+    """Seconds to wait for a remote Dask scheduler: ``$MELTCAST_DASK_TIMEOUT``, default 10."""
+    return _env_seconds("MELTCAST_DASK_TIMEOUT", 10.0)
 
 
 def get_executor(scheduler: str | None = None, workers: int | None = None):
