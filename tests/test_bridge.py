@@ -142,6 +142,26 @@ def test_prediction_std_includes_parameter_uncertainty():
     assert sd_far[0] > sd.max()
 
 
+def test_log_evidence_is_the_prior_average_of_the_gaussian_likelihood():
+    """Against a brute force with scipy: the density of y under each grid point's model (offset,
+    discrepancy and noise as one Gaussian), averaged over the uniform grid; and it prefers the
+    structure the data were made by."""
+    from scipy.stats import multivariate_normal
+
+    r = MonoResponse(_rows())
+    y = np.array([0.7932, 0.8293, 0.7981])
+    m = BridgeCalibration(r).fit(X3, y)
+    C = m._cov(m.X_)
+    dens = [multivariate_normal(mean=m.H_[:, j], cov=C).pdf(y) for j in range(m.H_.shape[1])]
+    assert m.log_evidence() == pytest.approx(math.log(np.mean(dens)), abs=1e-9)
+    # data made by the model at K 4.75 are more probable under K 4.75 than under K 12
+    prior = DiscrepancyPrior(bias_std=0.01, gp_std=0.002, noise_std=0.002)
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    made = BridgeModel(response=r, surface_energy=1e-4, friction=0.4).predict(X)
+    z = {K: BridgeCalibration(r, K=K, prior=prior).fit(X, made).log_evidence() for K in (4.75, 12.0)}
+    assert z[4.75] > z[12.0] + 1.0
+
+
 def test_save_load_round_trip(tmp_path):
     r = MonoResponse(_rows())
     m = BridgeCalibration(r).fit(X3, np.array([0.7932, 0.8293, 0.7981]), source="m.csv")

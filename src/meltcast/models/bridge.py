@@ -348,12 +348,17 @@ class BridgeCalibration(PhiModel):
         return (p.bias_std**2 + p.gp_std**2 * _matern52(X, X, p.length_scale)
                 + p.noise_std**2 * np.eye(X.shape[0]))
 
-    def _posterior(self, X, y, H):
-        """Log weights over the grid; H (n, p): the model at the measured blends."""
+    def _whitened(self, X, y, H):
+        """The residuals ``y - H`` (H (n, p): the model at the measured blends over the grid)
+        whitened by the Cholesky factor ``L`` of their covariance: ``(A, L, C, R)``."""
         R = y[:, None] - H
         C = self._cov(X)
         L = np.linalg.cholesky(C)
-        A = np.linalg.solve(L, R)
+        return np.linalg.solve(L, R), L, C, R
+
+    def _posterior(self, X, y, H):
+        """Log weights over the grid; H (n, p): the model at the measured blends."""
+        A, L, C, R = self._whitened(X, y, H)
         logw = -0.5 * (A * A).sum(axis=0)
         logw -= logw.max()
         w = np.exp(logw)
@@ -427,6 +432,22 @@ class BridgeCalibration(PhiModel):
                 "correlation": c,
                 "map": {"log10_surface_energy": float(self.lg[j]), "friction": float(self.mu[j])},
                 "effective_points": float(1.0 / (w @ w))}
+
+    def log_evidence(self) -> float:
+        """Natural log of the marginal likelihood ``p(y | model)`` of the fitted measurements:
+        the Gaussian density of ``y`` (offset, discrepancy and noise integrated out, module
+        docstring) averaged over the uniform prior grid of ``theta``. Two structural choices
+        fitted to the same measurements (a reading of the size spreads, ``K``, an interaction)
+        compare by the difference of their log evidences, the log Bayes factor (Kass & Raftery,
+        J. Am. Stat. Assoc. 90 (1995) 773: below log 3, about 1.1, "not worth more than a bare
+        mention"). The ``gp_std`` in use enters ``C``: compare at the same one, or say which."""
+        if not hasattr(self, "y_"):
+            raise MeltcastError("the DEM bridge is not calibrated (fit it to measurements first)")
+        A, L, _, _ = self._whitened(self.X_, self.y_, self.H_)
+        n = self.y_.size
+        lp = -0.5 * (A * A).sum(axis=0) - float(np.log(np.diag(L)).sum()) - 0.5 * n * math.log(2.0 * math.pi)
+        top = float(lp.max())
+        return top + math.log(float(np.exp(lp - top).mean()))
 
     def _loo_z(self) -> float:
         """RMS of the leave-one-out errors over their predictive std (a new measurement's:
