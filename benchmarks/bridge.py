@@ -8,6 +8,7 @@ S-3/S-2 size ratio.
     python benchmarks/bridge.py sensitivity                          # four more mechanisms against LOO
     python benchmarks/bridge.py binaries                             # the CPM fitted to the binary DEM
     python benchmarks/bridge.py ladder [--levels 0.25,0.4,0.45]       # DEM on the G-1/G-5/G-9 line vs c
+    python benchmarks/bridge.py spread-base                          # log10 or ln spreads: the evidence
 
 ``report`` reads the shipped calibration runs (``surrogate/hmx_calibration_runs.jsonl``, made by
 ``meltcast calibrate``) and the binary runs (``benchmarks/results/bridge_binary.jsonl``); writes
@@ -43,6 +44,17 @@ less than 0.011). Each level has enough spheres for 50-200 coarse ones (:data:`L
 ``benchmarks/results/bridge_ladder.csv`` (a campaign dataset: resumable, crash-safe); the
 report compares the DEM's curvature and slope along the line with the CPM's at the same
 compressed sizes.
+
+``spread-base`` asks which reading of the paper's lognormal spreads the measurements support.
+science.md leaves the base of sigma open (log10: S-1 spans about two decades; ln: about one).
+The shipped bridge (its DEM response, interaction, K and prior) is calibrated under each reading.
+Each reading's log evidence (:meth:`BridgeCalibration.log_evidence`) and LOO are reported, also at
+equal discrepancy amplitudes. Bayesian model averaging over the two readings is reported with
+its leave-one-out: each measured blend predicted from the other two, with the weights refitted
+on those two. The prior on the reading comes in two versions: even odds, and 1:3 against ln
+(the paper's mu values read as log10 are near its d50 values, as ln they are an order of
+magnitude off). Writes ``benchmarks/results/bridge_spread_base.json`` and
+``docs/figures/dem_bridge_spread_base.png``.
 """
 
 from __future__ import annotations
@@ -1402,6 +1414,140 @@ def _ladder_chart(table, stiffer=()) -> None:
     fig.savefig(FIGS / "dem_bridge_ladder.png", dpi=120)
 
 
+def _mixture(parts, weights):
+    """Mean and std of a mixture of Gaussians ``parts = [(mean, std), ...]`` (arrays alike)."""
+    m = sum(w * p[0] for p, w in zip(parts, weights))
+    v = sum(w * (p[1] ** 2 + p[0] ** 2) for p, w in zip(parts, weights)) - m**2
+    return m, np.sqrt(np.maximum(v, 0.0))
+
+
+def _weights(logz: list[float], prior: list[float]) -> list[float]:
+    a = np.log(np.asarray(prior)) + np.asarray(logz)
+    w = np.exp(a - a.max())
+    return (w / w.sum()).tolist()
+
+
+def spread_base() -> int:
+    """log10 against ln spreads under the shipped bridge (module docstring)."""
+    import dataclasses
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from meltcast.materials import Blend
+    from meltcast.models.bridge import GP_STDS, BridgeCalibration, load_bridge
+
+    shipped = load_bridge()
+    Xm, ym = _measured()
+    refs = Blend.references()
+    XR = np.array([r.mass_fractions for r in refs])
+    names = [r.name for r in refs]
+    readings = {"log10": 10.0, "ln": math.e}
+
+    def calibration(base, X, y, prior=None):
+        return BridgeCalibration(shipped.response, K=shipped.K, prior=prior or shipped.prior,
+                                 classes=tuple(c.with_(log_base=base) for c in shipped.classes),
+                                 n_bins=shipped.n_bins, span=shipped.span,
+                                 interaction=shipped.interaction).fit(X, y, source="science.md")
+
+    cals = {k: calibration(b, Xm, ym) for k, b in readings.items()}
+    if abs(cals["log10"].loo()["loo_rmse"] - shipped.loo()["loo_rmse"]) > 1e-12:
+        _fail("the log10 reading does not reproduce the shipped bridge's LOO; the shipped file is stale")
+    out: dict = {"note": "the shipped bridge (response, interaction, K, prior) calibrated to G-1, G-5, G-9 with the "
+                         "paper's spreads read as log10 (shipped) and as ln", "readings": {}}
+    for k, cal in cals.items():
+        loo = cal.loo()
+        mean, sd = cal.predict(XR, return_std=True)
+        shape = cal.grid.predict(cal._mass_to_volume(XR), prepared=cal._at(cal.keep_)) @ cal.keep_w_
+        g = np.linspace(0, 1, 51)
+        G = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-9]).clip(0, 1)
+        pg = cal.predict(G)
+        out["readings"][k] = {
+            "posterior": cal.posterior_summary(), "gp_std": cal._p.gp_std, "log_evidence": cal.log_evidence(),
+            "loo_rmse": loo["loo_rmse"], "loo": [e["error"] for e in loo["loo"]],
+            "nine": {n: {"phi_m": float(m), "std": float(s)} for n, m, s in zip(names, mean, sd)},
+            "ranking_calibrated": [names[i] for i in np.argsort(-mean)],
+            "ranking_dem_shape": [names[i] for i in np.argsort(-shape)],
+            "grid_optimum_mean": {"blend": G[int(np.argmax(pg))].round(3).tolist(), "phi_m": float(pg.max())}}
+    out["equal_gp_std"] = []
+    for gs in GP_STDS[:4]:
+        row = {"gp_std": gs}
+        for k, b in readings.items():
+            c = calibration(b, Xm, ym, dataclasses.replace(shipped.prior, gp_std=gs))
+            row[k] = {"log_evidence": c.log_evidence(), "loo_rmse": c.loo()["loo_rmse"]}
+        row["bayes_factor_ln"] = math.exp(row["ln"]["log_evidence"] - row["log10"]["log_evidence"])
+        out["equal_gp_std"].append(row)
+    z = [cals[k].log_evidence() for k in readings]
+    out["bayes_factor_ln"] = math.exp(z[1] - z[0])
+    # model averaging, and its leave-one-out: the weights and both calibrations refitted on two
+    out["averaged"] = []
+    for prior_ln in (0.5, 0.25):
+        prior = [1 - prior_ln, prior_ln]
+        w = _weights(z, prior)
+        parts = [cals[k].predict(XR, return_std=True) for k in readings]
+        m, sd = _mixture(parts, w)
+        errs, nested_w = [], []
+        for i in range(ym.size):
+            tr = np.arange(ym.size) != i
+            sub = [calibration(b, Xm[tr], ym[tr]) for b in readings.values()]
+            wi = _weights([c.log_evidence() for c in sub], prior)
+            mi, _ = _mixture([c.predict(Xm[i : i + 1], return_std=True) for c in sub], wi)
+            errs.append(float(mi[0] - ym[i]))
+            nested_w.append(wi[1])
+        out["averaged"].append({"prior_ln": prior_ln, "weight_ln": w[1],
+                                "nine": {n: {"phi_m": float(a), "std": float(b)} for n, a, b in zip(names, m, sd)},
+                                "loo": errs, "loo_rmse": float(np.sqrt(np.mean(np.square(errs)))),
+                                "loo_weight_ln": nested_w})
+    RES.mkdir(parents=True, exist_ok=True)
+    (RES / "bridge_spread_base.json").write_text(json.dumps(out, indent=1))
+    for k, r in out["readings"].items():
+        print(f"{k:5s}: log evidence {r['log_evidence']:.3f} (gp_std {r['gp_std']:g})  LOO {r['loo_rmse']:.4f} "
+              f"({', '.join(f'{e:+.4f}' for e in r['loo'])})  optimum {r['grid_optimum_mean']['blend']}")
+    print(f"Bayes factor ln : log10 = {out['bayes_factor_ln']:.2f}")
+    for row in out["equal_gp_std"]:
+        print(f"  gp_std {row['gp_std']:<5g}: log10 {row['log10']['log_evidence']:.3f} / LOO {row['log10']['loo_rmse']:.4f}"
+              f"   ln {row['ln']['log_evidence']:.3f} / LOO {row['ln']['loo_rmse']:.4f}   BF {row['bayes_factor_ln']:.2f}")
+    for a in out["averaged"]:
+        print(f"averaged, prior P(ln) {a['prior_ln']:g}: weight of ln {a['weight_ln']:.2f}; LOO {a['loo_rmse']:.4f} "
+              f"({', '.join(f'{e:+.4f}' for e in a['loo'])}; ln's weight on two {', '.join(f'{v:.2f}' for v in a['loo_weight_ln'])})")
+    # chart: (a) the nine blends under each reading and averaged, (b) the LOO errors
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    ax = axs[0]
+    xs = np.arange(len(names))
+    series = [(f"log10 (shipped; LOO {out['readings']['log10']['loo_rmse']:.3f})", out["readings"]["log10"]["nine"]),
+              (f"ln (LOO {out['readings']['ln']['loo_rmse']:.3f}, the reading picked on all three)",
+               out["readings"]["ln"]["nine"]),
+              (f"averaged, even prior (LOO {out['averaged'][0]['loo_rmse']:.3f}, weights refitted on two)",
+               out["averaged"][0]["nine"])]
+    for j, (lab, d) in enumerate(series):
+        ax.errorbar(xs + (j - 1) * 0.2, [d[n]["phi_m"] for n in names], yerr=[d[n]["std"] for n in names],
+                    fmt="o", ms=4, capsize=2, label=lab)
+    mi = [names.index(n) for n in MEASURED]
+    ax.plot(mi, list(MEASURED.values()), "k*", ms=11, label="measured (tapped)")
+    ax.set_xticks(xs, names)
+    ax.set_ylabel("Phi_m (calibrated, +- std)")
+    ax.set_title("(a) the nine blends by the reading of the spreads", fontsize=9)
+    ax.legend(fontsize=7)
+    ax = axs[1]
+    bars = [("log10", out["readings"]["log10"]["loo"]), ("ln (picked on all three)", out["readings"]["ln"]["loo"]),
+            ("averaged, even prior", out["averaged"][0]["loo"]), ("averaged, 1:3 against ln", out["averaged"][1]["loo"])]
+    for j, (lab, e) in enumerate(bars):
+        ax.bar(np.arange(3) + (j - 1.5) * 0.2, e, width=0.2, label=lab)
+    ax.axhline(0, color="k", lw=0.6)
+    for v in (0.012, -0.012):
+        ax.axhline(v, color="grey", ls=":", lw=0.8)
+    ax.set_xticks(range(3), list(MEASURED))
+    ax.set_ylabel("leave-one-out error (predicted - measured)")
+    ax.set_title("(b) each measured blend predicted from the other two", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    FIGS.mkdir(parents=True, exist_ok=True)
+    fig.savefig(FIGS / "dem_bridge_spread_base.png", dpi=120)
+    return 0
+
+
 def _fail(message: str) -> None:
     """Bad input: one line on stderr and exit status 2, as the meltcast commands give it."""
     print(f"bridge.py: {message}", file=sys.stderr)
@@ -1435,6 +1581,7 @@ def main() -> int:
                    help="keep the run's state in this file every few minutes; the same command resumes it")
     sub.add_parser("ceiling")
     sub.add_parser("sensitivity")
+    sub.add_parser("spread-base")
     bs = sub.add_parser("binaries")
     bs.add_argument("--ship", action="store_true",
                     help="also write the fitted interaction to surrogate/hmx_interaction.json (what meltcast ships)")
@@ -1481,6 +1628,8 @@ def main() -> int:
         return ceiling()
     if a.what == "sensitivity":
         return sensitivity()
+    if a.what == "spread-base":
+        return spread_base()
     if a.what == "binaries":
         return binaries(ship=a.ship, markdown=a.markdown)
     if a.what == "ladder":
