@@ -989,7 +989,7 @@ def carried_phi(y, Bq, B0q, Ms, d, kappa, k):
 
 def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0: float = 0.602,
                   interaction: str = "shipped", span: float = 2.0, n_bins: int = 15,
-                  kappa: float = 0.0, B0: float | None = None) -> np.ndarray:
+                  kappa: float = 0.0, B0: float | None = None, log_base: float = 10.0) -> np.ndarray:
     """What the shipped bridge predicts for the ladder's scene at level ``c`` (G-1, G-5, G-9,
     volume = mass fractions): the CPM at the scene's compressed sizes (PSD cut at ``span`` sigma
     as the DEM's), every bin's residual packing from the bridge's DEM response at the Bond number
@@ -1000,7 +1000,7 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     monosized pour, as in the non-cohesive ternary check. ``B0``: the interaction's cohesive
     loosening replaced (inf: none). ``kappa`` > 0: with :func:`carried_phi`'s compaction of
     cohesive fines by the coarse they carry (pass the ``B0`` refitted to the cohesive binaries at
-    that ``kappa``)."""
+    that ``kappa``). ``log_base``: the base the classes' spreads are read in (the scene's)."""
     from meltcast.campaign.runs import reduced_classes
     from meltcast.errors import MeltcastError
     from meltcast.materials import HMX_CLASSES
@@ -1014,7 +1014,7 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
         inter = BinaryInteraction(inter.r1, inter.n, B0)
     if kappa and not rolling:
         raise MeltcastError("the compaction of carried fines needs the DEM response (rolling 0.1)")
-    grid = BridgeGrid(shipped.response, reduced_classes(HMX_CLASSES, c), shipped.K, n_bins, span, inter)
+    grid = BridgeGrid(shipped.response, reduced_classes(_hmx(log_base), c), shipped.K, n_bins, span, inter)
     ref = HMX_CLASSES[0].d50_um
     d_true = ref * (grid.d / ref) ** (1.0 / c)  # the bins' true sizes: their Bond numbers
     bo = bond_number(d_true, surface_energy, grid.rho) if surface_energy else np.zeros(grid.d.size)
@@ -1037,21 +1037,31 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
 #: ones at c = 0.25 / 0.4 / 0.45 / 0.5 (``insert.sample_diameters`` counts)
 LADDER_N = {0.25: 2500, 0.4: 6000, 0.45: 9000, 0.5: 22000, 0.55: 30000}
 LADDER = RES / "bridge_ladder.csv"
+#: the ladder with the paper's spreads read as ln (other classes: a dataset of their own)
+LADDER_LN = RES / "bridge_ladder_ln.csv"
+
+
+def _hmx(log_base: float = 10.0):
+    """The study's HMX classes with their spreads read in ``log_base`` (10: as shipped)."""
+    from meltcast.materials import HMX_CLASSES
+
+    return HMX_CLASSES if log_base == 10.0 else tuple(c.with_(log_base=log_base) for c in HMX_CLASSES)
 LINE = ((0.4, 0.5, 0.1), (0.5, 0.3, 0.2), (0.6, 0.1, 0.3))
 LADDER_E = 5e7  #: the ladder's contact modulus, Pa (the calibration design's)
 
 
 def ladder_fidelity(c: float, youngs_modulus: float = LADDER_E, surface_energy: float | None = None,
-                    rolling: float = 0.0):
+                    rolling: float = 0.0, log_base: float = 10.0):
     """The ladder's level ``c``: named ``ladder-c<c>``, plus ``-E<modulus>`` for a contact other
     than the default 50 MPa (so rows of two stiffnesses never mix), ``-g<gamma>`` for adhesion
     (the surface energy in J/m^2, every sphere at its true size's Bond number) and ``-r<coef>``
-    for rolling resistance."""
+    for rolling resistance, ``-ln`` for spreads read as ln."""
     from meltcast.campaign import Fidelity
 
     n = LADDER_N.get(c) or int(2500 * (c / 0.25) ** 3)
     name = (f"ladder-c{c:g}" + ("" if youngs_modulus == LADDER_E else f"-E{youngs_modulus:.0e}")
-            + ("" if surface_energy is None else f"-g{surface_energy:.2g}") + (f"-r{rolling:g}" if rolling else ""))
+            + ("" if surface_energy is None else f"-g{surface_energy:.2g}") + (f"-r{rolling:g}" if rolling else "")
+            + ("" if log_base == 10.0 else "-ln" if log_base == math.e else f"-b{log_base:g}"))
     # a narrower periodic box (3 coarse diameters) for a deeper bed: at 4, G-9 (30 % fines,
     # the fewest coarse spheres) was too shallow for a core at c = 0.4 with 5,000 spheres
     return Fidelity(name, size_exponent=c, n_particles=n, youngs_modulus=youngs_modulus, lateral_dmax=3.0,
@@ -1069,7 +1079,7 @@ def _level(fidelity_name: str) -> float:
 
 
 def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None, blends=None,
-           resume_any_code=False, surface_energy=None, rolling=0.0) -> int:
+           resume_any_code=False, surface_energy=None, rolling=0.0, log_base=10.0) -> int:
     from meltcast.campaign import run_campaign
     from meltcast.campaign.dataset import Dataset
     from meltcast.campaign.executor import get_executor
@@ -1078,13 +1088,14 @@ def ladder(levels, seeds, workers, youngs_modulus=LADDER_E, checkpoint_dir=None,
         if not any(np.allclose(b, x) for b in LINE):
             raise SystemExit(f"bridge.py: blend {x} is not one of the line's {list(LINE)}")
     todo = [np.array(b) for b in LINE if blends is None or any(np.allclose(b, x) for x in blends)]
-    ds = Dataset(LADDER)
+    ds = Dataset(LADDER if log_base == 10.0 else LADDER_LN)
     ex = get_executor("local", workers)
     try:
         for c in levels:
-            fid = ladder_fidelity(c, youngs_modulus, surface_energy, rolling)
+            fid = ladder_fidelity(c, youngs_modulus, surface_energy, rolling, log_base)
             out = run_campaign(ds, todo, seeds, fid, ex, quiet=False, checkpoint_dir=checkpoint_dir,
-                               resume_any_code=resume_any_code)
+                               resume_any_code=resume_any_code,
+                               classes=None if log_base == 10.0 else _hmx(log_base))
             print(f"c = {c:g}: {out}")
     finally:
         ex.close()
@@ -1600,6 +1611,9 @@ def main() -> int:
     lad.add_argument("--surface-energy", type=float, default=None,
                      help="adhesion, J/m^2 (every sphere at its true size's Bond number; default none)")
     lad.add_argument("--rolling-friction", type=float, default=0.0, help="rolling resistance (default 0)")
+    lad.add_argument("--log-base", type=float, default=10.0,
+                     help="read the paper's spreads in this base (default 10; 2.718281828459045 for ln: "
+                          "rows go to benchmarks/results/bridge_ladder_ln.csv)")
     lad.add_argument("--resume-any-code", action="store_true",
                      help="resume checkpoints that other DEM sources wrote (the rows' version lists the codes)")
     r = sub.add_parser("report")
@@ -1640,12 +1654,16 @@ def main() -> int:
         blends = None if a.blends is None else [[float(v) for v in b.split(":")] for b in a.blends.split(",")]
         levels, seeds = [float(v) for v in a.levels.split(",")], [int(v) for v in a.seeds.split(",")]
         if a.peek:
+            if a.log_base != 10.0:
+                _fail("--peek reads the ladder's log10 scenes only")
             if not a.checkpoint_dir:
                 _fail("--peek reads the checkpoints of a --checkpoint-dir DIR; none was given")
             return ladder_peek(levels, seeds, a.youngs_modulus, a.checkpoint_dir, blends, a.surface_energy,
                                a.rolling_friction)
+        if a.log_base not in (10.0, math.e):
+            _fail(f"--log-base {a.log_base!r} must be 10 or e (2.718281828459045)")
         return ladder(levels, seeds, a.workers, a.youngs_modulus, a.checkpoint_dir, blends, a.resume_any_code,
-                      a.surface_energy, a.rolling_friction)
+                      a.surface_energy, a.rolling_friction, a.log_base)
     return report(a.runs, a.interaction)
 
 
