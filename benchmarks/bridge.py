@@ -1425,6 +1425,45 @@ def _ladder_chart(table, stiffer=()) -> None:
     fig.savefig(FIGS / "dem_bridge_ladder.png", dpi=120)
 
 
+def _line_means(rows, fid):
+    """Mean phi_core and the seeds' values of G-1, G-5, G-9 for one fidelity's rows."""
+    per = [[float(r["phi_core"]) for r in rows if r["fidelity"] == fid
+            and all(abs(float(r[k]) - v) < 1e-6 for k, v in zip(("S-3", "S-2", "S-1"), b))] for b in LINE]
+    return [float(np.mean(v)) if v else None for v in per], per
+
+
+def spread_ladder_check() -> list[dict]:
+    """The ternary DEM of the ladder with the spreads read as ln beside the same scene read as
+    log10: the DEM's difference against the bridge's (``bridge_ladder_ln_predictions.txt`` holds
+    the expectation, committed before the runs)."""
+    from meltcast.campaign.dataset import Dataset
+
+    if not LADDER_LN.exists():
+        return []
+    ln_rows = [r for r in Dataset(LADDER_LN).rows() if r["status"] == "ok"]
+    rows = [r for r in Dataset(LADDER).rows() if r["status"] == "ok"]
+    out = []
+    for fid in sorted({r["fidelity"] for r in ln_rows}):
+        base_fid = fid.removesuffix("-ln")
+        d_ln, s_ln = _line_means(ln_rows, fid)
+        d10, s10 = _line_means(rows, base_fid)
+        settings = json.loads(next(r for r in ln_rows if r["fidelity"] == fid).get("fidelity_settings") or "{}")
+        c, g, rr = settings["size_exponent"], settings.get("surface_energy"), settings.get("rolling_friction", 0.0)
+        b10, bln = ladder_bridge(c, g, rr), ladder_bridge(c, g, rr, log_base=math.e)
+        dem_diff = [None if a is None or b is None else a - b for a, b in zip(d_ln, d10)]
+        br_diff = (bln - b10).tolist()
+        miss = [None if v is None else v - w for v, w in zip(dem_diff, br_diff)]
+        out.append({"fidelity": fid, "c": c, "surface_energy": g, "rolling_friction": rr,
+                    "dem_ln": d_ln, "dem_ln_seeds": s_ln, "dem_log10": d10, "dem_log10_seeds": s10,
+                    "bridge_ln": bln.tolist(), "bridge_log10": b10.tolist(), "dem_difference": dem_diff,
+                    "bridge_difference": br_diff, "difference_miss": miss,
+                    "within_0.005": all(m is not None and abs(m) <= 0.005 for m in miss)})
+        f = lambda v: "  n/a  " if v is None else f"{v:+.4f}"  # noqa: E731
+        print(f"{fid}: DEM ln - log10 {' / '.join(f(v) for v in dem_diff)}   bridge {' / '.join(f(v) for v in br_diff)}"
+              f"   seeds {[len(v) for v in s_ln]}")
+    return out
+
+
 def _mixture(parts, weights):
     """Mean and std of a mixture of Gaussians ``parts = [(mean, std), ...]`` (arrays alike)."""
     m = sum(w * p[0] for p, w in zip(parts, weights))
@@ -1511,6 +1550,7 @@ def spread_base() -> int:
                                 "nine": {n: {"phi_m": float(a), "std": float(b)} for n, a, b in zip(names, m, sd)},
                                 "loo": errs, "loo_rmse": float(np.sqrt(np.mean(np.square(errs)))),
                                 "loo_weight_ln": nested_w})
+    out["ladder_check"] = spread_ladder_check()
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_spread_base.json").write_text(json.dumps(out, indent=1))
     for k, r in out["readings"].items():
