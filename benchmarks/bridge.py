@@ -1496,8 +1496,8 @@ def spread_base() -> int:
     names = [r.name for r in refs]
     readings = {"log10": 10.0, "ln": math.e}
 
-    def calibration(base, X, y, prior=None):
-        return BridgeCalibration(shipped.response, K=shipped.K, prior=prior or shipped.prior,
+    def calibration(base, X, y, prior=None, K=None):
+        return BridgeCalibration(shipped.response, K=shipped.K if K is None else K, prior=prior or shipped.prior,
                                  classes=tuple(c.with_(log_base=base) for c in shipped.classes),
                                  n_bins=shipped.n_bins, span=shipped.span,
                                  interaction=shipped.interaction).fit(X, y, source="science.md")
@@ -1531,6 +1531,14 @@ def spread_base() -> int:
         out["equal_gp_std"].append(row)
     z = [cals[k].log_evidence() for k in readings]
     out["bayes_factor_ln"] = math.exp(z[1] - z[0])
+    # robustness: both readings over the compaction indices of the tapping protocols
+    out["by_K"] = []
+    for K in (4.1, 4.75, 6.0, 9.0):
+        row = {"K": K}
+        for k, b in readings.items():
+            c = calibration(b, Xm, ym, K=K)
+            row[k] = {"loo_rmse": c.loo()["loo_rmse"], "log_evidence": c.log_evidence(), "gp_std": c._p.gp_std}
+        out["by_K"].append(row)
     # model averaging, and its leave-one-out: the weights and both calibrations refitted on two
     out["averaged"] = []
     for prior_ln in (0.5, 0.25):
@@ -1560,6 +1568,9 @@ def spread_base() -> int:
     for row in out["equal_gp_std"]:
         print(f"  gp_std {row['gp_std']:<5g}: log10 {row['log10']['log_evidence']:.3f} / LOO {row['log10']['loo_rmse']:.4f}"
               f"   ln {row['ln']['log_evidence']:.3f} / LOO {row['ln']['loo_rmse']:.4f}   BF {row['bayes_factor_ln']:.2f}")
+    for row in out["by_K"]:
+        print(f"  K {row['K']:<4g}: LOO log10 {row['log10']['loo_rmse']:.4f} (log evidence {row['log10']['log_evidence']:.2f})"
+              f"   ln {row['ln']['loo_rmse']:.4f} ({row['ln']['log_evidence']:.2f})")
     for a in out["averaged"]:
         print(f"averaged, prior P(ln) {a['prior_ln']:g}: weight of ln {a['weight_ln']:.2f}; LOO {a['loo_rmse']:.4f} "
               f"({', '.join(f'{e:+.4f}' for e in a['loo'])}; ln's weight on two {', '.join(f'{v:.2f}' for v in a['loo_weight_ln'])})")
