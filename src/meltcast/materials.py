@@ -105,6 +105,11 @@ class ParticleClass:
     as log10 of a size in micrometres (10**mu = 7.7, 144 and 1265 um against d50 of 24, 133 and
     999 um; in base e they would be 2.4, 8.7 and 22 um, an order of magnitude off every d50). A fit
     in base 10 therefore reports ``sigma`` in decades, and S-1 spans about two decades (+-2 sigma).
+    The three measured tapped densities weigh the other way, but weakly: the shipped DEM bridge
+    calibrated with the spreads read as ln has a leave-one-out error of 0.007 against 0.017 and a
+    Bayes factor of 2.4 over log10 (``benchmarks/bridge.py spread-base``; docs/validation.md, "The
+    base of the spreads, weighed"), too little to override the ``mu`` evidence. A measured
+    distribution (:class:`MeasuredPSD`) removes the question.
 
     Parameters
     ----------
