@@ -307,7 +307,6 @@ def ceiling() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from meltcast.materials import HMX_CLASSES
     from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
 
     b = load_bridge()
@@ -318,7 +317,7 @@ def ceiling() -> int:
     lg, mu = b.lg, b.mu
     cases = []
     for base_name, base in (("log10", 10.0), ("ln", math.e)):
-        classes = tuple(c.with_(log_base=base) for c in HMX_CLASSES)
+        classes = _hmx(base)
         for K in (4.1, 4.75, 9.0, 20.0):
             P = BridgeGrid(b.response, classes, K).predict(V, 10.0**lg, mu)  # (3, grid)
             curv = P[1] - (P[0] + P[2]) / 2
@@ -595,13 +594,12 @@ def _loosening_scan(b, V) -> list[dict]:
     1, 1.5 and 2.5 (:func:`modified_matrix`): the binary DEM at the true ratios fills voids better
     than de Larrard's functions allow (``python benchmarks/bridge.py binaries`` fits p), so this
     asks whether that sharper filling, with the cohesive loosening, makes the peak. ``B0`` = inf is the scan without the cohesive term."""
-    from meltcast.materials import HMX_CLASSES
     from meltcast.models.bridge import BridgeGrid
     from meltcast.models.cpm import cpm_packing_density_many
 
     out = []
     for base_name, base in (("log10", 10.0), ("ln", math.e)):
-        classes = tuple(c.with_(log_base=base) for c in HMX_CLASSES)
+        classes = _hmx(base)
         for K in (4.75, 9.0):
             g = BridgeGrid(b.response, classes, K)
             d = g.d
@@ -1498,7 +1496,7 @@ def spread_base() -> int:
 
     def calibration(base, X, y, prior=None, K=None):
         return BridgeCalibration(shipped.response, K=shipped.K if K is None else K, prior=prior or shipped.prior,
-                                 classes=tuple(c.with_(log_base=base) for c in shipped.classes),
+                                 classes=_hmx(base),
                                  n_bins=shipped.n_bins, span=shipped.span,
                                  interaction=shipped.interaction).fit(X, y, source="science.md")
 
@@ -1507,9 +1505,10 @@ def spread_base() -> int:
         _fail("the log10 reading does not reproduce the shipped bridge's LOO; the shipped file is stale")
     out: dict = {"note": "the shipped bridge (response, interaction, K, prior) calibrated to G-1, G-5, G-9 with the "
                          "paper's spreads read as log10 (shipped) and as ln", "readings": {}}
+    nine = {k: cal.predict(XR, return_std=True) for k, cal in cals.items()}  # (mean, std) a reading
     for k, cal in cals.items():
         loo = cal.loo()
-        mean, sd = cal.predict(XR, return_std=True)
+        mean, sd = nine[k]
         shape = cal.grid.predict(cal._mass_to_volume(XR), prepared=cal._at(cal.keep_)) @ cal.keep_w_
         g = np.linspace(0, 1, 51)
         G = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-9]).clip(0, 1)
@@ -1540,18 +1539,20 @@ def spread_base() -> int:
             row[k] = {"loo_rmse": c.loo()["loo_rmse"], "log_evidence": c.log_evidence(), "gp_std": c._p.gp_std}
         out["by_K"].append(row)
     # model averaging, and its leave-one-out: the weights and both calibrations refitted on two
+    held = []  # per left-out blend: each reading refitted on the other two (its log evidence, prediction)
+    for i in range(ym.size):
+        tr = np.arange(ym.size) != i
+        sub = [cals[k].refit(Xm[tr], ym[tr]) for k in readings]
+        held.append(([c.log_evidence() for c in sub], [c.predict(Xm[i : i + 1], return_std=True) for c in sub]))
     out["averaged"] = []
     for prior_ln in (0.5, 0.25):
         prior = [1 - prior_ln, prior_ln]
         w = _weights(z, prior)
-        parts = [cals[k].predict(XR, return_std=True) for k in readings]
-        m, sd = _mixture(parts, w)
+        m, sd = _mixture([nine[k] for k in readings], w)
         errs, nested_w = [], []
-        for i in range(ym.size):
-            tr = np.arange(ym.size) != i
-            sub = [calibration(b, Xm[tr], ym[tr]) for b in readings.values()]
-            wi = _weights([c.log_evidence() for c in sub], prior)
-            mi, _ = _mixture([c.predict(Xm[i : i + 1], return_std=True) for c in sub], wi)
+        for i, (logz, parts) in enumerate(held):
+            wi = _weights(logz, prior)
+            mi, _ = _mixture(parts, wi)
             errs.append(float(mi[0] - ym[i]))
             nested_w.append(wi[1])
         out["averaged"].append({"prior_ln": prior_ln, "weight_ln": w[1],
