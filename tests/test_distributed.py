@@ -170,3 +170,57 @@ def test_a_cluster_left_without_workers_is_one_line(cli_env, tmp_path):
         assert bad.returncode == 2 and "MELTCAST_DASK_WORKER_WAIT = 'soon'" in bad.stderr
     finally:
         cluster.stop()
+
+
+class _FakeFuture:
+    def __init__(self, status, value=None, exc=None):
+        self.status, self._value, self._exc = status, value, exc
+
+    def result(self):
+        if self._exc is not None:
+            raise self._exc
+        return self._value
+
+    def exception(self):
+        return self._exc
+
+    def release(self):
+        pass
+
+
+def test_whose_failure_it_is_comes_from_the_future_s_state(monkeypatch):
+    """A task that raised (even an OSError of its own) is a failed run; a finished run whose
+    result cannot be fetched (the scheduler died mid-fetch) stops the campaign, recorded as
+    nothing. No cluster: the client and ``distributed.wait`` are stand-ins."""
+    import distributed
+
+    futures = iter([_FakeFuture("finished", value="row"), _FakeFuture("error", exc=PermissionError("cannot write")),
+                    _FakeFuture("finished", exc=OSError("Connection reset by peer"))])
+    order = []  # submission order, which the stand-in wait finishes them in
+
+    class Client:
+        status = "running"
+
+        def submit(self, fn, *args, **kw):
+            order.append(next(futures))
+            return order[-1]
+
+        def cancel(self, futs):
+            pass
+
+        def close(self, timeout=None):
+            pass
+
+    def one_at_a_time(fs, timeout=None, return_when=None):
+        first = min(fs, key=order.index)
+        return {first}, set(fs) - {first}
+
+    monkeypatch.setattr(distributed, "wait", one_at_a_time)
+    ex = DaskExecutor.__new__(DaskExecutor)
+    ex.client, ex.address, ex.poll, ex.worker_wait = Client(), "tcp://fake:1", 0.01, 1.0
+    gen = ex.run([(k, None, ()) for k in "abc"])
+    assert next(gen) == ("a", "row", None)
+    assert next(gen) == ("b", None, "PermissionError: cannot write")
+    with pytest.raises(MeltcastError, match=r"lost the Dask scheduler tcp://fake:1 \(OSError: Connection reset by "
+                                            r"peer\) after 2 of 3 runs"):
+        next(gen)

@@ -163,7 +163,8 @@ class DaskExecutor:
         computing are raised (one line, :class:`MeltcastError`) instead of being recorded against
         the runs, so the driver stops with its rows so far intact and a rerun resumes:
 
-        - the scheduler is lost (Dask then cancels every future);
+        - the scheduler is lost (Dask then cancels every future, or fetching a finished run's
+          result fails): only a future in the "error" state is the run's own failure;
         - the cluster has had no worker for ``worker_wait`` seconds while tasks wait (workers that
           ended, say at a batch system's wall time, and none came back). Remaining tasks are
           cancelled on the scheduler."""
@@ -192,20 +193,26 @@ class DaskExecutor:
                 no_workers_since = None
                 for fut in done:
                     key = futs[fut]
+                    # the future's state says whose failure it is: "error" is the task's own
+                    # exception (or KilledWorker); anything raised while fetching a finished or
+                    # cancelled one is the cluster's (the scheduler died mid-fetch, say), and
+                    # must not be recorded against the run
                     try:
-                        res = fut.result()
-                    except CancelledError as exc:
-                        raise MeltcastError(self._lost(exc, n_done, len(futs))) from None
+                        if fut.status == "error":
+                            res, err = None, fut.exception()
+                        else:
+                            res, err = fut.result(), None
                     except Exception as exc:
-                        name = type(exc).__name__
-                        msg = f"worker died twice ({_one_line(exc)})" if name == "KilledWorker" else _one_line(exc)
-                        n_done += 1
-                        yield key, None, msg
-                        continue
+                        raise MeltcastError(self._lost(exc, n_done, len(futs))) from None
                     finally:
                         fut.release()
                     n_done += 1
-                    yield key, res, None
+                    if err is None:
+                        yield key, res, None
+                    else:
+                        one = _one_line(err)
+                        yield key, None, (f"worker died twice ({one})" if type(err).__name__ == "KilledWorker"
+                                          else one)
         finally:
             if pending:  # stopped early (an error above, Ctrl-C, a consumer that stopped): free the cluster
                 try:
@@ -219,7 +226,7 @@ class DaskExecutor:
         import logging
 
         text = str(exc)
-        reason = text.split("reason:", 1)[1].splitlines()[0].strip(" .") if "reason:" in text else "cancelled"
+        reason = text.split("reason:", 1)[1].splitlines()[0].strip(" .") if "reason:" in text else _one_line(exc)
         logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
         try:
             self.client.close(timeout=2)
