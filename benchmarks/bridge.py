@@ -354,6 +354,57 @@ def ceiling() -> int:
     return 0
 
 
+def _scaled_grid_class():
+    from meltcast.models.bridge import BridgeGrid
+
+    class ScaledGrid(BridgeGrid):
+        """The bridge's bins, ``beta`` read from the monosized packings at compaction index
+        ``k_beta`` (default: the prediction's) and scaled per class by ``factors``: a (3,) array
+        (S-3, S-2, S-1), or a function of the ``p`` frictions giving (p, 3)."""
+
+        k_beta: float | None = None
+        factors = np.ones(3)
+
+        def betas(self, gammas, frictions):
+            kb = self.K if self.k_beta is None else self.k_beta
+            base = super().betas(gammas, frictions) * (1.0 + kb) / kb * self.K / (1.0 + self.K)
+            f = self.factors
+            f = np.atleast_2d(f(np.asarray(frictions, float).reshape(-1)) if callable(f) else np.asarray(f, float))
+            return base * f[:, np.argmax(self.W, axis=0)]
+
+    return ScaledGrid
+
+
+def _calibrated_on_grid(cal, grid) -> dict:
+    """Fit ``cal`` (a :class:`BridgeCalibration`) on the measured three with its bins replaced by
+    ``grid``: LOO, the top three of the nine, the posterior surface energy."""
+    from meltcast.materials import Blend
+
+    Xm, ym = _measured()
+    refs = Blend.references()
+    XR = np.array([b.mass_fractions for b in refs])
+    cal.grid, cal._prepared = grid, grid.prepare(10.0**cal.lg, cal.mu)
+    cal.fit(Xm, ym)
+    loo, m = cal.loo(), cal.predict(XR)
+    return {"loo_rmse": loo["loo_rmse"], "loo_errors": [e["error"] for e in loo["loo"]],
+            "top": [refs[i].name for i in np.argsort(-m)[:3]],
+            "log10_gamma": cal.posterior_summary()["params"]["log10_surface_energy"],
+            "nine": {r.name: float(v) for r, v in zip(refs, m)}}
+
+
+def scaled_calibration(resp, interaction, K: float, k_beta=None, factors=(1.0, 1.0, 1.0)) -> dict:
+    """The shipped calibration (grid posterior, discrepancy prior) of the bridge with the DEM
+    response ``resp`` and ``interaction``, blends predicted at compaction index ``K``, each
+    class's residual packing scaled by ``factors`` (see :func:`_scaled_grid_class`) and read at
+    ``k_beta``: its LOO over the measured three and its nine predictions."""
+    from meltcast.models.bridge import BridgeCalibration
+
+    cal = BridgeCalibration(resp, K=K, interaction=interaction)
+    g = _scaled_grid_class()(resp, cal.classes, K, cal.n_bins, cal.span, interaction)
+    g.k_beta, g.factors = k_beta, factors if callable(factors) else np.asarray(factors, float)
+    return _calibrated_on_grid(cal, g)
+
+
 def sensitivity() -> int:
     """Four mechanisms, each a plausible source of the peak at G-5 the bridge lacks, put into the
     shipped bridge one at a time and calibrated as shipped (posterior grid, discrepancy prior), to
@@ -390,7 +441,6 @@ def sensitivity() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from meltcast.materials import Blend
     from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
     from meltcast.models.interaction import BinaryInteraction, fit_binary_interaction, load_interaction
 
@@ -399,21 +449,6 @@ def sensitivity() -> int:
     inter = load_interaction("shipped")
     rows, mono0 = _binary_rows()
     runs = [_run(r, resp, mono0) for r in rows]
-    Xm, ym = _measured()
-    refs = Blend.references()
-    XR = np.array([b.mass_fractions for b in refs])
-
-    class Grid(BridgeGrid):
-        """The bridge's bins, ``beta`` read from the monosized packings at compaction index
-        ``k_beta`` (default: the prediction's) and scaled per class by ``factors``."""
-
-        k_beta: float | None = None
-        factors = np.ones(3)
-
-        def betas(self, gammas, frictions):
-            kb = self.K if self.k_beta is None else self.k_beta
-            base = super().betas(gammas, frictions) * (1.0 + kb) / kb * self.K / (1.0 + self.K)
-            return base * self.factors[np.argmax(self.W, axis=0)][None, :]
 
     class CohesiveWall(BinaryInteraction):
         """The shipped interaction plus the cohesive wall effect of :func:`sensitivity`."""
@@ -461,19 +496,12 @@ def sensitivity() -> int:
                              kappa, K)[0])
 
     def calibrated(interaction, k_pred=K, k_beta=None, factors=(1.0, 1.0, 1.0), kappa=None) -> dict:
-        cal = BridgeCalibration(resp, K=k_pred, interaction=interaction)
         if kappa is None:
-            g = Grid(resp, cal.classes, k_pred, cal.n_bins, cal.span, interaction)
-            g.k_beta, g.factors = k_beta, np.asarray(factors, float)
-        else:
-            g = CarriedGrid(resp, cal.classes, k_pred, cal.n_bins, cal.span, interaction)
-            g.kappa = kappa
-        cal.grid, cal._prepared = g, g.prepare(10.0**cal.lg, cal.mu)
-        cal.fit(Xm, ym)
-        loo, m = cal.loo(), cal.predict(XR)
-        return {"loo_rmse": loo["loo_rmse"], "loo_errors": [e["error"] for e in loo["loo"]],
-                "top": [refs[i].name for i in np.argsort(-m)[:3]],
-                "log10_gamma": cal.posterior_summary()["params"]["log10_surface_energy"]}
+            return scaled_calibration(resp, interaction, k_pred, k_beta, factors)
+        cal = BridgeCalibration(resp, K=k_pred, interaction=interaction)
+        g = CarriedGrid(resp, cal.classes, k_pred, cal.n_bins, cal.span, interaction)
+        g.kappa = kappa
+        return _calibrated_on_grid(cal, g)
 
     def show(name, r):
         errs = ", ".join(f"{e:+.3f}" for e in r["loo_errors"])
