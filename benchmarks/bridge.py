@@ -327,7 +327,7 @@ def ceiling() -> int:
             cases.append({"spread": base_name, "K": K, "curvature_max": float(curv.max()),
                           "curvature_min": float(curv.min()), "slope_min": float(slope.min()),
                           "slope_max": float(slope.max()), "loo_rmse": loo["loo_rmse"],
-                          "loo_errors": [e["error"] for e in loo["loo"]], "gp_std": cal._p.gp_std,
+                          "loo_errors": [e["error"] for e in loo["loo"]], "gp_std": cal.gp_std_,
                           "points": np.stack([curv, slope], 1)[::3].tolist()})
             print(f"{base_name:5s} K {K:5.2f}: curvature {curv.min():+.3f}..{curv.max():+.3f}  slope "
                   f"{slope.min():+.3f}..{slope.max():+.3f}  LOO {loo['loo_rmse']:.4f}")
@@ -1542,7 +1542,7 @@ def spread_base() -> int:
         G = np.array([(a, b, 1 - a - b) for a in g for b in g if a + b <= 1 + 1e-9]).clip(0, 1)
         pg = cal.predict(G)
         out["readings"][k] = {
-            "posterior": cal.posterior_summary(), "gp_std": cal._p.gp_std, "log_evidence": cal.log_evidence(),
+            "posterior": cal.posterior_summary(), "gp_std": cal.gp_std_, "log_evidence": cal.log_evidence(),
             "loo_rmse": loo["loo_rmse"], "loo": [e["error"] for e in loo["loo"]],
             "nine": {n: {"phi_m": float(m), "std": float(s)} for n, m, s in zip(names, mean, sd)},
             "ranking_calibrated": [names[i] for i in np.argsort(-mean)],
@@ -1564,7 +1564,7 @@ def spread_base() -> int:
         row = {"K": K}
         for k, b in readings.items():
             c = calibration(b, Xm, ym, K=K)
-            row[k] = {"loo_rmse": c.loo()["loo_rmse"], "log_evidence": c.log_evidence(), "gp_std": c._p.gp_std}
+            row[k] = {"loo_rmse": c.loo()["loo_rmse"], "log_evidence": c.log_evidence(), "gp_std": c.gp_std_}
         out["by_K"].append(row)
     # model averaging, and its leave-one-out: the weights and both calibrations refitted on two
     held = []  # per left-out blend: each reading refitted on the other two (its log evidence, prediction)

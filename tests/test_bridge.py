@@ -290,5 +290,6 @@ def test_calibrate_on_the_shipped_runs_reproduces_the_shipped_bridge(capsys):
     assert res["params"]["log10_surface_energy"] == pytest.approx(
         shipped["posterior"]["params"]["log10_surface_energy"], abs=1e-9)
     assert res["loo_rmse"] == pytest.approx(shipped["loo"]["loo_rmse"], abs=1e-9)
+    assert res["gp_std"] == shipped["gp_std"]  # the discrepancy amplitude fit chose, as shipped
     assert main(["calibrate", "--measured", m, "--runs", "shipped", "--fidelity", "smoke"]) == 2
     assert "read-only" in capsys.readouterr().err

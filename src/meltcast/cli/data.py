@@ -221,7 +221,7 @@ def _run_calibrate(a) -> int:
               else (np.zeros(0), np.zeros(0)))
     out = {"params": post["params"], "std": post["std"], "correlation": post["correlation"], "map": post["map"],
            "loo_rmse": loo["loo_rmse"], "loo": loo["loo"], "log_evidence": model.log_evidence(),
-           "gp_std": model._p.gp_std, "K": model.K,
+           "gp_std": model.gp_std_, "K": model.K,
            "interaction": {**interaction.describe(), "source": interaction.meta.get("path", "de Larrard")}, "runs": {**counts, "log": str(log.path),
            "used": len(rows)}, "reference_blends": {b.name: {"phi_m": float(m), "std": float(s)}
                                                    for b, m, s in zip(refs, pm, ps)},
@@ -239,7 +239,7 @@ def _run_calibrate(a) -> int:
                                   f"DEM-fitted: ratio exponent 1 + ((r - 1) / {it['r1']:g})^{it['n']:g}, cohesive "
                                   f"loosening B0 {format(it['B0'], '.3g') if it['B0'] is not None else 'none'} "
                                   f"({interaction.meta.get('path', '')})"))
-    print(f"  log evidence    {out['log_evidence']:.3f} (discrepancy std {model._p.gp_std:g}; compare materials "
+    print(f"  log evidence    {out['log_evidence']:.3f} (discrepancy std {model.gp_std_:g}; compare materials "
           f"readings or K by its difference)")
     print(f"  leave-one-out RMS error {loo['loo_rmse']:.4f}:")
     for r in loo["loo"]:

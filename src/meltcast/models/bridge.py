@@ -338,6 +338,12 @@ class BridgeCalibration(PhiModel):
         self._p = prior if prior.gp_std != "auto" else replace(prior, gp_std=0.01)
         self.meta_: dict = {}
 
+    @property
+    def gp_std_(self) -> float:
+        """The discrepancy GP's amplitude in use (Phi_m units): the prior's, or the one
+        :meth:`fit` chose where the prior says "auto"."""
+        return self._p.gp_std
+
     def _at(self, idx):
         B, Ms = self._prepared
         return B[idx], Ms[idx]
@@ -476,7 +482,7 @@ class BridgeCalibration(PhiModel):
 
     def describe(self) -> dict:
         d = {"name": self.name, "K": self.K, "n_bins": self.n_bins, "span": self.span,
-             "prior": asdict(self.prior), "gp_std": self._p.gp_std, "interaction": self.interaction.describe(),
+             "prior": asdict(self.prior), "gp_std": self.gp_std_, "interaction": self.interaction.describe(),
              "n_measured": int(self.y_.size) if hasattr(self, "y_") else 0}
         if hasattr(self, "w_"):
             d["posterior"] = self.posterior_summary()
@@ -491,7 +497,7 @@ class BridgeCalibration(PhiModel):
                 "span": self.span, "prior": asdict(self.prior), "response": self.response.to_dict(),
                 "measured": {"X": self.X_.tolist(), "y": self.y_.tolist(), "source": self.source_},
                 "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
-                "gp_std": self._p.gp_std, "gp_std_table": self.gp_std_table_,
+                "gp_std": self.gp_std_, "gp_std_table": self.gp_std_table_,
                 "interaction": self.interaction.to_dict(), "meta": self.meta_}
 
     def save(self, path: str | Path) -> Path:
