@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -90,7 +91,7 @@ def main() -> int:
         print(f"{name:8s} 1 thread {', '.join(f'{v:.3g}' for v in rates[1])} {unit};  2 threads "
               f"{', '.join(f'{v:.3g}' for v in rates[2])};  gain {', '.join(f'{g:.2f}' for g in gain)}")
     RES.mkdir(parents=True, exist_ok=True)
-    (RES / "machine_scaling.json").write_text(json.dumps({"cpu_count": numba.config.NUMBA_NUM_THREADS,
+    (RES / "machine_scaling.json").write_text(json.dumps({"numba_threads": numba.config.NUMBA_NUM_THREADS, "cpu_count": os.cpu_count(),
                                                           "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                                           "rows": rows}, indent=1))
     return 0
