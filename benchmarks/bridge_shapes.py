@@ -47,31 +47,35 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 #: spheres 0.74 (30 spheres, 0.83, would double a run's cost)
 SHAPES = {"S-3": ("ellipsoid:1.25:1:1", 8), "S-2": ("polyhedron", 16), "S-1": ("sphere", 1)}
 
-#: the pours, most informative first: (class, friction, rolling resistance)
-DESIGN = [("S-3", 0.35, 0.0), ("S-2", 0.35, 0.0), ("S-1", 0.35, 0.0), ("S-3", 0.35, 0.1), ("S-2", 0.35, 0.1),
-          ("S-3", 0.15, 0.0), ("S-2", 0.15, 0.0), ("S-3", 0.6, 0.0), ("S-2", 0.6, 0.0)]
+#: the pours, in the order run: (class, friction, rolling resistance, clump spheres; None: the
+#: class's own from SHAPES). S-2 at 30 spheres checks how S-2's packing moves with the template's
+#: fidelity; S-2's friction is not scanned (a 16-sphere pour takes 25 min on one core here).
+DESIGN = [("S-3", 0.35, 0.0, None), ("S-2", 0.35, 0.0, None), ("S-1", 0.35, 0.0, None), ("S-3", 0.35, 0.1, None),
+          ("S-2", 0.35, 0.0, 30), ("S-3", 0.15, 0.0, None), ("S-3", 0.6, 0.0, None), ("S-2", 0.35, 0.1, None)]
 
 
-def key(cls: str, mu: float, roll: float) -> str:
-    shape, n = SHAPES[cls]
-    return f"{shape}|{n}|mu{mu:g}|roll{roll:g}"
+def key(cls: str, mu: float, roll: float, n: int | None = None) -> str:
+    shape, n0 = SHAPES[cls]
+    return f"{shape}|{n or n0}|mu{mu:g}|roll{roll:g}"
 
 
-def pour(cls: str, mu: float, roll: float, threads: int = 1) -> dict:
-    """One pour of the response's scene (calibration fidelity ``campaign``) with a class's shape."""
+def pour(cls: str, mu: float, roll: float, n_spheres: int | None = None, threads: int = 1) -> dict:
+    """One pour of the response's scene (calibration fidelity ``campaign``) with a class's shape
+    (its clump of ``n_spheres``, default the class's own)."""
     from meltcast._version import code_version
     from meltcast.campaign.calibrate import CAL_FIDELITIES
     from meltcast.dem import pack as P
 
     fid = CAL_FIDELITIES["campaign"]
     shape, n = SHAPES[cls]
+    n = n_spheres or n
     t0 = time.perf_counter()
     r = P.pack(mono_mm=fid.diameter_mm, n_particles=fid.n_particles, friction=mu, rolling_friction=roll,
                protocol="pour", seed=0, t_max=fid.t_max, core_margin=fid.core_margin,
                youngs_modulus=fid.youngs_modulus, threads=threads,
                **({} if shape == "sphere" else {"shape": shape, "clump_max_spheres": n}))
     true = r.settings.get("phi_true_shape") or {}
-    return {"key": key(cls, mu, roll), "class": cls, "shape": shape, "max_spheres": n, "friction": mu,
+    return {"key": key(cls, mu, roll, n), "class": cls, "shape": shape, "max_spheres": n, "friction": mu,
             "rolling_friction": roll, "seed": 0, "phi_core": float(r.phi_core), "phi_bulk": float(r.phi_bulk),
             "phi_core_true_shape": true.get("phi_core"),
             "dt": r.dt, "n_particles": r.n_particles,
@@ -95,7 +99,7 @@ def run(workers: int, only=None) -> int:
     from meltcast.campaign.executor import drive, get_executor
 
     done = _rows()
-    todo = [(c, m, r) for c, m, r in DESIGN if key(c, m, r) not in done and (not only or key(c, m, r) in only)]
+    todo = [t for t in DESIGN if key(*t) not in done and (not only or key(*t) in only)]
     print(f"{len(todo)} pours to run, {len(done)} done")
     RES.mkdir(parents=True, exist_ok=True)
 
@@ -129,12 +133,11 @@ def _spheres_rolling() -> dict:
     return out
 
 
-def _factor(rows: dict, sph: dict, cls: str, roll: float, which: str = "phi_core"):
-    """Class ``cls``'s shape factor against the response's spheres: (frictions, factors) where
-    pours of both exist; None without any."""
-    pts = sorted((m, rows[key(cls, m, roll)][which] / sph[m]) for m in sph
-                 if key(cls, m, roll) in rows and rows[key(cls, m, roll)].get("status") == "ok"
-                 and rows[key(cls, m, roll)].get(which) is not None)
+def _factor(rows: dict, sph: dict, cls: str, roll: float, which: str = "phi_core", n: int | None = None):
+    """Class ``cls``'s shape factor against the response's spheres (its clump of ``n`` spheres):
+    (frictions, factors) where pours of both exist; None without any."""
+    pts = sorted((m, rows[key(cls, m, roll, n)][which] / sph[m]) for m in sph
+                 if key(cls, m, roll, n) in rows and rows[key(cls, m, roll, n)].get(which) is not None)
     return (np.array([p[0] for p in pts]), np.array([p[1] for p in pts])) if pts else None
 
 
@@ -169,7 +172,7 @@ def report() -> int:
     for r in sorted(rows.values(), key=lambda r: (r["class"], r["rolling_friction"], r["friction"])):
         t = r.get("phi_core_true_shape")
         ref = sph.get(r["friction"])
-        print(f"  {r['class']} {r['shape']:20s} mu {r['friction']:.2f} rolling {r['rolling_friction']:.1f}: "
+        print(f"  {r['class']} {r['shape']:18s} {r['max_spheres']:2d} spheres, mu {r['friction']:.2f} rolling {r['rolling_friction']:.1f}: "
               f"{r['phi_core']:.4f}" + (f" ({t:.4f})" if t is not None and r["shape"] != "sphere" else "")
               + (f", x {r['phi_core'] / ref:.3f} of the response's spheres" if ref else "")
               + f"  [{r['n_steps']} steps, {r['wall_s']:.0f} s]")
@@ -183,17 +186,23 @@ def report() -> int:
         print(f"  {name:58s} LOO {res['loo_rmse']:.4f} ({errs}); top {', '.join(res['top'])}; "
               f"log10 gamma {res['log10_gamma']:+.2f}")
 
-    print("the shipped bridge calibrated with S-3's and S-2's residual packings scaled by their shape factors:")
+    print("the shipped bridge calibrated with S-3's and S-2's residual packings scaled by their shape factors")
+    print("(sphere-union packings; S-2's friction not scanned, its factor at 0.35 used at every friction):")
     case("shipped (spheres, rolling 0.1)", None, None)
-    for roll, label in ((0.0, "shapes in place of the rolling resistance"), (0.1, "shapes and rolling 0.1")):
-        for which, tag in (("phi_core", "union"), ("phi_core_true_shape", "true-shape volume")):
-            f3, f2 = _factor(rows, sph, "S-3", roll, which), _factor(rows, sph, "S-2", roll, which)
-            if f3 is None and f2 is None:
-                continue
-            case(f"{label}, {tag}", f3, f2)
-            if which == "phi_core" and f3 is not None and f2 is not None:
-                case(f"{label}, {tag}: S-3 alone", f3, None)
-                case(f"{label}, {tag}: S-2 alone", None, f2)
+    f3, f2 = _factor(rows, sph, "S-3", 0.0), _factor(rows, sph, "S-2", 0.0)
+    if f3 is not None or f2 is not None:
+        case("shapes in place of the rolling resistance", f3, f2)
+    if f3 is not None and f2 is not None:
+        case("  S-3's alone", f3, None)
+        case("  S-2's alone", None, f2)
+        t3 = _factor(rows, sph, "S-3", 0.0, "phi_core_true_shape")
+        case("  S-3 counted with its true volume (an upper bound)", t3, f2)
+    f30 = _factor(rows, sph, "S-2", 0.0, n=30)
+    if f3 is not None and f30 is not None:
+        case("  S-2 as a 30-sphere clump", f3, f30)
+    r3, r2 = _factor(rows, sph, "S-3", 0.1), _factor(rows, sph, "S-2", 0.1)
+    if r3 is not None or r2 is not None:
+        case("shapes and rolling 0.1", r3, r2)
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_shapes.json").write_text(json.dumps(out, indent=1))
 
@@ -201,19 +210,19 @@ def report() -> int:
     ax = axs[0]
     m = sorted(sph)
     ax.plot(m, [sph[x] for x in m], "ko-", label="spheres, rolling 0.1 (the shipped response)")
-    styles = {("S-3", 0.0): ("C0", "o-"), ("S-2", 0.0): ("C3", "s-"), ("S-3", 0.1): ("C0", "o:"),
-              ("S-2", 0.1): ("C3", "s:"), ("S-1", 0.0): ("0.5", "^-")}
-    for (cls, roll), (col, st) in styles.items():
+    styles = {("S-3", 0.0, 8): ("C0", "o-"), ("S-2", 0.0, 16): ("C3", "s-"), ("S-2", 0.0, 30): ("C1", "D-"),
+              ("S-3", 0.1, 8): ("C0", "o:"), ("S-2", 0.1, 16): ("C3", "s:"), ("S-1", 0.0, 1): ("0.5", "^-")}
+    for (cls, roll, n), (col, st) in styles.items():
         pts = sorted((r["friction"], r["phi_core"], r.get("phi_core_true_shape")) for r in rows.values()
-                     if r["class"] == cls and r["rolling_friction"] == roll)
+                     if r["class"] == cls and r["rolling_friction"] == roll and r["max_spheres"] == n)
         if not pts:
             continue
-        lab = f"{SHAPES[cls][0]} ({SHAPES[cls][1]} spheres), rolling {roll:g}"
+        lab = f"{cls}: {SHAPES[cls][0]} ({n} spheres), rolling {roll:g}"
         ax.plot([p[0] for p in pts], [p[1] for p in pts], st, color=col, label=lab)
-        if cls != "S-1":
+        if cls == "S-3":
             ax.plot([p[0] for p in pts], [p[2] for p in pts], st[0], color=col, mfc="none", alpha=0.6)
     ax.set_xlabel("sliding friction")
-    ax.set_ylabel("phi_core, Bo = 0 (open: true-shape volume)")
+    ax.set_ylabel("phi_core, Bo = 0 (sphere union; open: S-3's true volume)")
     ax.set_title("monosized pours of the response's scene", fontsize=9)
     ax.legend(fontsize=6)
     ax = axs[1]
