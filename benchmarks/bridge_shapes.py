@@ -49,9 +49,10 @@ SHAPES = {"S-3": ("ellipsoid:1.25:1:1", 8), "S-2": ("polyhedron", 16), "S-1": ("
 
 #: the pours, in the order run: (class, friction, rolling resistance, clump spheres; None: the
 #: class's own from SHAPES). S-2 at 30 spheres checks how S-2's packing moves with the template's
-#: fidelity; S-2's friction is not scanned (a 16-sphere pour takes 25 min on one core here).
+#: fidelity; S-2's friction scan came last (a 16-sphere pour takes 18-25 min on one core here).
 DESIGN = [("S-3", 0.35, 0.0, None), ("S-2", 0.35, 0.0, None), ("S-1", 0.35, 0.0, None), ("S-3", 0.35, 0.1, None),
-          ("S-2", 0.35, 0.0, 30), ("S-3", 0.15, 0.0, None), ("S-3", 0.6, 0.0, None), ("S-2", 0.35, 0.1, None)]
+          ("S-2", 0.35, 0.0, 30), ("S-3", 0.15, 0.0, None), ("S-3", 0.6, 0.0, None), ("S-2", 0.35, 0.1, None),
+          ("S-2", 0.15, 0.0, None), ("S-2", 0.6, 0.0, None)]
 
 
 def key(cls: str, mu: float, roll: float, n: int | None = None) -> str:
@@ -186,10 +187,11 @@ def report() -> int:
         print(f"  {name:58s} LOO {res['loo_rmse']:.4f} ({errs}); top {', '.join(res['top'])}; "
               f"log10 gamma {res['log10_gamma']:+.2f}")
 
-    print("the shipped bridge calibrated with S-3's and S-2's residual packings scaled by their shape factors")
-    print("(sphere-union packings; S-2's friction not scanned, its factor at 0.35 used at every friction):")
-    case("shipped (spheres, rolling 0.1)", None, None)
     f3, f2 = _factor(rows, sph, "S-3", 0.0), _factor(rows, sph, "S-2", 0.0)
+    print("the shipped bridge calibrated with S-3's and S-2's residual packings scaled by their shape factors")
+    print("(sphere-union packings; each factor interpolated linearly in friction between its pours, constant "
+          "beyond; a factor of one pour used at every friction):")
+    case("shipped (spheres, rolling 0.1)", None, None)
     if f3 is not None or f2 is not None:
         case("shapes in place of the rolling resistance", f3, f2)
     if f3 is not None and f2 is not None:
