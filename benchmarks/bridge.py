@@ -401,7 +401,7 @@ def scaled_calibration(resp, interaction, K: float, k_beta=None, factors=(1.0, 1
 
     cal = BridgeCalibration(resp, K=K, interaction=interaction)
     g = _scaled_grid_class()(resp, cal.classes, K, cal.n_bins, cal.span, interaction)
-    g.k_beta, g.factors = k_beta, factors if callable(factors) else np.asarray(factors, float)
+    g.k_beta, g.factors = k_beta, factors
     return _calibrated_on_grid(cal, g)
 
 

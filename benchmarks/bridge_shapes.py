@@ -30,7 +30,6 @@ adds only what is missing). Report: ``benchmarks/results/bridge_shapes.json`` an
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -84,31 +83,28 @@ def pour(cls: str, mu: float, roll: float, n_spheres: int | None = None, threads
             "fidelity": "campaign", "version": code_version(), "status": "ok"}
 
 
+def _log():
+    """The pours' run log: the calibration's crash-safe JSONL log (a torn last line is cut off
+    before the next append), keyed by :func:`key`."""
+    from meltcast.campaign.calibrate import RunLog
+
+    return RunLog(ROWS)
+
+
 def _rows() -> dict:
-    out = {}
-    if ROWS.exists():
-        for line in ROWS.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except ValueError:  # a torn last line
-                continue
-            out[row["key"]] = row
-    return out
+    return {r["key"]: r for r in _log().rows()}
 
 
 def run(workers: int, only=None) -> int:
     from meltcast.campaign.executor import drive, get_executor
 
-    done = _rows()
+    log = _log()
+    done = log.done()
     todo = [t for t in DESIGN if key(*t) not in done and (not only or key(*t) in only)]
     print(f"{len(todo)} pours to run, {len(done)} done")
-    RES.mkdir(parents=True, exist_ok=True)
 
     def append(row):
-        with open(ROWS, "a") as f:
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        log.append(row)
         print(f"{row['key']}: phi_core {row.get('phi_core', float('nan')):.4f} ({row.get('status')}, "
               f"{row.get('wall_s', 0):.0f} s)", flush=True)
 
