@@ -247,6 +247,10 @@ if __name__ == "__main__":
     r.add_argument("--only", default="")
     sub.add_parser("report")
     a = ap.parse_args()
-    if a.what == "run":
-        sys.exit(run(a.workers, set(filter(None, a.only.split(",")))))
-    sys.exit(report())
+    from meltcast.errors import MeltcastError
+
+    try:
+        sys.exit(run(a.workers, set(filter(None, a.only.split(",")))) if a.what == "run" else report())
+    except MeltcastError as exc:  # a bad --workers, a foreign or damaged rows file: one line
+        print(f"bridge_shapes.py: error: {exc}", file=sys.stderr)
+        sys.exit(2)
