@@ -198,6 +198,28 @@ def test_shipped_bridge_loads_and_ranks_with_std():
     assert m.meta_.get("n_runs", 0) >= 15  # the provenance of the shipped calibration
 
 
+def test_joint_predictive_moments_and_draws():
+    """predict_cov's diagonal is predict's std; the seeded draws have its mean and covariance;
+    a new measurement adds the noise on the diagonal only; at a measured blend the draws of the
+    model (no noise) stay within a few noise stds of the measurement."""
+    m = load_bridge()
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    mu, sd = m.predict(X, return_std=True)
+    mc, C = m.predict_cov(X)
+    np.testing.assert_allclose(mc, mu, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.sqrt(np.diag(C)), sd, rtol=1e-9)
+    assert np.all(np.linalg.eigvalsh(C) > -1e-12)
+    _, Cm = m.predict_cov(X, measurement=True)
+    np.testing.assert_allclose(Cm - C, m.prior.noise_std**2 * np.eye(len(X)), atol=1e-15)
+    S = m.sample(X, 40000, seed=3)
+    assert S.shape == (40000, len(X))
+    np.testing.assert_allclose(S.mean(axis=0), mu, atol=4 * sd.max() / math.sqrt(40000) * 3)
+    np.testing.assert_allclose(np.cov(S.T), C, atol=0.05 * sd.max() ** 2 * 3)
+    np.testing.assert_array_equal(S, m.sample(X, 40000, seed=3))
+    i5 = [b.name for b in Blend.references()].index("G-5")
+    assert abs(S[:, i5].mean() - 0.8293) < 3 * m.prior.noise_std
+
+
 def test_refit_keeps_every_setting_and_leaves_the_original_alone():
     # the kriging believer of `suggest` refits the user's calibration: on the same measurements
     # it must be the same model (it once fell back to de Larrard's interaction functions)

@@ -424,6 +424,47 @@ class BridgeCalibration(PhiModel):
         total = var + (mean**2) @ w - m**2
         return m, np.sqrt(np.maximum(total, 0.0))
 
+    def _joint(self, X, measurement: bool) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean (n, q), cov (n, n))``: each carried grid point's corrected mean at ``X`` and the
+        discrepancy GP's conditional covariance, which is the same at every grid point (it does
+        not depend on the parameters); ``measurement`` adds the noise of a new measurement."""
+        if not hasattr(self, "w_"):
+            raise MeltcastError("the DEM bridge is not calibrated (fit it to measurements first)")
+        X = self._check_X(X)
+        p = self._p
+        mean, _ = self._predict_grid(X, self.keep_, self.X_, self.alpha_)
+        k = p.bias_std**2 + p.gp_std**2 * _matern52(X, self.X_, p.length_scale)
+        gp = p.bias_std**2 + p.gp_std**2 * _matern52(X, X, p.length_scale) - k @ np.linalg.solve(self._cov(self.X_), k.T)
+        gp = 0.5 * (gp + gp.T)
+        if measurement:
+            gp = gp + p.noise_std**2 * np.eye(X.shape[0])
+        return mean, gp
+
+    def predict_cov(self, X, measurement: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Mean ``(n,)`` and joint covariance ``(n, n)`` of Phi_m at the blends ``X`` (mass
+        fractions): the posterior mixture's exact first two moments, the discrepancy's
+        conditional covariance plus the spread of the grid points' means
+        (``predict(X, return_std=True)``'s std is the square root of its diagonal).
+        ``measurement``: of a new tapped measurement at each blend (plus the prior's
+        ``noise_std``, independent between blends)."""
+        mean, gp = self._joint(X, measurement)
+        w = self.keep_w_
+        m = mean @ w
+        dev = mean - m[:, None]
+        return m, gp + (dev * w) @ dev.T
+
+    def sample(self, X, n: int, seed: int = 0, measurement: bool = False) -> np.ndarray:
+        """``n`` joint draws ``(n, len(X))`` of Phi_m at the blends ``X`` from the posterior
+        predictive: a carried grid point drawn by its weight, then the discrepancy's conditional
+        Gaussian around its mean (``measurement``: plus independent measurement noise). Seeded."""
+        mean, gp = self._joint(X, measurement)
+        vals, vecs = np.linalg.eigh(gp)  # a square root that tolerates a singular covariance
+        root = vecs * np.sqrt(np.clip(vals, 0.0, None))
+        rng = np.random.default_rng(seed)
+        w = self.keep_w_
+        pick = rng.choice(w.size, size=int(n), p=w / w.sum())
+        return mean[:, pick].T + rng.standard_normal((int(n), mean.shape[0])) @ root.T
+
     # -- reports -----------------------------------------------------------------------------
     def posterior_summary(self) -> dict:
         """Mean, std and correlation of ``log10 gamma`` and ``mu``; the MAP point."""
