@@ -83,6 +83,20 @@ def _measured() -> tuple[np.ndarray, np.ndarray]:
     return np.array([Blend.parse(n).mass_fractions for n in MEASURED]), np.array(list(MEASURED.values()))
 
 
+def shipped_reading(label: str = "log10"):
+    """The shipped bridge under one reading of the classes' spreads. ``surrogate/hmx_dem.json``
+    averages the log10 and ln readings (:class:`meltcast.models.bridge.BridgeMixture`); the
+    checks in this script study the bridge one reading at a time, the log10 one unless said."""
+    from meltcast.models.bridge import BridgeMixture, load_bridge
+
+    b = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    if isinstance(b, BridgeMixture):
+        return b.components[b.labels.index(label)]
+    if label != "log10":
+        raise RuntimeError(f"the shipped bridge holds one reading; {label!r} is not in it")
+    return b
+
+
 def binary(xc: float, n_coarse: int, ratio: float, t_max: float, E: float, seed: int,
            bond: float | None = None, rolling: float | None = None, lateral_mm: float = 4.0,
            taps: int = 0, checkpoint: Path | None = None) -> dict:
@@ -307,9 +321,9 @@ def ceiling() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
+    from meltcast.models.bridge import BridgeCalibration, BridgeGrid
 
-    b = load_bridge()
+    b = shipped_reading()
     X = np.array([[0.4, 0.5, 0.1], [0.5, 0.3, 0.2], [0.6, 0.1, 0.3]])
     V = b._mass_to_volume(X)
     y = np.array([MEASURED["G-1"], MEASURED["G-5"], MEASURED["G-9"]])
@@ -441,10 +455,10 @@ def sensitivity() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
+    from meltcast.models.bridge import BridgeCalibration, BridgeGrid
     from meltcast.models.interaction import BinaryInteraction, fit_binary_interaction, load_interaction
 
-    shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    shipped = shipped_reading()
     resp, K = shipped.response, shipped.K
     inter = load_interaction("shipped")
     rows, mono0 = _binary_rows()
@@ -732,11 +746,11 @@ def binaries(ship: bool = False, markdown: bool = False) -> int:
 
     from meltcast._version import code_version
     from meltcast.materials import Blend
-    from meltcast.models.bridge import BridgeCalibration, BridgeGrid, load_bridge
+    from meltcast.models.bridge import BridgeCalibration, BridgeGrid
     from meltcast.models.interaction import BinaryInteraction, fit_binary_interaction
     from meltcast.paths import save_json
 
-    b = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    b = shipped_reading()
     resp, K = b.response, b.K
     rows, mono0 = _binary_rows()
     plain = [r for r in rows if not r.get("bond")]
@@ -1030,11 +1044,11 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     from meltcast.campaign.runs import reduced_classes
     from meltcast.errors import MeltcastError
     from meltcast.materials import HMX_CLASSES
-    from meltcast.models.bridge import BridgeGrid, bond_number, load_bridge
+    from meltcast.models.bridge import BridgeGrid, bond_number
     from meltcast.models.cpm import cpm_packing_density
     from meltcast.models.interaction import BinaryInteraction, load_interaction
 
-    shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    shipped = shipped_reading()
     inter = load_interaction(interaction)
     if B0 is not None:
         inter = BinaryInteraction(inter.r1, inter.n, B0)
@@ -1286,14 +1300,12 @@ def transfer_check(table: list[dict], cohesive: list[dict], n_boot: int = 1000, 
     ``gp_std`` choice, as the shipped calibration). The seeds' scatter is carried by a bootstrap
     (each blend's seeds resampled with replacement; ``n_boot`` draws, seeded): the 16-84 %
     range of the LOO RMS. Writes ``bridge_transfer.json`` and ``docs/figures/dem_bridge_transfer.png``."""
-    from meltcast.models.bridge import load_bridge
-
     pred = {r["fidelity"]: np.array(r["shipped"]) for r in cohesive}
     todo = [r for r in table if r["fidelity"] in pred]
     if not todo:
         return []
     Xm, ym = _measured()
-    shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    shipped = shipped_reading()
 
     def loo(shift):
         out = shipped.refit(Xm, ym - shift).loo()
@@ -1513,9 +1525,9 @@ def spread_base() -> int:
     import matplotlib.pyplot as plt
 
     from meltcast.materials import Blend
-    from meltcast.models.bridge import GP_STDS, BridgeCalibration, load_bridge
+    from meltcast.models.bridge import GP_STDS, BridgeCalibration
 
-    shipped = load_bridge()
+    shipped = shipped_reading()
     Xm, ym = _measured()
     refs = Blend.references()
     XR = np.array([r.mass_fractions for r in refs])

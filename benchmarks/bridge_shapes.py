@@ -154,15 +154,14 @@ def report() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from bridge import MEASURED, scaled_calibration
-    from meltcast.models.bridge import load_bridge
+    from bridge import MEASURED, scaled_calibration, shipped_reading
     from meltcast.models.interaction import load_interaction
 
     rows = {k: r for k, r in _rows().items() if r.get("status") == "ok"}
     if not rows:
         raise SystemExit("bridge_shapes.py: no pours yet (run `python benchmarks/bridge_shapes.py run` first)")
     sph = _spheres_rolling()
-    shipped = load_bridge(ROOT / "surrogate" / "hmx_dem.json")
+    shipped = shipped_reading()
     inter = load_interaction("shipped")
     out = {"measured": MEASURED, "spheres_rolling_0.1": sph, "pours": list(rows.values()), "cases": []}
     print("pours (Bo 0, the response's scene; phi_core of the sphere union, true shape in brackets):")

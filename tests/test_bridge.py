@@ -220,6 +220,73 @@ def test_joint_predictive_moments_and_draws():
     assert abs(S[:, i5].mean() - 0.8293) < 3 * m.prior.noise_std
 
 
+def test_shipped_default_averages_the_readings_of_the_spreads_by_evidence():
+    """The shipped bridge is the log10 and ln readings averaged at prior odds 3:1, weighted by
+    each one's evidence; its mean and std are the mixture's; its leave-one-out refits the
+    weights on the other blends; saving and loading keeps it."""
+    from meltcast.models.bridge import BridgeMixture
+
+    m = load_bridge()
+    assert isinstance(m, BridgeMixture) and m.labels == ["log10", "ln"]
+    np.testing.assert_allclose(m.prior_w, [0.75, 0.25])
+    assert [c.log_base for c in m.components[1].classes] == [math.e] * 3
+    assert m.classes == HMX_CLASSES  # the materials' own reading first
+    z = np.array([c.log_evidence() for c in m.components])
+    w = m.prior_w * np.exp(z - z.max())
+    np.testing.assert_allclose(m.weights_, w / w.sum(), rtol=1e-12)
+    assert 0.05 < m.weights_[1] < 0.95  # both readings carry weight
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    (m0, s0), (m1, s1) = (c.predict(X, return_std=True) for c in m.components)
+    mu, sd = m.predict(X, return_std=True)
+    w0, w1 = m.weights_
+    np.testing.assert_allclose(mu, w0 * m0 + w1 * m1, atol=1e-14)
+    np.testing.assert_allclose(sd**2, w0 * (s0**2 + m0**2) + w1 * (s1**2 + m1**2) - mu**2, atol=1e-12)
+    mc, C = m.predict_cov(X)
+    np.testing.assert_allclose(np.sqrt(np.diag(C)), sd, rtol=1e-9)
+    # leave-one-out: G-9 predicted from G-1 and G-5, both readings and the weights refitted on them
+    loo = m.loo()["loo"][2]
+    subs = [c.refit(m.X_[:2], m.y_[:2]) for c in m.components]
+    zs = np.array([c.log_evidence() for c in subs])
+    ws = m.prior_w * np.exp(zs - zs.max())
+    ws /= ws.sum()
+    assert loo["predicted"] == pytest.approx(sum(wk * c.predict(m.X_[2:])[0] for wk, c in zip(ws, subs)), abs=1e-12)
+    assert not np.allclose(ws, m.weights_)  # the weights moved with the data
+
+
+def test_mixture_save_load_and_bad_priors(tmp_path):
+    from meltcast.models.bridge import BridgeMixture
+
+    m = load_bridge()
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    p = m.save(tmp_path / "mix.json")
+    again = load_bridge(p)
+    assert isinstance(again, BridgeMixture)
+    np.testing.assert_allclose(again.predict(X), m.predict(X), atol=1e-14)
+    with pytest.raises(MeltcastError, match="must be > 0"):
+        BridgeMixture(m.components, [1.0, 0.0], m.labels)
+    with pytest.raises(MeltcastError, match="one prior weight"):
+        BridgeMixture(m.components, [1.0], m.labels)
+
+
+def test_calibrate_ln_prior_zero_is_the_single_reading(tmp_path, capsys):
+    from meltcast.cli import main
+    from meltcast.resources import shipped_path
+
+    m = str(shipped_path("hmx_measured.csv"))
+    assert main(["calibrate", "--measured", m, "--runs", "shipped", "--ln-prior", "0", "--json",
+                 "-o", str(tmp_path / "one.json")]) == 0
+    res = json.loads(capsys.readouterr().out)
+    one = load_bridge(tmp_path / "one.json")
+    assert isinstance(one, BridgeCalibration) and res["readings"] is None
+    shipped = load_bridge()
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    np.testing.assert_allclose(one.predict(X), shipped.components[0].predict(X), atol=1e-14)
+    for bad in ("1", "-0.1", "nan"):
+        assert main(["calibrate", "--measured", m, "--runs", "shipped", "--ln-prior", bad]) == 2
+        err = capsys.readouterr().err
+        assert "--ln-prior" in err and "[0, 1)" in err and err.count("\n") == 1
+
+
 def test_refit_keeps_every_setting_and_leaves_the_original_alone():
     # the kriging believer of `suggest` refits the user's calibration: on the same measurements
     # it must be the same model (it once fell back to de Larrard's interaction functions)
@@ -312,6 +379,8 @@ def test_calibrate_on_the_shipped_runs_reproduces_the_shipped_bridge(capsys):
     assert res["params"]["log10_surface_energy"] == pytest.approx(
         shipped["posterior"]["params"]["log10_surface_energy"], abs=1e-9)
     assert res["loo_rmse"] == pytest.approx(shipped["loo"]["loo_rmse"], abs=1e-9)
-    assert res["gp_std"] == shipped["gp_std"]  # the discrepancy amplitude fit chose, as shipped
+    # the discrepancy amplitude each reading's fit chose, as shipped; the readings' weights too
+    assert res["gp_std"] == {k: c["gp_std"] for k, c in zip(shipped["labels"], shipped["components"])}
+    assert res["readings"] == pytest.approx(dict(zip(shipped["labels"], shipped["weights"])), abs=1e-12)
     assert main(["calibrate", "--measured", m, "--runs", "shipped", "--fidelity", "smoke"]) == 2
     assert "read-only" in capsys.readouterr().err

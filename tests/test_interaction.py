@@ -96,7 +96,7 @@ def test_a_bridge_saved_with_an_interaction_loads_it_and_an_older_file_loads_de_
     from meltcast.materials import Blend
     from meltcast.models.bridge import BridgeCalibration, load_bridge
 
-    b = load_bridge()
+    b = load_bridge().components[0]  # a plain bridge file (the shipped one averages two readings of it)
     X = np.array([r.mass_fractions for r in Blend.references()])
     p = tmp_path / "b.json"
     b.save(p)

@@ -158,10 +158,32 @@ def _run_campaign(a) -> int:
     return 1 if out["failed"] and not out["ok"] else 0
 
 
+#: Prior probability of the ln reading of the study's HMX spreads (``calibrate --ln-prior``): odds
+#: of 3:1 for log10, because the paper's mu values read as log10 come near its d50 values and
+#: read as ln are 10-45 times off (docs/validation.md, "The base of the spreads, weighed").
+HMX_LN_PRIOR = 0.25
+
+
+def _readings(classes) -> dict:
+    """The classes under each reading of their lognormal spreads, the given one first:
+    ``{"log10": ..., "ln": ...}`` in that order or the other."""
+    base = classes[0].log_base
+    if any(abs(c.log_base - base) > 1e-12 for c in classes):
+        raise MeltcastError("--ln-prior averages two readings of the spreads; the classes are read in "
+                            f"different bases ({', '.join(f'{c.name} {c.log_base:g}' for c in classes)})")
+    if base == 10.0:
+        order = (("log10", 10.0), ("ln", math.e))
+    elif abs(base - math.e) < 1e-12:
+        order = (("ln", base), ("log10", 10.0))
+    else:
+        raise MeltcastError(f"--ln-prior averages the log10 and ln readings; the classes are read in base {base:g}")
+    return {k: tuple(c if b == base else c.with_(log_base=b) for c in classes) for k, b in order}
+
+
 def _run_calibrate(a) -> int:
     from meltcast.campaign.calibrate import CAL_FIDELITIES, RunLog, run_mono_design, training_rows
     from meltcast.campaign.executor import get_executor
-    from meltcast.models.bridge import BridgeCalibration, MonoResponse
+    from meltcast.models.bridge import BridgeCalibration, BridgeMixture, MonoResponse
     from meltcast.models.calibration import load_measured_csv
     from meltcast.paths import writable_file
 
@@ -179,6 +201,10 @@ def _run_calibrate(a) -> int:
     interaction = load_interaction(a.interaction)  # so is the interaction file
     if y.size < 2:
         raise MeltcastError(f"{a.measured}: {y.size} measured blend; calibration with leave-one-out needs >= 2")
+    p_ln = (HMX_LN_PRIOR if mat.is_default else 0.0) if a.ln_prior is None else a.ln_prior
+    if not (math.isfinite(p_ln) and 0.0 <= p_ln < 1.0):
+        raise MeltcastError(f"--ln-prior {a.ln_prior!r} must be a probability in [0, 1): the prior weight of the "
+                            f"ln reading (0: the materials' own reading alone)")
     if a.output:
         writable_file(a.output, "--output")
     from meltcast.resources import shipped_path
@@ -203,8 +229,18 @@ def _run_calibrate(a) -> int:
     from meltcast._version import code_version
 
     # the DEM response is dimensionless (Bond number x friction): any materials' classes use it
-    model = BridgeCalibration(MonoResponse(rows), K=a.compaction_index, classes=mat.classes,
-                              interaction=interaction).fit(X, y, source=str(a.measured))
+    response = MonoResponse(rows)
+
+    def bridge(classes):
+        return BridgeCalibration(response, K=a.compaction_index, classes=classes, interaction=interaction)
+
+    if p_ln > 0.0:
+        readings = _readings(mat.classes)
+        prior = [p_ln if label == "ln" else 1.0 - p_ln for label in readings]
+        model = BridgeMixture([bridge(c) for c in readings.values()], prior, list(readings))
+    else:
+        model = bridge(mat.classes)
+    model.fit(X, y, source=str(a.measured))
     post = model.posterior_summary()
     loo = model.loo()
     model.meta_.update(runs=str(log.path), dem_design=fid.as_dict(), n_runs=len(rows), version=code_version(),
@@ -221,7 +257,7 @@ def _run_calibrate(a) -> int:
               else (np.zeros(0), np.zeros(0)))
     out = {"params": post["params"], "std": post["std"], "correlation": post["correlation"], "map": post["map"],
            "loo_rmse": loo["loo_rmse"], "loo": loo["loo"], "log_evidence": model.log_evidence(),
-           "gp_std": model.gp_std_, "K": model.K,
+           "gp_std": model.gp_std_, "K": model.K, "readings": post.get("readings"),
            "interaction": {**interaction.describe(), "source": interaction.meta.get("path", "de Larrard")}, "runs": {**counts, "log": str(log.path),
            "used": len(rows)}, "reference_blends": {b.name: {"phi_m": float(m), "std": float(s)}
                                                    for b, m, s in zip(refs, pm, ps)},
@@ -239,8 +275,14 @@ def _run_calibrate(a) -> int:
                                   f"DEM-fitted: ratio exponent 1 + ((r - 1) / {it['r1']:g})^{it['n']:g}, cohesive "
                                   f"loosening B0 {format(it['B0'], '.3g') if it['B0'] is not None else 'none'} "
                                   f"({interaction.meta.get('path', '')})"))
-    print(f"  log evidence    {out['log_evidence']:.3f} (discrepancy std {model.gp_std_:g}; compare materials "
-          f"readings or K by its difference)")
+    if isinstance(model, BridgeMixture):
+        print("  readings        " + ", ".join(f"{k} {w:.2f} (prior {p:.2f}, discrepancy std {model.gp_std_[k]:g})"
+                                             for k, w, p in zip(model.labels, model.weights_, model.prior_w))
+              + ": the size spreads' base, averaged by evidence")
+        print(f"  log evidence    {out['log_evidence']:.3f} (of the average)")
+    else:
+        print(f"  log evidence    {out['log_evidence']:.3f} (discrepancy std {model.gp_std_:g}; compare materials "
+              f"readings or K by its difference)")
     print(f"  leave-one-out RMS error {loo['loo_rmse']:.4f}:")
     for r in loo["loo"]:
         print(f"    {':'.join(f'{100 * v:.0f}' for v in r['blend']):>9}  measured {r['measured']:.4f}  "
@@ -313,6 +355,11 @@ def register(sub) -> dict:
                     help="the CPM's binary interaction functions: 'shipped' (default: fitted to binary DEM pours at "
                          "true size ratios, surrogate/hmx_interaction.json), 'cpm' (de Larrard's), or a file "
                          "written by benchmarks/bridge.py binaries --ship")
+    pc.add_argument("--ln-prior", type=float, default=None, metavar="P",
+                    help="average the bridge over both readings of the classes' lognormal spreads (log10 and ln) "
+                         "by their evidence, P the prior probability of ln; 0: the materials' own reading alone "
+                         "(default for a materials file; the study's HMX classes, whose base the paper leaves "
+                         f"open, average at P = {HMX_LN_PRIOR:g}, as shipped)")
     pc.add_argument("-o", "--output", default=None, metavar="FILE.json", help="save the calibrated bridge")
     pc.add_argument("--workers", type=int, default=None, help="parallel DEM runs (default: all cores)")
     pc.add_argument("--scheduler", default=None, help="executor: local (default), local-dask or tcp://HOST:PORT")

@@ -66,10 +66,11 @@ from meltcast.models.cpm import CompactionIndex, cpm_packing_density_many
 from meltcast.models.interaction import BinaryInteraction
 
 __all__ = ["bond_number", "MonoResponse", "BridgeModel", "DiscrepancyPrior", "BridgeCalibration",
-           "load_bridge", "FORMAT"]
+           "BridgeMixture", "load_bridge", "FORMAT", "MIXTURE_FORMAT"]
 
 G = 9.81
 FORMAT = "meltcast-dem-bridge/1"
+MIXTURE_FORMAT = "meltcast-dem-bridge-mixture/1"
 
 
 def bond_number(d_um, surface_energy: float, density: float) -> np.ndarray:
@@ -312,6 +313,21 @@ def _matern52(A: np.ndarray, B: np.ndarray, ell: float) -> np.ndarray:
     return (1.0 + math.sqrt(5) * r + 5.0 / 3.0 * r * r) * np.exp(-math.sqrt(5) * r)
 
 
+def _grid_summary(lg: np.ndarray, mu: np.ndarray, w: np.ndarray) -> dict:
+    """Mean, std and correlation of ``log10 gamma`` and ``mu`` under grid weights ``w``; the MAP
+    point; the effective number of grid points."""
+    m1, m2 = float(w @ lg), float(w @ mu)
+    s1 = math.sqrt(max(float(w @ (lg - m1) ** 2), 0.0))
+    s2 = math.sqrt(max(float(w @ (mu - m2) ** 2), 0.0))
+    c = float(w @ ((lg - m1) * (mu - m2))) / (s1 * s2) if s1 > 0 and s2 > 0 else 0.0
+    j = int(np.argmax(w))
+    return {"params": {"log10_surface_energy": m1, "surface_energy": 10.0**m1, "friction": m2},
+            "std": {"log10_surface_energy": s1, "friction": s2},
+            "correlation": c,
+            "map": {"log10_surface_energy": float(lg[j]), "friction": float(mu[j])},
+            "effective_points": float(1.0 / (w @ w))}
+
+
 class BridgeCalibration(PhiModel):
     """The calibrated bridge (module docstring): posterior over ``(log10 gamma, mu)`` on a grid,
     predictions as the posterior mixture of the discrepancy-corrected CPM. A :class:`PhiModel`
@@ -468,17 +484,7 @@ class BridgeCalibration(PhiModel):
     # -- reports -----------------------------------------------------------------------------
     def posterior_summary(self) -> dict:
         """Mean, std and correlation of ``log10 gamma`` and ``mu``; the MAP point."""
-        w = self.w_
-        m1, m2 = float(w @ self.lg), float(w @ self.mu)
-        s1 = math.sqrt(max(float(w @ (self.lg - m1) ** 2), 0.0))
-        s2 = math.sqrt(max(float(w @ (self.mu - m2) ** 2), 0.0))
-        c = float(w @ ((self.lg - m1) * (self.mu - m2))) / (s1 * s2) if s1 > 0 and s2 > 0 else 0.0
-        j = int(np.argmax(w))
-        return {"params": {"log10_surface_energy": m1, "surface_energy": 10.0**m1, "friction": m2},
-                "std": {"log10_surface_energy": s1, "friction": s2},
-                "correlation": c,
-                "map": {"log10_surface_energy": float(self.lg[j]), "friction": float(self.mu[j])},
-                "effective_points": float(1.0 / (w @ w))}
+        return _grid_summary(self.lg, self.mu, self.w_)
 
     def log_evidence(self) -> float:
         """Natural log of the marginal likelihood ``p(y | model)`` of the fitted measurements:
@@ -563,10 +569,158 @@ class BridgeCalibration(PhiModel):
         return m
 
 
+class BridgeMixture(PhiModel):
+    """The calibrated bridge averaged over readings of the classes' size spreads.
+
+    science.md leaves open the base of the paper's lognormal sigma (log10 makes S-1 span about
+    two decades, ln about one), and the bridge's prediction of S-1-rich blends hangs on it. This
+    is Bayesian model averaging over the readings (Hoeting, Madigan, Raftery & Volinsky, Stat.
+    Sci. 14 (1999) 382): one :class:`BridgeCalibration` per reading, each fitted to the same
+    measurements, weighted by ``prior_k Z_k`` (``Z_k`` its marginal likelihood,
+    :meth:`BridgeCalibration.log_evidence`). A prediction is the weighted mixture (mean, and std
+    by the law of total variance), so the doubt about the reading is in every ``+-``. The first
+    component is the materials' own reading (its classes are this model's ``classes``). The
+    shipped default averages log10 and ln at prior odds 3:1 for log10 (the paper's mu values
+    read as log10 come near its d50 values, read as ln they are 10-45 times off; the odds are a
+    judgement, stated in the file), docs/validation.md "The base of the spreads, weighed".
+    """
+
+    name = "dem"
+
+    def __init__(self, components: Sequence[BridgeCalibration], prior: Sequence[float], labels: Sequence[str]):
+        if not (len(components) == len(prior) == len(labels) >= 1):
+            raise MeltcastError("a bridge mixture needs one prior weight and one label per component")
+        p = np.asarray(prior, float)
+        if not (np.all(np.isfinite(p)) and np.all(p > 0)):
+            raise MeltcastError(f"the prior weights of a bridge mixture must be > 0, got {list(prior)}")
+        self.components, self.labels = list(components), [str(v) for v in labels]
+        self.prior_w = p / p.sum()
+        self.classes = self.components[0].classes
+        self.K, self.prior, self.interaction = self.components[0].K, self.components[0].prior, self.components[0].interaction
+        self.meta_: dict = {}
+
+    @staticmethod
+    def _weights(logz, prior_w) -> np.ndarray:
+        a = np.log(prior_w) + np.asarray(logz, float)
+        w = np.exp(a - a.max())
+        return w / w.sum()
+
+    def fit(self, X, y, source: str = "") -> "BridgeMixture":
+        """Fit every reading to the measured ``y`` at mass fractions ``X``; weights by evidence."""
+        for c in self.components:
+            c.fit(X, y, source=source)
+        c0 = self.components[0]
+        self.X_, self.y_, self.source_ = c0.X_, c0.y_, c0.source_
+        self.weights_ = self._weights([c.log_evidence() for c in self.components], self.prior_w)
+        return self
+
+    def refit(self, X, y, source: str = "") -> "BridgeMixture":
+        """A new mixture with every setting of this one fitted to ``X``, ``y`` (this one unchanged)."""
+        new = copy.copy(self)
+        new.components = [copy.copy(c) for c in self.components]
+        for c in new.components:
+            c.meta_ = {}
+        new.meta_ = {}
+        return new.fit(X, y, source=source)
+
+    @property
+    def gp_std_(self) -> dict:
+        """Each reading's discrepancy amplitude in use, by label."""
+        return {k: c.gp_std_ for k, c in zip(self.labels, self.components)}
+
+    def predict(self, X, return_std: bool = False):
+        if not hasattr(self, "weights_"):
+            raise MeltcastError("the DEM bridge is not calibrated (fit it to measurements first)")
+        parts = [c.predict(X, return_std=True) for c in self.components]
+        w = self.weights_
+        m = sum(wk * pk[0] for wk, pk in zip(w, parts))
+        if not return_std:
+            return m
+        v = sum(wk * (pk[1] ** 2 + pk[0] ** 2) for wk, pk in zip(w, parts)) - m**2
+        return m, np.sqrt(np.maximum(v, 0.0))
+
+    def predict_cov(self, X, measurement: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and joint covariance of the mixture (:meth:`BridgeCalibration.predict_cov`)."""
+        parts = [c.predict_cov(X, measurement) for c in self.components]
+        w = self.weights_
+        m = sum(wk * pk[0] for wk, pk in zip(w, parts))
+        cov = sum(wk * (pk[1] + np.outer(pk[0] - m, pk[0] - m)) for wk, pk in zip(w, parts))
+        return m, cov
+
+    def sample(self, X, n: int, seed: int = 0, measurement: bool = False) -> np.ndarray:
+        """``n`` joint draws (a reading drawn by its weight, then its own draw). Seeded."""
+        rng = np.random.default_rng(seed)
+        which = rng.choice(len(self.components), size=int(n), p=self.weights_)
+        out = None
+        for k, c in enumerate(self.components):
+            d = c.sample(X, int(n), seed=int(rng.integers(2**31)), measurement=measurement)
+            out = d if out is None else np.where((which == k)[:, None], d, out)
+        return out
+
+    def log_evidence(self) -> float:
+        """Natural log of the prior-weighted marginal likelihood of the fitted measurements."""
+        z = np.array([c.log_evidence() for c in self.components])
+        top = float(z.max())
+        return top + math.log(float(self.prior_w @ np.exp(z - top)))
+
+    def posterior_summary(self) -> dict:
+        """The parameters' posterior pooled over the readings (their grids are the same prior
+        grid): mean, std, correlation, MAP; plus each reading's weight."""
+        c0 = self.components[0]
+        pooled = sum(wk * c.w_ for wk, c in zip(self.weights_, self.components))
+        return {**_grid_summary(c0.lg, c0.mu, pooled), "readings": dict(zip(self.labels, map(float, self.weights_)))}
+
+    def loo(self) -> dict:
+        """Each measured blend predicted from the others: every reading refitted on them, and
+        the weights too (their evidence on the others)."""
+        n = self.y_.size
+        if n < 2:
+            raise DataError("leave-one-out needs at least 2 measured blends")
+        out = []
+        for i in range(n):
+            tr = np.arange(n) != i
+            sub = self.refit(self.X_[tr], self.y_[tr])
+            m, sd = sub.predict(self.X_[i : i + 1], return_std=True)
+            out.append({"blend": self.X_[i].tolist(), "measured": float(self.y_[i]), "predicted": float(m[0]),
+                        "std": float(sd[0]), "error": float(m[0]) - float(self.y_[i]),
+                        "weights": dict(zip(self.labels, map(float, sub.weights_)))})
+        return {"loo_rmse": math.sqrt(sum(r["error"] ** 2 for r in out) / n), "loo": out}
+
+    def describe(self) -> dict:
+        d = {"name": self.name, "averaged_over": "readings of the size spreads",
+             "readings": {k: {"prior": float(p), "weight": float(w)}
+                          for k, p, w in zip(self.labels, self.prior_w, getattr(self, "weights_", self.prior_w))},
+             "components": [c.describe() for c in self.components]}
+        d.update(self.meta_)
+        return d
+
+    def to_dict(self) -> dict:
+        return {"format": MIXTURE_FORMAT, "labels": self.labels, "prior": self.prior_w.tolist(),
+                "weights": self.weights_.tolist(), "components": [c.to_dict() for c in self.components],
+                "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
+                "meta": self.meta_}
+
+    def save(self, path: str | Path) -> Path:
+        return save_json(path, self.to_dict())
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BridgeMixture":
+        if d.get("format") != MIXTURE_FORMAT:
+            raise DataError(f"not a meltcast DEM bridge mixture (format {d.get('format')!r})")
+        comps = [BridgeCalibration.from_dict(c) for c in d["components"]]
+        m = cls(comps, d["prior"], d["labels"])
+        c0 = comps[0]
+        m.X_, m.y_, m.source_ = c0.X_, c0.y_, c0.source_
+        m.weights_ = cls._weights([c.log_evidence() for c in comps], m.prior_w)
+        m.meta_ = dict(d.get("meta", {}))
+        m.materials_fingerprint_ = c0.materials_fingerprint_
+        return m
+
+
 _LOADED: dict = {}
 
 
-def load_bridge(path: str | Path | None = None) -> BridgeCalibration:
+def load_bridge(path: str | Path | None = None) -> "BridgeCalibration | BridgeMixture":
     """The calibrated bridge saved at ``path`` (default: the shipped ``hmx_dem.json``). Loaded
     once per process, path and file version (a file rewritten since is read again)."""
     from meltcast.resources import shipped_path
@@ -583,12 +737,13 @@ def load_bridge(path: str | Path | None = None) -> BridgeCalibration:
     return _LOADED[key]
 
 
-def _read_bridge(path: Path) -> BridgeCalibration:
+def _read_bridge(path: Path) -> "BridgeCalibration | BridgeMixture":
     from meltcast.resources import is_shipped
 
     d = load_json(path, "DEM bridge")
     try:
-        m = BridgeCalibration.from_dict(d)
+        m = (BridgeMixture if isinstance(d, dict) and d.get("format") == MIXTURE_FORMAT
+             else BridgeCalibration).from_dict(d)
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"DEM bridge {path} is malformed: {exc}") from None
     m.meta_["path"] = "shipped:hmx_dem.json" if is_shipped(path) else str(path)

@@ -82,10 +82,10 @@ def expected_improvement(mean, std, f, best: float) -> np.ndarray:
 def calibrated_for_suggest(model, X, y, source: str = ""):
     """The model to suggest with: the DEM bridge refitted to ``(X, y)`` (its posterior becomes
     the user's), a calibrated model as given, any other model calibrated to ``(X, y)``."""
-    from meltcast.models.bridge import BridgeCalibration
+    from meltcast.models.bridge import BridgeCalibration, BridgeMixture
     from meltcast.models.calibration import CalibratedModel
 
-    if isinstance(model, BridgeCalibration):
+    if isinstance(model, (BridgeCalibration, BridgeMixture)):
         return _refit(model, X, y, source)
     if isinstance(model, CalibratedModel):
         return model
@@ -93,10 +93,10 @@ def calibrated_for_suggest(model, X, y, source: str = ""):
 
 
 def _refit(model, X, y, source=""):
-    from meltcast.models.bridge import BridgeCalibration
+    from meltcast.models.bridge import BridgeCalibration, BridgeMixture
     from meltcast.models.calibration import CalibratedModel
 
-    if isinstance(model, BridgeCalibration):
+    if isinstance(model, (BridgeCalibration, BridgeMixture)):
         return model.refit(X, y, source=source)
     if isinstance(model, CalibratedModel):
         return CalibratedModel(model.base, form=model.form, noise=model.noise).fit(X, y, source=source)
