@@ -206,6 +206,31 @@ def report(runs: Path, interaction: str = "shipped") -> int:
     G /= G.sum(axis=1, keepdims=True)
     pg = cal.predict(G)
     out["grid_optimum"] = {"blend": G[int(np.argmax(pg))].round(3).tolist(), "phi_m": float(pg.max())}
+    # the shipped default: this reading and the ln reading averaged by evidence, prior odds 3:1
+    from meltcast.cli.data import HMX_LN_PRIOR
+    from meltcast.models.bridge import BridgeMixture
+
+    cal_ln = BridgeCalibration(resp, interaction=inter, classes=_hmx(math.e)).fit(Xm, ym, source="science.md")
+    avg = BridgeMixture([cal, cal_ln], [1.0 - HMX_LN_PRIOR, HMX_LN_PRIOR], ["log10", "ln"]).fit(Xm, ym,
+                                                                                               source="science.md")
+    am, asd = avg.predict(XR, return_std=True)
+    shape = sum(wk * (c.grid.predict(c._mass_to_volume(XR), prepared=c._at(c.keep_)) @ c.keep_w_)
+                for wk, c in zip(avg.weights_, avg.components))
+    adep = shape - cpm
+    apg = avg.predict(G)
+    out["shipped_average"] = {
+        "note": "the shipped default (surrogate/hmx_dem.json): the log10 reading above and the ln reading, "
+                "averaged by evidence at prior odds 3:1 for log10; dem_bridge = the weighted DEM shapes",
+        "weights": dict(zip(avg.labels, map(float, avg.weights_))), "posterior": avg.posterior_summary(),
+        "loo": avg.loo(),
+        "nine": {n: {"dem_bridge": float(b), "calibrated": float(m), "std": float(s)}
+                 for n, b, m, s in zip(names, shape, am, asd)},
+        "departure_from_cpm": {"min": float(adep.min()), "max": float(adep.max()), "std": float(adep.std(ddof=1))},
+        "ranking": {"dem_bridge": [names[i] for i in np.argsort(-shape)],
+                    "calibrated": [names[i] for i in np.argsort(-am)],
+                    "spearman_calibrated_vs_dem": float(spearmanr(am, shape).statistic),
+                    "spearman_cpm_vs_dem": float(spearmanr(cpm, shape).statistic)},
+        "grid_optimum": {"blend": G[int(np.argmax(apg))].round(3).tolist(), "phi_m": float(apg.max())}}
     # (c) the compaction index: LOO at each K
     ks = (4.1, 4.75, 6.0, 9.0, 12.0)
     out["loo_vs_K"] = []
@@ -1029,9 +1054,10 @@ def carried_phi(y, Bq, B0q, Ms, d, kappa, k):
 
 def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0: float = 0.602,
                   interaction: str = "shipped", span: float = 2.0, n_bins: int = 15,
-                  kappa: float = 0.0, B0: float | None = None, log_base: float = 10.0) -> np.ndarray:
-    """What the shipped bridge predicts for the ladder's scene at level ``c`` (G-1, G-5, G-9,
-    volume = mass fractions): the CPM at the scene's compressed sizes (PSD cut at ``span`` sigma
+                  kappa: float = 0.0, B0: float | None = None, log_base: float = 10.0,
+                  blends=None) -> np.ndarray:
+    """What the shipped bridge predicts for the ladder's scene at level ``c`` (G-1, G-5, G-9, or
+    ``blends`` (n, 3); volume = mass fractions, the classes have one density): the CPM at the scene's compressed sizes (PSD cut at ``span`` sigma
     as the DEM's), every bin's residual packing from the bridge's DEM response at the Bond number
     that bin has at its *true* size (the scene gives each sphere that Bond number, friction 0.3),
     and the interaction (``shipped`` or ``cpm``) with its cohesive loosening at the same Bond
@@ -1066,7 +1092,7 @@ def ladder_bridge(c: float, surface_energy: float | None, rolling: float, mono0:
     else:
         beta = np.full(grid.d.size, mono0 * (1.0 + shipped.K) / shipped.K)
     M = inter.matrices(grid.d, beta[None, :], bo[None, :])[0]
-    Y = np.array(LINE) @ grid.W
+    Y = np.array(LINE if blends is None else blends, float) @ grid.W
     if not kappa:
         return cpm_packing_density(Y, beta, M, shipped.K)
     beta0 = grid.betas_at(np.zeros((1, grid.d.size)), 0.3)[0]

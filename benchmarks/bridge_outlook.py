@@ -12,9 +12,10 @@ of a tapped density (the prior's ``noise_std``, 0.005) for a measured value. Dra
 measurements from it and scoring the point predictions against each draw gives the probability
 of passing *if that distribution is right*. Nothing here changes a prediction, and nothing is
 fitted to the draws; it says how much the check is in doubt, and how much of the doubt is the
-reading of the paper's spreads (log10, shipped; ln; the two averaged by their evidence at even
-prior odds, as ``bridge.py spread-base`` weighs them): each reading's predictions are scored
-against each reading's draws.
+reading of the paper's spreads. The shipped bridge (:class:`meltcast.models.bridge.BridgeMixture`)
+averages the log10 and ln readings at prior odds 3:1 for log10; each reading alone, the two
+averaged at even odds, and the shipped average each give a set of predictions, scored against
+draws from each of them.
 
 Writes ``benchmarks/results/bridge_outlook.json`` and ``docs/figures/dem_bridge_outlook.png``.
 The check itself is the one thing this cannot replace: a predictive distribution fitted to
@@ -25,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -65,10 +65,10 @@ def score(pred9: np.ndarray, draws6: np.ndarray, measured3: np.ndarray, i6, i3) 
 
 
 def main() -> int:
-    from bridge import MEASURED, _hmx, _measured, _weights
+    from bridge import MEASURED
 
     from meltcast.materials import Blend
-    from meltcast.models.bridge import BridgeCalibration, load_bridge
+    from meltcast.models.bridge import BridgeMixture, load_bridge
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--draws", type=int, default=20000)
@@ -78,81 +78,79 @@ def main() -> int:
         print(f"bridge_outlook.py: --draws {a.draws} must be at least 100", file=sys.stderr)
         return 2
     shipped = load_bridge()
-    Xm, ym = _measured()
+    if not isinstance(shipped, BridgeMixture) or shipped.labels != ["log10", "ln"]:
+        raise RuntimeError("the shipped bridge is expected to average the log10 and ln readings")
     refs = Blend.references()
     if tuple(r.name for r in refs) != NAMES:
         raise RuntimeError(f"the reference blends are {[r.name for r in refs]}, this script expects {NAMES}")
     XR = np.array([r.mass_fractions for r in refs])
+    ym = shipped.y_
     i6 = [NAMES.index(n) for n in HELD_BACK]
     i3 = [NAMES.index(n) for n in MEASURED]
-    cals = {"log10": shipped,
-            "ln": BridgeCalibration(shipped.response, K=shipped.K, prior=shipped.prior, classes=_hmx(math.e),
-                                    n_bins=shipped.n_bins, span=shipped.span,
-                                    interaction=shipped.interaction).fit(Xm, ym, source="science.md")}
-    z = [cals["log10"].log_evidence(), cals["ln"].log_evidence()]
-    w_ln = _weights(z, [0.5, 0.5])[1]
-    w_ln13 = _weights(z, [0.75, 0.25])[1]  # 1:3 against ln, as spread-base's second prior
-    preds = {k: c.predict(XR) for k, c in cals.items()}
-    preds["averaged"] = (1 - w_ln) * preds["log10"] + w_ln * preds["ln"]
-    preds["averaged 1:3"] = (1 - w_ln13) * preds["log10"] + w_ln13 * preds["ln"]
-    draws = {k: c.sample(XR[i6], a.draws, seed=a.seed + j, measurement=True) for j, (k, c) in enumerate(cals.items())}
-    pick = np.random.default_rng(a.seed + 99).random(a.draws) < w_ln
-    draws["averaged"] = np.where(pick[:, None], draws["ln"], draws["log10"])
+    if not np.allclose(shipped.X_, XR[i3]):
+        raise RuntimeError("the shipped bridge was not calibrated on G-1, G-5 and G-9")
+    cals = dict(zip(shipped.labels, shipped.components))
+    even = BridgeMixture(shipped.components, [0.5, 0.5], shipped.labels)
+    even.X_, even.y_ = shipped.X_, shipped.y_
+    even.weights_ = even._weights([c.log_evidence() for c in shipped.components], even.prior_w)
+    models = {**cals, "averaged 1:1": even, "shipped 3:1": shipped}
+    preds = {k: c.predict(XR) for k, c in models.items()}
+    draws = {k: c.sample(XR[i6], a.draws, seed=a.seed + j, measurement=True) for j, (k, c) in enumerate(models.items())}
+    w_ln, w_ln13 = float(even.weights_[1]), float(shipped.weights_[1])
     out = {"note": "the shipped bridge's chance of passing the held-out check (MAE <= 0.012 over G-2, G-3, G-4, G-6, "
                    "G-7, G-8; Spearman >= 0.8 over the nine), by its own predictive distribution; rows: the "
-                   "predictions scored (the two readings, and averaged by evidence at even prior odds and at 1:3 against ln), "
-                   "columns: the reading the draws come from (averaged: at even odds)",
+                   "predictions scored (each reading alone, and the two averaged by evidence at even prior odds and at "
+                   "3:1 for log10, the shipped default), columns: the model the draws come from",
            "draws": a.draws, "seed": a.seed, "weight_ln": w_ln, "weight_ln_prior_1to3": w_ln13, "noise_std": shipped.prior.noise_std,
            "predictions": {k: dict(zip(NAMES, map(float, v))) for k, v in preds.items()},
            "predictive_std_six": {k: dict(zip(HELD_BACK, map(float, np.sqrt(np.diag(c.predict_cov(XR[i6], True)[1])))))
-                                  for k, c in cals.items()},
+                                  for k, c in models.items()},
            "scores": {}}
-    curves = {}
     for pk, pv in preds.items():
         out["scores"][pk] = {}
         for tk, dv in draws.items():
             s = score(pv, dv, ym, i6, i3)
-            curves[(pk, tk)] = (s.pop("_mae"), s.pop("_rho"))
+            s.pop("_mae"), s.pop("_rho")
             out["scores"][pk][tk] = s
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_outlook.json").write_text(json.dumps(out, indent=1))
-    print(f"weight of the ln reading by evidence: {w_ln:.2f} at even prior odds, {w_ln13:.2f} at 1:3 against ln")
+    print(f"weight of the ln reading by evidence: {w_ln:.2f} at even prior odds, {w_ln13:.2f} at 3:1 for log10 (shipped)")
     print("predictions scored | draws from | MAE median (16-84 %) | P(MAE<=0.012) | P(MAE<=0.006) | "
           "Spearman median | P(rho>=0.8) | P(both) | P(G-5 top)")
     for pk, row in out["scores"].items():
         for tk, s in row.items():
-            print(f"{pk:12s} | {tk:9s} | {s['mae_median']:.4f} ({s['mae_16_84'][0]:.4f}-{s['mae_16_84'][1]:.4f}) | "
+            print(f"{pk:12s} | {tk:12s} | {s['mae_median']:.4f} ({s['mae_16_84'][0]:.4f}-{s['mae_16_84'][1]:.4f}) | "
                   f"{s['p_mae_pass']:.2f} | {s['p_mae_goal']:.2f} | {s['rho_median']:.2f} | {s['p_rho_pass']:.2f} | "
                   f"{s['p_pass']:.2f} | {s['p_g5_top']:.2f}")
-    _chart(curves, out)
+    _chart(out)
     return 0
 
 
-def _chart(curves: dict, out: dict) -> None:
+def _chart(out: dict) -> None:
+    """For each model the six are drawn from (groups), each set of predictions (bars): the
+    chance of the MAE part, the Spearman part and both."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
-    for tk, ls in (("log10", "-"), ("ln", "--"), ("averaged", ":")):
-        mae, rho = curves[("log10", tk)]
-        s = out["scores"]["log10"][tk]
-        axs[0].hist(mae, bins=80, histtype="step", ls=ls, density=True,
-                    label=f"six drawn from the {tk} reading: P(MAE <= {MAE_PASS}) = {s['p_mae_pass']:.2f}")
-        axs[1].hist(rho, bins=np.linspace(-0.2, 1.0, 61), histtype="step", ls=ls, density=True,
-                    label=f"{tk}: P(rho >= {RHO_PASS}) = {s['p_rho_pass']:.2f}")
-    for v, lab in ((MAE_PASS, "pass"), (MAE_GOAL, "goal")):
-        axs[0].axvline(v, color="grey", ls=":", lw=0.8)
-        axs[0].text(v, axs[0].get_ylim()[1] * 0.95, f" {lab}", fontsize=7, color="grey")
-    axs[1].axvline(RHO_PASS, color="grey", ls=":", lw=0.8)
-    axs[0].set_xlabel("mean absolute error of the shipped predictions over the six held-back blends")
-    axs[1].set_xlabel("Spearman coefficient over the nine (three at their measured values)")
-    axs[0].set_title("(a) the shipped (log10) bridge's error, by its own predictive draws", fontsize=9)
-    axs[1].set_title("(b) its ranking of the nine", fontsize=9)
-    for ax in axs:
-        ax.set_ylabel("density")
-        ax.legend(fontsize=7)
+    preds = list(out["scores"])
+    truths = list(out["scores"][preds[0]])
+    fig, axs = plt.subplots(1, 3, figsize=(13, 4.0), sharey=True)
+    for ax, key, title in zip(axs, ("p_mae_pass", "p_rho_pass", "p_pass"),
+                              (f"(a) P(MAE over the six <= {MAE_PASS})", f"(b) P(Spearman over the nine >= {RHO_PASS})",
+                               "(c) P(both: the held-out check passes)")):
+        width = 0.8 / len(preds)
+        for k, pk in enumerate(preds):
+            ax.bar(np.arange(len(truths)) + (k - (len(preds) - 1) / 2) * width,
+                   [out["scores"][pk][tk][key] for tk in truths], width=width, label=f"predictions: {pk}")
+        ax.set_xticks(range(len(truths)), [f"six drawn from\n{tk}" for tk in truths], fontsize=8)
+        ax.set_title(title, fontsize=9)
+        ax.set_ylim(0, 1)
+    axs[0].set_ylabel("probability, by the draws' model")
+    axs[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"The held-out check by the bridge's own predictive distribution ({out['draws']} draws, seed "
+                 f"{out['seed']})", fontsize=10)
     fig.tight_layout()
     FIGS.mkdir(parents=True, exist_ok=True)
     fig.savefig(FIGS / "dem_bridge_outlook.png", dpi=120)

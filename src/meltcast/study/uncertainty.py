@@ -86,8 +86,10 @@ def uncertainty_covers(model) -> str:
         return (f"{base.name} model std and the calibration's error ({getattr(model, 'form_', '?')} form), "
                 f"in quadrature; the DEM fidelity's level error is absorbed by the calibration")
     if getattr(model, "name", None) == "dem":
+        readings = getattr(model, "labels", None)
         return ("the calibrated DEM bridge's posterior std: the DEM parameters' uncertainty (surface energy, "
-                "friction) and the model discrepancy left by the measurements")
+                "friction) and the model discrepancy left by the measurements"
+                + (f", over the readings of the size spreads ({' and '.join(readings)}, averaged)" if readings else ""))
     fid = _fidelity_of(model)
     if fid in FIDELITY_ERROR:
         return (f"surrogate std and the DEM fidelity error +-{FIDELITY_ERROR[fid]:g} ({fid} level against "
