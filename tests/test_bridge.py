@@ -287,6 +287,20 @@ def test_calibrate_ln_prior_zero_is_the_single_reading(tmp_path, capsys):
         assert "--ln-prior" in err and "[0, 1)" in err and err.count("\n") == 1
 
 
+def test_the_readings_to_average_keep_the_materials_own_first():
+    from meltcast.cli.data import _readings
+
+    r = _readings(HMX_CLASSES)
+    assert list(r) == ["log10", "ln"] and r["log10"] == HMX_CLASSES
+    assert [c.log_base for c in r["ln"]] == [math.e] * 3 and [c.sigma for c in r["ln"]] == [c.sigma for c in HMX_CLASSES]
+    ln_first = _readings(r["ln"])
+    assert list(ln_first) == ["ln", "log10"] and ln_first["log10"] == HMX_CLASSES
+    with pytest.raises(MeltcastError, match="different bases"):
+        _readings((HMX_CLASSES[0], HMX_CLASSES[1].with_(log_base=math.e), HMX_CLASSES[2]))
+    with pytest.raises(MeltcastError, match="use --ln-prior 0"):
+        _readings(tuple(c.with_(sigma=0.0) for c in HMX_CLASSES))
+
+
 def test_refit_keeps_every_setting_and_leaves_the_original_alone():
     # the kriging believer of `suggest` refits the user's calibration: on the same measurements
     # it must be the same model (it once fell back to de Larrard's interaction functions)

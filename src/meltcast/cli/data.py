@@ -167,6 +167,9 @@ HMX_LN_PRIOR = 0.25
 def _readings(classes) -> dict:
     """The classes under each reading of their lognormal spreads, the given one first:
     ``{"log10": ..., "ln": ...}`` in that order or the other."""
+    if not any(c.psd is None and c.sigma > 0 for c in classes):
+        raise MeltcastError("--ln-prior averages two readings of the classes' lognormal spreads; these classes have "
+                            "none (each is monosized or has a measured size distribution): use --ln-prior 0")
     base = classes[0].log_base
     if any(abs(c.log_base - base) > 1e-12 for c in classes):
         raise MeltcastError("--ln-prior averages two readings of the spreads; the classes are read in "
