@@ -108,8 +108,10 @@ class ParticleClass:
     The three measured tapped densities weigh the other way, but weakly: the shipped DEM bridge
     calibrated with the spreads read as ln has a leave-one-out error of 0.007 against 0.017 and a
     Bayes factor of 2.4 over log10 (``benchmarks/bridge.py spread-base``; docs/validation.md, "The
-    base of the spreads, weighed"), too little to override the ``mu`` evidence. A measured
-    distribution (:class:`MeasuredPSD`) removes the question.
+    base of the spreads, weighed"), too little to override the ``mu`` evidence. So the classes
+    stay in base 10, and the shipped bridge averages both readings by their evidence at prior
+    odds 3:1 for log10 (:class:`meltcast.models.bridge.BridgeMixture`, ``calibrate --ln-prior``).
+    A measured distribution (:class:`MeasuredPSD`) removes the question.
 
     Parameters
     ----------
