@@ -39,8 +39,10 @@ RES = ROOT / "benchmarks" / "results"
 ROWS = RES / "bridge_offline.csv"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-#: scene -> (size exponent c, surface energy J/m^2 or None, rolling resistance)
-SCENES = {"cohesive": (0.4, 1e-4, 0.1), "rolling": (0.4, None, 0.1)}
+#: scene -> (size exponent c, surface energy J/m^2 or None, rolling resistance); ``posterior``: the
+#: shipped bridge's pooled posterior surface energy (2.7e-5 J/m^2), a scene the ladder never ran
+#: (its three line blends run here too)
+SCENES = {"cohesive": (0.4, 1e-4, 0.1), "rolling": (0.4, None, 0.1), "posterior": (0.4, 2.7e-5, 0.1)}
 OFF = {"G-2": (0.4, 0.4, 0.2), "G-3": (0.4, 0.3, 0.3), "G-4": (0.5, 0.4, 0.1),
        "G-6": (0.5, 0.2, 0.3), "G-7": (0.6, 0.3, 0.1), "G-8": (0.6, 0.2, 0.2)}
 ON = {"G-1": (0.4, 0.5, 0.1), "G-5": (0.5, 0.3, 0.2), "G-9": (0.6, 0.1, 0.3)}
@@ -76,11 +78,12 @@ def predict(scene: str) -> int:
     order = sorted(NINE, key=lambda n: -p[n])
     lines = [f"# bridge_offline.py predict: the shipped bridge (log10 reading, shipped interaction) at the scene "
              f"{_fidelity(scene).name} (c = {c:g}, gamma {g if g else 0:g} J/m^2, rolling {r:g})",
-             "# written before the six off-line blends ran; G-1, G-5, G-9 ran earlier (bridge_ladder.csv)"]
+             ("# written before the six off-line blends ran; G-1, G-5, G-9 ran earlier (bridge_ladder.csv)"
+              if all(_dem_rows(scene)[n] for n in ON) else "# written before any of the nine blends ran")]
     lines += [f"{n} {':'.join(f'{100 * v:.0f}' for v in _blend(n))} {p[n]:.4f}" for n in NINE]
     lines += [f"# bridge ranking at the scene: {', '.join(order)}",
-              "# expectation: the DEM's shape error over the nine (error less its mean) within 0.010 RMS, as on the "
-              "line at this scene (0.009), and a nine-blend Spearman of the DEM against these values of at least 0.6"]
+              "# expectation: the DEM's shape error over the nine (error less its mean) within 0.010 RMS, and a "
+              "nine-blend Spearman of the DEM against these values of at least 0.6"]
     _pred_path(scene).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
@@ -96,8 +99,9 @@ def run(scene: str, workers: int, seeds) -> int:
                          f"--scene {scene}")
     ex = get_executor("local", workers)
     try:
-        out = run_campaign(Dataset(ROWS), [np.array(b) for b in OFF.values()], seeds, _fidelity(scene), ex,
-                           quiet=False)
+        have = _dem_rows(scene)
+        todo = [np.array(_blend(n)) for n in NINE if n in OFF or not have[n]]  # the line blends if the ladder lacks them
+        out = run_campaign(Dataset(ROWS), todo, seeds, _fidelity(scene), ex, quiet=False)
     finally:
         ex.close()
     print(out)
