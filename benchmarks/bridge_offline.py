@@ -11,7 +11,8 @@ G-3, G-4, G-6, G-7, G-8), and the bridge's ranking there is its weakest part
 exponent c = 0.4 (S-3/S-1 = 42^0.4 = 4.5), the bridge's DEM response contact (friction 0.3,
 rolling resistance 0.1, 50 MPa), a periodic box 3 coarse diameters wide, 6,000 spheres, PSDs cut
 at 2 sigma (read as log10); ``cohesive`` (the default) with every sphere at its true size's Bond
-number for a surface energy of 1e-4 J/m^2, ``rolling`` without adhesion. Those scenes' two
+number for a surface energy of 1e-4 J/m^2, ``rolling`` without adhesion, ``posterior`` at the
+shipped bridge's pooled posterior surface energy (2.7e-5 J/m^2; all nine blends run there). Those scenes' two
 seeds on the line agreed within 0.003-0.004 (docs/validation.md, "Cohesion in the ternary
 DEM"); their G-1, G-5 and G-9 rows are reused from ``benchmarks/results/bridge_ladder.csv``. The bridge's prediction for the scene is
 ``bridge.ladder_bridge`` (the CPM at the scene's compressed sizes, every bin at the DEM
