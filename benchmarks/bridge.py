@@ -207,8 +207,7 @@ def report(runs: Path, interaction: str = "shipped") -> int:
     pg = cal.predict(G)
     out["grid_optimum"] = {"blend": G[int(np.argmax(pg))].round(3).tolist(), "phi_m": float(pg.max())}
     # the shipped default: this reading and the ln reading averaged by evidence, prior odds 3:1
-    from meltcast.cli.data import HMX_LN_PRIOR
-    from meltcast.models.bridge import BridgeMixture
+    from meltcast.models.bridge import HMX_LN_PRIOR, BridgeMixture
 
     cal_ln = BridgeCalibration(resp, interaction=inter, classes=_hmx(math.e)).fit(Xm, ym, source="science.md")
     avg = BridgeMixture([cal, cal_ln], [1.0 - HMX_LN_PRIOR, HMX_LN_PRIOR], ["log10", "ln"]).fit(Xm, ym,
@@ -1536,9 +1535,11 @@ def _mixture(parts, weights):
 
 
 def _weights(logz: list[float], prior: list[float]) -> list[float]:
-    a = np.log(np.asarray(prior)) + np.asarray(logz)
-    w = np.exp(a - a.max())
-    return (w / w.sum()).tolist()
+    """The readings' weights, prior times evidence (``BridgeMixture``'s rule)."""
+    from meltcast.models.bridge import BridgeMixture
+
+    p = np.asarray(prior, float)
+    return BridgeMixture._weights(logz, p / p.sum()).tolist()
 
 
 def spread_base() -> int:

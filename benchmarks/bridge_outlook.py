@@ -60,8 +60,7 @@ def score(pred9: np.ndarray, draws6: np.ndarray, measured3: np.ndarray, i6, i3) 
             "p_mae_pass": float(np.mean(mae <= MAE_PASS)), "p_mae_goal": float(np.mean(mae <= MAE_GOAL)),
             "rho_median": float(np.median(rho)), "p_rho_pass": float(np.mean(rho >= RHO_PASS)),
             "p_pass": float(np.mean((mae <= MAE_PASS) & (rho >= RHO_PASS))),
-            "p_g5_top": float(np.mean(np.argmax(truth, axis=1) == list(NAMES).index("G-5"))),
-            "_mae": mae, "_rho": rho}
+            "p_g5_top": float(np.mean(np.argmax(truth, axis=1) == list(NAMES).index("G-5")))}
 
 
 def main() -> int:
@@ -90,9 +89,7 @@ def main() -> int:
     if not np.allclose(shipped.X_, XR[i3]):
         raise RuntimeError("the shipped bridge was not calibrated on G-1, G-5 and G-9")
     cals = dict(zip(shipped.labels, shipped.components))
-    even = BridgeMixture(shipped.components, [0.5, 0.5], shipped.labels)
-    even.X_, even.y_ = shipped.X_, shipped.y_
-    even.weights_ = even._weights([c.log_evidence() for c in shipped.components], even.prior_w)
+    even = BridgeMixture(shipped.components, [0.5, 0.5], shipped.labels).weigh()
     models = {**cals, "averaged 1:1": even, "shipped 3:1": shipped}
     preds = {k: c.predict(XR) for k, c in models.items()}
     draws = {k: c.sample(XR[i6], a.draws, seed=a.seed + j, measurement=True) for j, (k, c) in enumerate(models.items())}
@@ -109,9 +106,7 @@ def main() -> int:
     for pk, pv in preds.items():
         out["scores"][pk] = {}
         for tk, dv in draws.items():
-            s = score(pv, dv, ym, i6, i3)
-            s.pop("_mae"), s.pop("_rho")
-            out["scores"][pk][tk] = s
+            out["scores"][pk][tk] = score(pv, dv, ym, i6, i3)
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_outlook.json").write_text(json.dumps(out, indent=1))
     print(f"weight of the ln reading by evidence: {w_ln:.2f} at even prior odds, {w_ln13:.2f} at 3:1 for log10 (shipped)")

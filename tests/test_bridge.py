@@ -281,6 +281,10 @@ def test_calibrate_ln_prior_zero_is_the_single_reading(tmp_path, capsys):
     shipped = load_bridge()
     X = np.array([b.mass_fractions for b in Blend.references()])
     np.testing.assert_allclose(one.predict(X), shipped.components[0].predict(X), atol=1e-14)
+    from meltcast.models.bridge import HMX_LN_PRIOR
+
+    assert main(["calibrate", "--help"]) == 0
+    assert f"P = {HMX_LN_PRIOR:g}, meltcast.models.bridge.HMX_LN_PRIOR" in " ".join(capsys.readouterr().out.split())
     for bad in ("1", "-0.1", "nan"):
         assert main(["calibrate", "--measured", m, "--runs", "shipped", "--ln-prior", bad]) == 2
         err = capsys.readouterr().err

@@ -158,12 +158,6 @@ def _run_campaign(a) -> int:
     return 1 if out["failed"] and not out["ok"] else 0
 
 
-#: Prior probability of the ln reading of the study's HMX spreads (``calibrate --ln-prior``): odds
-#: of 3:1 for log10, because the paper's mu values read as log10 come near its d50 values and
-#: read as ln are 10-45 times off (docs/validation.md, "The base of the spreads, weighed").
-HMX_LN_PRIOR = 0.25
-
-
 def _readings(classes) -> dict:
     """The classes under each reading of their lognormal spreads, the given one first:
     ``{"log10": ..., "ln": ...}`` in that order or the other."""
@@ -186,7 +180,7 @@ def _readings(classes) -> dict:
 def _run_calibrate(a) -> int:
     from meltcast.campaign.calibrate import CAL_FIDELITIES, RunLog, run_mono_design, training_rows
     from meltcast.campaign.executor import get_executor
-    from meltcast.models.bridge import BridgeCalibration, BridgeMixture, MonoResponse
+    from meltcast.models.bridge import HMX_LN_PRIOR, BridgeCalibration, BridgeMixture, MonoResponse
     from meltcast.models.calibration import load_measured_csv
     from meltcast.paths import writable_file
 
@@ -362,7 +356,7 @@ def register(sub) -> dict:
                     help="average the bridge over both readings of the classes' lognormal spreads (log10 and ln) "
                          "by their evidence, P the prior probability of ln; 0: the materials' own reading alone "
                          "(default for a materials file; the study's HMX classes, whose base the paper leaves "
-                         f"open, average at P = {HMX_LN_PRIOR:g}, as shipped)")
+                         "open, average at P = 0.25, meltcast.models.bridge.HMX_LN_PRIOR, as shipped)")
     pc.add_argument("-o", "--output", default=None, metavar="FILE.json", help="save the calibrated bridge")
     pc.add_argument("--workers", type=int, default=None, help="parallel DEM runs (default: all cores)")
     pc.add_argument("--scheduler", default=None, help="executor: local (default), local-dask or tcp://HOST:PORT")

@@ -66,11 +66,16 @@ from meltcast.models.cpm import CompactionIndex, cpm_packing_density_many
 from meltcast.models.interaction import BinaryInteraction
 
 __all__ = ["bond_number", "MonoResponse", "BridgeModel", "DiscrepancyPrior", "BridgeCalibration",
-           "BridgeMixture", "load_bridge", "FORMAT", "MIXTURE_FORMAT"]
+           "BridgeMixture", "load_bridge", "FORMAT", "MIXTURE_FORMAT", "HMX_LN_PRIOR"]
 
 G = 9.81
 FORMAT = "meltcast-dem-bridge/1"
 MIXTURE_FORMAT = "meltcast-dem-bridge-mixture/1"
+
+#: Prior probability of the ln reading of the study's HMX spreads (``calibrate --ln-prior``): odds
+#: of 3:1 for log10, because the paper's mu values read as log10 come near its d50 values and
+#: read as ln are 10-45 times off (docs/validation.md, "The base of the spreads, weighed").
+HMX_LN_PRIOR = 0.25
 
 
 def bond_number(d_um, surface_energy: float, density: float) -> np.ndarray:
@@ -418,14 +423,19 @@ class BridgeCalibration(PhiModel):
         new.meta_ = {}
         return new.fit(X, y, source=source)
 
-    def _predict_grid(self, X: np.ndarray, idx: np.ndarray, X_tr, alpha) -> tuple[np.ndarray, np.ndarray]:
-        """(n, q) means and (n,) variance of the corrected model at grid points ``idx``."""
+    def _predict_grid(self, X: np.ndarray, idx: np.ndarray, X_tr, alpha,
+                      full: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(n, q) means and (n,) variance of the corrected model at grid points ``idx``; ``full``:
+        the (n, n) covariance instead (the discrepancy's, the same at every grid point)."""
         p = self._p
         H = self.grid.predict(self._mass_to_volume(X), prepared=self._at(idx))
         k = p.bias_std**2 + p.gp_std**2 * _matern52(X, X_tr, p.length_scale)  # (n, ntr)
         mean = H + k @ alpha[:, idx]
-        C = self._cov(X_tr)
-        var = p.bias_std**2 + p.gp_std**2 - np.einsum("ij,ji->i", k, np.linalg.solve(C, k.T))
+        CK = np.linalg.solve(self._cov(X_tr), k.T)
+        if full:
+            cov = p.bias_std**2 + p.gp_std**2 * _matern52(X, X, p.length_scale) - k @ CK
+            return mean, 0.5 * (cov + cov.T)
+        var = p.bias_std**2 + p.gp_std**2 - np.einsum("ij,ji->i", k, CK)
         return mean, np.maximum(var, 0.0)
 
     def predict(self, X, return_std: bool = False):
@@ -447,13 +457,9 @@ class BridgeCalibration(PhiModel):
         if not hasattr(self, "w_"):
             raise MeltcastError("the DEM bridge is not calibrated (fit it to measurements first)")
         X = self._check_X(X)
-        p = self._p
-        mean, _ = self._predict_grid(X, self.keep_, self.X_, self.alpha_)
-        k = p.bias_std**2 + p.gp_std**2 * _matern52(X, self.X_, p.length_scale)
-        gp = p.bias_std**2 + p.gp_std**2 * _matern52(X, X, p.length_scale) - k @ np.linalg.solve(self._cov(self.X_), k.T)
-        gp = 0.5 * (gp + gp.T)
+        mean, gp = self._predict_grid(X, self.keep_, self.X_, self.alpha_, full=True)
         if measurement:
-            gp = gp + p.noise_std**2 * np.eye(X.shape[0])
+            gp = gp + self._p.noise_std**2 * np.eye(X.shape[0])
         return mean, gp
 
     def predict_cov(self, X, measurement: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -609,7 +615,15 @@ class BridgeMixture(PhiModel):
         """Fit every reading to the measured ``y`` at mass fractions ``X``; weights by evidence."""
         for c in self.components:
             c.fit(X, y, source=source)
+        return self.weigh()
+
+    def weigh(self) -> "BridgeMixture":
+        """Take the measurements and weights from components already fitted (to the same data):
+        what :meth:`fit` does after fitting them, and what a mixture of fitted readings at other
+        prior odds needs (``BridgeMixture(m.components, odds, m.labels).weigh()``)."""
         c0 = self.components[0]
+        if any(not np.array_equal(c.y_, c0.y_) or not np.array_equal(c.X_, c0.X_) for c in self.components):
+            raise MeltcastError("the readings of a bridge mixture must be fitted to the same measurements")
         self.X_, self.y_, self.source_ = c0.X_, c0.y_, c0.source_
         self.weights_ = self._weights([c.log_evidence() for c in self.components], self.prior_w)
         return self
@@ -708,12 +722,9 @@ class BridgeMixture(PhiModel):
         if d.get("format") != MIXTURE_FORMAT:
             raise DataError(f"not a meltcast DEM bridge mixture (format {d.get('format')!r})")
         comps = [BridgeCalibration.from_dict(c) for c in d["components"]]
-        m = cls(comps, d["prior"], d["labels"])
-        c0 = comps[0]
-        m.X_, m.y_, m.source_ = c0.X_, c0.y_, c0.source_
-        m.weights_ = cls._weights([c.log_evidence() for c in comps], m.prior_w)
+        m = cls(comps, d["prior"], d["labels"]).weigh()  # each component refitted on load: same weights
         m.meta_ = dict(d.get("meta", {}))
-        m.materials_fingerprint_ = c0.materials_fingerprint_
+        m.materials_fingerprint_ = comps[0].materials_fingerprint_
         return m
 
 
