@@ -65,9 +65,9 @@ either of its spheres.
 
 Threads: :func:`compute_forces` is parallel over spheres with no shared accumulator: each pair is
 evaluated by the thread of its owner sphere, which keeps its own force in registers and writes
-the partner's reaction to the pair's row of a per-pair buffer; then every sphere gathers the
-reactions of the pairs it is partner of through the transposed list (:func:`force_work`, built
-once per list) and its walls, in a fixed order. Results are bit-identical for any thread count
+the partner's reaction to a per-pair buffer laid out by partner (the transposed list,
+:func:`force_work`, built once per list); then every sphere reads its run of reactions in
+sequence and adds its walls, in a fixed order. Results are bit-identical for any thread count
 and any scheduling (the engine schedules the loops dynamically, in chunks).
 """
 
@@ -360,18 +360,26 @@ def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, dt, hertz, A, B, C, 
 def force_work(start, nbr):
     """Work arrays of :func:`compute_forces` for one neighbour list, built once per list build.
 
-    Returns ``(rstart (ns+1,) int64, rpair (n_pairs,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
-    touch (n_pairs,) uint8, sov (ns,) float)``: the transpose of the CSR list
-    (``rpair[rstart[j]:rstart[j+1]]`` are the pairs whose partner is sphere ``j``, in
-    increasing pair order), the per-pair reaction buffer, whether each pair touched at the last
-    call (a pair apart whose rows are already zero is not written again), and the per-sphere
-    worst overlap. O(n_pairs) (a counting sort).
+    Returns ``(rstart (ns+1,) int64, rpos (n_pairs,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
+    touch (n_pairs,) uint8, sov (ns,) float)``: the transpose of the CSR list, as row offsets
+    ``rstart`` (the reactions on sphere ``j`` are ``pbuf[rstart[j]:rstart[j+1]]``, in increasing
+    pair order) and ``rpos[q]``, the row of pair ``q`` in that buffer; whether each pair touched
+    at the last call (a pair apart whose rows are already zero is not written again); and the
+    per-sphere worst overlap. O(n_pairs) (a counting sort).
+
+    The buffer is in partner order, not pair order: the owner's pass scatters each reaction to
+    its row (stores, which do not stall the loop) and the partner's pass reads its rows in
+    sequence (a gather of scattered rows stalled on every load: 1.2x on the whole loop of a
+    200,000-sphere bed, docs/validation.md).
     """
     ns = start.size - 1
     npairs = nbr.size
     rstart, rpair = counting_sort(nbr, npairs, ns)  # stable: a sphere's reverse pairs in pair order
+    rpos = np.empty(npairs, np.int64)
+    for k in range(npairs):
+        rpos[rpair[k]] = k
     # touch = 1 everywhere: the first call clears the rows of every pair not in contact
-    return rstart, rpair, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns)
+    return rstart, rpos, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns)
 
 
 @njit(cache=True, parallel=True, fastmath=FAST_MATH)
@@ -390,11 +398,12 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     Two passes, each parallel over spheres and each writing only its own rows: (1) every pair
     under its owner sphere ``i`` (the list stores each pair once, under either sphere): the
     force and torque on ``i`` summed in registers, the reaction on the partner ``j`` stored in
-    the pair's row of ``pbuf``; (2) every sphere adds the reactions of the pairs it is partner
-    of (the reverse list, in pair order) and its wall contacts. The summation order of every
+    row ``rpos[q]`` of ``pbuf``; (2) every sphere adds its own run of rows
+    ``pbuf[rstart[j]:rstart[j+1]]`` (the reactions of the pairs it is partner of, in pair order)
+    and its wall contacts. The summation order of every
     sphere is fixed by the list alone, so the result does not depend on the thread count.
     """
-    rstart, rpair, pbuf, touch, sov = work
+    rstart, rpos, pbuf, touch, sov = work
     ns = srad.size
     w0, iw0 = image_scale(p.lx, p.per_x)
     w1, iw1 = image_scale(p.ly, p.per_y)
@@ -441,12 +450,13 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                         fxi += fx
                         fyi += fy
                         fzi += fz
-                        pbuf[q, 0] = fx
-                        pbuf[q, 1] = fy
-                        pbuf[q, 2] = fz
-                        pbuf[q, 3] = 0.0
-                        pbuf[q, 4] = 0.0
-                        pbuf[q, 5] = 0.0
+                        r = rpos[q]
+                        pbuf[r, 0] = fx
+                        pbuf[r, 1] = fy
+                        pbuf[r, 2] = fz
+                        pbuf[r, 3] = 0.0
+                        pbuf[r, 4] = 0.0
+                        pbuf[r, 5] = 0.0
                         continue
                 # apart (about half the list): no square root, and no store unless the pair
                 # touched at the last call (stores, not arithmetic, dominate this branch)
@@ -455,16 +465,18 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                     hist[q, 0] = 0.0
                     hist[q, 1] = 0.0
                     hist[q, 2] = 0.0
+                    r = rpos[q]
                     for k in range(PAIR_SLOTS):
-                        pbuf[q, k] = 0.0
+                        pbuf[r, k] = 0.0
                 continue
             if touch[q] == 0:
                 touch[q] = 1
             dist = math.sqrt(r2)
             if dist <= 0.0:  # coincident centres: no normal; flagged below
                 worst = math.inf
+                r = rpos[q]
                 for k in range(PAIR_SLOTS):
-                    pbuf[q, k] = 0.0
+                    pbuf[r, k] = 0.0
                 continue
             d = rs - dist
             inv = 1.0 / dist
@@ -507,12 +519,13 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                 jx -= mx
                 jy -= my
                 jz -= mz
-            pbuf[q, 0] = fx
-            pbuf[q, 1] = fy
-            pbuf[q, 2] = fz
-            pbuf[q, 3] = jx
-            pbuf[q, 4] = jy
-            pbuf[q, 5] = jz
+            r = rpos[q]
+            pbuf[r, 0] = fx
+            pbuf[r, 1] = fy
+            pbuf[r, 2] = fz
+            pbuf[r, 3] = jx
+            pbuf[r, 4] = jy
+            pbuf[r, 5] = jz
         sforce[i, 0] = fxi
         sforce[i, 1] = fyi
         sforce[i, 2] = fzi
@@ -531,14 +544,13 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     for i in prange(ns):
         fxi, fyi, fzi = sforce[i, 0], sforce[i, 1], sforce[i, 2]
         txi, tyi, tzi = storque[i, 0], storque[i, 1], storque[i, 2]
-        for k in range(rstart[i], rstart[i + 1]):
-            q = rpair[k]
-            fxi -= pbuf[q, 0]
-            fyi -= pbuf[q, 1]
-            fzi -= pbuf[q, 2]
-            txi += pbuf[q, 3]
-            tyi += pbuf[q, 4]
-            tzi += pbuf[q, 5]
+        for k in range(rstart[i], rstart[i + 1]):  # this sphere's reactions, in pair order
+            fxi -= pbuf[k, 0]
+            fyi -= pbuf[k, 1]
+            fzi -= pbuf[k, 2]
+            txi += pbuf[k, 3]
+            tyi += pbuf[k, 4]
+            tzi += pbuf[k, 5]
         ri = srad[i]
         bi = sbody[i]
         worst = sov[i]
