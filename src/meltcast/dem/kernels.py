@@ -166,30 +166,36 @@ def rolling_torque(rx, ry, rz, R, fn, mu_roll):
     return 0.0, 0.0, 0.0
 
 
+@njit(cache=True, inline="always")
+def _member_position(s, b, bpos, bquat, soff, spos, sarm):
+    """World position of member sphere ``s`` of body ``b`` and its world-frame offset ``sarm``
+    from the body's centre of mass (rotation by the unit quaternion w, x, y, z)."""
+    ox, oy, oz = soff[s, 0], soff[s, 1], soff[s, 2]
+    if ox == 0.0 and oy == 0.0 and oz == 0.0:
+        ax = ay = az = 0.0
+    else:
+        w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
+        # v' = v + 2 w (q x v) + 2 q x (q x v)
+        cx = y * oz - z * oy
+        cy = z * ox - x * oz
+        cz = x * oy - y * ox
+        ax = ox + 2.0 * (w * cx + y * cz - z * cy)
+        ay = oy + 2.0 * (w * cy + z * cx - x * cz)
+        az = oz + 2.0 * (w * cz + x * cy - y * cx)
+    sarm[s, 0] = ax
+    sarm[s, 1] = ay
+    sarm[s, 2] = az
+    spos[s, 0] = bpos[b, 0] + ax
+    spos[s, 1] = bpos[b, 1] + ay
+    spos[s, 2] = bpos[b, 2] + az
+
+
 @njit(cache=True)
 def sphere_positions(bpos, bquat, sbody, soff, spos, sarm):
     """World positions of member spheres, and their world-frame offsets ``sarm`` from the
     body's centre of mass (rotation by the unit quaternion w, x, y, z)."""
     for s in range(sbody.size):
-        b = sbody[s]
-        ox, oy, oz = soff[s, 0], soff[s, 1], soff[s, 2]
-        if ox == 0.0 and oy == 0.0 and oz == 0.0:
-            ax = ay = az = 0.0
-        else:
-            w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
-            # v' = v + 2 w (q x v) + 2 q x (q x v)
-            cx = y * oz - z * oy
-            cy = z * ox - x * oz
-            cz = x * oy - y * ox
-            ax = ox + 2.0 * (w * cx + y * cz - z * cy)
-            ay = oy + 2.0 * (w * cy + z * cx - x * cz)
-            az = oz + 2.0 * (w * cz + x * cy - y * cx)
-        sarm[s, 0] = ax
-        sarm[s, 1] = ay
-        sarm[s, 2] = az
-        spos[s, 0] = bpos[b, 0] + ax
-        spos[s, 1] = bpos[b, 1] + ay
-        spos[s, 2] = bpos[b, 2] + az
+        _member_position(s, sbody[s], bpos, bquat, soff, spos, sarm)
 
 
 # Work arrays of the contact loop (:func:`force_work`): the reverse (transposed) pair list, the
@@ -698,15 +704,20 @@ def body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque):
         btorque[b, 1] = 0.0
         btorque[b, 2] = 0.0
     for s in range(sbody.size):
-        b = sbody[s]
-        fx, fy, fz = sforce[s, 0], sforce[s, 1], sforce[s, 2]
-        bforce[b, 0] += fx
-        bforce[b, 1] += fy
-        bforce[b, 2] += fz
-        ax, ay, az = sarm[s, 0], sarm[s, 1], sarm[s, 2]
-        btorque[b, 0] += ay * fz - az * fy + storque[s, 0]
-        btorque[b, 1] += az * fx - ax * fz + storque[s, 1]
-        btorque[b, 2] += ax * fy - ay * fx + storque[s, 2]
+        _add_member_load(s, sbody[s], sforce, storque, sarm, bforce, btorque)
+
+
+@njit(cache=True, inline="always")
+def _add_member_load(s, b, sforce, storque, sarm, bforce, btorque):
+    """Add member ``s``'s force, and its moment about body ``b``'s centre, to the body's load."""
+    fx, fy, fz = sforce[s, 0], sforce[s, 1], sforce[s, 2]
+    bforce[b, 0] += fx
+    bforce[b, 1] += fy
+    bforce[b, 2] += fz
+    ax, ay, az = sarm[s, 0], sarm[s, 1], sarm[s, 2]
+    btorque[b, 0] += ay * fz - az * fy + storque[s, 0]
+    btorque[b, 1] += az * fx - ax * fz + storque[s, 1]
+    btorque[b, 2] += ax * fy - ay * fx + storque[s, 2]
 
 
 @njit(cache=True, inline="always")
@@ -868,6 +879,110 @@ def fire_mix(bvel, bomega, bquat, bangmom, brigid, binertia, bforce, btorque, fs
     return dt
 
 
+@njit(cache=True, inline="always")
+def _kick_drift(lo, hi, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom, binertia, bforce,
+                btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2):
+    """First half kick and drift of bodies ``lo..hi-1``, their members placed; returns the largest
+    squared displacement of those members since the list build (``ref``)."""
+    m2 = 0.0
+    for b in range(lo, hi):
+        im = inv_m[b]
+        ii = inv_i[b]
+        rigid = brigid[b] != 0
+        if rigid:
+            _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, half)
+            _free_rotation(b, bquat, bangmom, binertia, dt)
+        for a in range(3):
+            bvel[b, a] += half * bforce[b, a] * im
+            if not rigid:
+                bomega[b, a] += half * btorque[b, a] * ii
+            x = bpos[b, a] + dt * bvel[b, a]
+            if per[a] != 0.0:
+                if x >= L[a]:
+                    x -= L[a]
+                elif x < 0.0:
+                    x += L[a]
+                if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
+                    x -= L[a] * math.floor(x / L[a])
+            bpos[b, a] = x
+        for k in range(mstart[b], mstart[b + 1]):
+            s = mlist[k]
+            _member_position(s, b, bpos, bquat, soff, spos, sarm)
+            dx = _min_image(spos[s, 0] - ref[s, 0], w0, iw0)
+            dy = _min_image(spos[s, 1] - ref[s, 1], w1, iw1)
+            dz = _min_image(spos[s, 2] - ref[s, 2], w2, iw2)
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > m2:
+                m2 = d2
+    return m2
+
+
+@njit(cache=True, inline="always")
+def _load_kick(c, lo, hi, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel, bomega,
+               bquat, bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval):
+    """Loads of bodies ``lo..hi-1`` (gravity plus their members' forces, in sphere order, as
+    :func:`body_loads`), damping and the second half kick; the status bits, the last body over
+    the speed guard and its speed go to ``cst[c]``, ``clast[c]`` (-1: none), ``cval[c]``."""
+    fl = ST_OK
+    last = -1
+    val = 0.0
+    for b in range(lo, hi):
+        bforce[b, 0] = bmass[b] * gx
+        bforce[b, 1] = bmass[b] * gy
+        bforce[b, 2] = bmass[b] * gz
+        btorque[b, 0] = 0.0
+        btorque[b, 1] = 0.0
+        btorque[b, 2] = 0.0
+        for k in range(mstart[b], mstart[b + 1]):
+            _add_member_load(mlist[k], b, sforce, storque, sarm, bforce, btorque)
+        im = inv_m[b]
+        ii = inv_i[b]
+        v2 = 0.0
+        rigid = brigid[b] != 0
+        for a in range(3):
+            if damp > 0.0:
+                bforce[b, a] -= damp * bmass[b] * bvel[b, a]
+                btorque[b, a] -= damp * binertia[b, a if rigid else 0] * bomega[b, a]
+            bvel[b, a] += half * bforce[b, a] * im
+            if not rigid:
+                bomega[b, a] += half * btorque[b, a] * ii
+            v2 += bvel[b, a] * bvel[b, a]
+        if rigid:
+            _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, half)
+        if not (v2 < vmax2):  # also catches nan
+            fl |= ST_SPEED if math.isfinite(v2) else ST_NONFINITE
+            last = b
+            val = math.sqrt(v2) if math.isfinite(v2) else v2
+    cst[c] = fl
+    clast[c] = last
+    cval[c] = val
+
+
+@njit(cache=True, parallel=True)
+def _kick_drift_chunks(cb, cmax, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom, binertia, bforce,
+                       btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2):
+    """:func:`_kick_drift` over the chunks of bodies ``cb[c]..cb[c+1]-1`` in parallel, each chunk's
+    largest squared displacement to ``cmax[c]``."""
+    for c in prange(cb.size - 1):
+        cmax[c] = _kick_drift(cb[c], cb[c + 1], half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom,
+                              binertia, bforce, btorque, per, L, mstart, mlist, soff, spos, sarm, ref,
+                              w0, iw0, w1, iw1, w2, iw2)
+
+
+@njit(cache=True, parallel=True)
+def _load_kick_chunks(cb, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel, bomega, bquat,
+                      bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval):
+    """:func:`_load_kick` over the chunks of bodies in parallel (chunk ``c``'s flags to slot ``c``)."""
+    for c in prange(cb.size - 1):
+        _load_kick(c, cb[c], cb[c + 1], half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel,
+                   bomega, bquat, bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval)
+
+
+#: fixed chunks of bodies the integrator's parallel loops run over (each chunk reduces its own
+#: largest displacement and its status flags, then the chunks are read in order)
+STEP_CHUNKS = 64
+
+
 @njit(cache=True)
 def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binertia, sbody, soff, srad, sadh,
               spos, sarm, start, nbr, hist, ref, walls, whist, p, t, bforce, btorque, info, fstate):
@@ -887,6 +1002,10 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
     mixes the velocities and adapts the time step, which starts from and is kept in
     ``fstate[FS_DT]`` (0: ``p.dt``); ``p.dt`` stays the nominal step (``dt_min`` is a fraction of
     it) and ``t`` advances by the steps taken. With ``p.fire = 0`` ``fstate`` is not touched.
+
+    The integrator's loops run in parallel over :data:`STEP_CHUNKS` fixed chunks of bodies
+    (:func:`_kick_drift_chunks`, :func:`_load_kick_chunks`); every body's arithmetic is the same
+    whatever the thread count, and so are the bits.
     """
     nb = bpos.shape[0]
     ns = srad.size
@@ -916,38 +1035,27 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
     inv_m = 1.0 / bmass
     inv_i = 1.0 / binertia[:, 0]
     work = force_work(start, nbr)
+    # the members of each body, in sphere order (so a body's load sums them in the order
+    # body_loads does), and the bodies' chunks
+    mstart, mlist = counting_sort(sbody, ns, nb)
+    nch = min(STEP_CHUNKS, max(nb, 1))
+    cb = np.empty(nch + 1, np.int64)
+    for c in range(nch + 1):
+        cb[c] = (c * nb) // nch
+    cmax = np.zeros(nch)
+    cst = np.zeros(nch, np.int64)
+    clast = np.full(nch, -1, np.int64)
+    cval = np.zeros(nch)
+    gx, gy, gz = p.gx, p.gy, p.gz
     for step in range(n_steps):
-        # kick (half) and drift
-        for b in range(nb):
-            im = inv_m[b]
-            ii = inv_i[b]
-            rigid = brigid[b] != 0
-            if rigid:
-                _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, half)
-                _free_rotation(b, bquat, bangmom, binertia, dt)
-            for a in range(3):
-                bvel[b, a] += half * bforce[b, a] * im
-                if not rigid:
-                    bomega[b, a] += half * btorque[b, a] * ii
-                x = bpos[b, a] + dt * bvel[b, a]
-                if per[a] != 0.0:
-                    if x >= L[a]:
-                        x -= L[a]
-                    elif x < 0.0:
-                        x += L[a]
-                    if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
-                        x -= L[a] * math.floor(x / L[a])
-                bpos[b, a] = x
-        sphere_positions(bpos, bquat, sbody, soff, spos, sarm)
-        # Verlet list: rebuild when any sphere moved more than half the skin
+        # kick (half) and drift, members placed, largest displacement since the list build
+        _kick_drift_chunks(cb, cmax, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom, binertia,
+                           bforce, btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2)
         dmax2 = 0.0
-        for s in range(ns):
-            dx = _min_image(spos[s, 0] - ref[s, 0], w0, iw0)
-            dy = _min_image(spos[s, 1] - ref[s, 1], w1, iw1)
-            dz = _min_image(spos[s, 2] - ref[s, 2], w2, iw2)
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 > dmax2:
-                dmax2 = d2
+        for c in range(nch):
+            if cmax[c] > dmax2:
+                dmax2 = cmax[c]
+        # Verlet list: rebuild when any sphere moved more than half the skin
         if math.sqrt(dmax2) > 0.5 * skin:
             start, nbr, hist = build_neighbours(spos, srad, sbody, p, start, nbr, hist)
             work = force_work(start, nbr)
@@ -959,30 +1067,15 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
         t += dt
         st = compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, work, walls,
                             whist, p, t, sforce, storque, info)
-        body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque)
-        # kick (half), damping, checks
-        for b in range(nb):
-            im = inv_m[b]
-            ii = inv_i[b]
-            v2 = 0.0
-            rigid = brigid[b] != 0
-            for a in range(3):
-                if damp > 0.0:
-                    bforce[b, a] -= damp * bmass[b] * bvel[b, a]
-                    btorque[b, a] -= damp * binertia[b, a if rigid else 0] * bomega[b, a]
-                bvel[b, a] += half * bforce[b, a] * im
-                if not rigid:
-                    bomega[b, a] += half * btorque[b, a] * ii
-                v2 += bvel[b, a] * bvel[b, a]
-            if rigid:
-                _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, half)
-            if not (v2 < vmax2):  # also catches nan
-                if math.isfinite(v2):
-                    st |= ST_SPEED
-                else:
-                    st |= ST_NONFINITE
-                info[0] = b
-                info[2] = math.sqrt(v2) if math.isfinite(v2) else v2
+        # body loads, kick (half), damping, checks; each chunk keeps its flags and its last
+        # offending body, read in chunk order below (the last offender wins, as in one loop)
+        _load_kick_chunks(cb, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel, bomega,
+                          bquat, bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval)
+        for c in range(nch):
+            if clast[c] >= 0:
+                st |= cst[c]
+                info[0] = clast[c]
+                info[2] = cval[c]
         if st != ST_OK:
             status = st
             return start, nbr, hist, status, step + 1, rebuilds, t
