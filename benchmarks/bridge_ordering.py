@@ -1,0 +1,157 @@
+"""The paper's "G-5 gave the highest Phi_m of the nine" as data: a check of the shipped bridge, and
+what conditioning on it would change.
+
+    python benchmarks/bridge_ordering.py [--draws 4000] [--seed 0]
+
+science.md gives three measured tapped densities (G-1, G-5, G-9) and one more measured fact:
+among the nine blends, G-5 measured highest. For the six blends held back (G-2, G-3, G-4, G-6,
+G-7, G-8) that is an inequality observation, each measured value below G-5's 0.8293, which the
+shipped calibration (``meltcast.models.bridge``) does not use. Two things follow from it:
+
+1. **A posterior predictive check** (Gelman, Meng & Stern, Stat. Sin. 6 (1996) 733): the
+   probability, under the shipped bridge's own joint predictive distribution (each reading's
+   parameter posterior, discrepancy GP and the 0.005 repeatability of a tapped density), that
+   all six measure below 0.8293. A model that believed the finding would give it a high
+   probability.
+2. **Conditioning on it**: the measured values as censored observations (Da Veiga & Marrel,
+   "Gaussian process modeling with inequality constraints", Ann. Fac. Sci. Toulouse 21 (2012)
+   529: a GP conditioned on inequalities is a truncated Gaussian, its moments by sampling). For
+   each grid point of each reading's parameter posterior, joint draws of the six and the targets
+   (the same standard normal draws for every grid point, seeded), kept where the six's measured
+   values (latent plus noise) lie below 0.8293: the fraction kept multiplies the grid point's
+   weight (and, summed, the reading's evidence), the kept draws give the targets' moments. The
+   leave-one-out refits each reading on two measurements and applies the constraint only to the
+   six, never to the left-out blend (the finding also says G-1 and G-9 are below G-5; that
+   would be information about the left-out value); leaving out G-5 drops the constraint.
+
+Nothing here changes the shipped model; it says how far the finding disagrees with it and what
+using it would do. Writes ``benchmarks/results/bridge_ordering.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RES = ROOT / "benchmarks" / "results"
+
+BLENDS = {"G-1": (40, 50, 10), "G-2": (40, 40, 20), "G-3": (40, 30, 30), "G-4": (50, 40, 10),
+          "G-5": (50, 30, 20), "G-6": (50, 20, 30), "G-7": (60, 30, 10), "G-8": (60, 20, 20),
+          "G-9": (60, 10, 30)}
+HELD_BACK = ("G-2", "G-3", "G-4", "G-6", "G-7", "G-8")
+
+
+def conditioned(c, X_tr, y_tr, w_full, alpha, Xt, top, draws: int, rng, use: bool = True):
+    """Moments at ``Xt`` of reading ``c`` fitted to ``(X_tr, y_tr)`` (grid weights ``w_full``,
+    GP weights ``alpha``), conditioned (``use``) on the six held-back blends measuring below
+    ``top``. Returns ``(mean, std, p, posterior)``: ``p`` the prior predictive probability of the
+    condition, ``posterior`` the parameters' mean before and after."""
+    X6 = np.array([BLENDS[k] for k in HELD_BACK], float) / 100.0
+    idx = np.flatnonzero(w_full > 1e-8 * w_full.max())
+    w = w_full[idx] / w_full[idx].sum()
+    Xa = np.vstack([X6, Xt])
+    mean, cov = c._predict_grid(Xa, idx, X_tr, alpha, full=True)
+    vals, vecs = np.linalg.eigh(cov)
+    root = vecs * np.sqrt(np.clip(vals, 0.0, None))
+    E = rng.standard_normal((draws, Xa.shape[0])) @ root.T  # the latent deviations, shared by grid points
+    noise = rng.standard_normal((draws, len(HELD_BACK))) * c._p.noise_std
+    n6 = len(HELD_BACK)
+    P = np.empty(idx.size)
+    M1 = np.empty((idx.size, Xt.shape[0]))
+    M2 = np.empty_like(M1)
+    for g in range(idx.size):
+        z = mean[:, g][None, :] + E
+        held = np.all(z[:, :n6] + noise < top, axis=1)
+        P[g] = held.mean()
+        ok = held if use else np.ones(draws, bool)
+        zt = z[ok, n6:] if ok.any() else z[:, n6:]
+        M1[g] = zt.mean(axis=0)
+        M2[g] = (zt**2).mean(axis=0)
+    p = float(w @ P)
+    w2 = w * P / max(p, 1e-300) if use else w
+    m = w2 @ M1
+    sd = np.sqrt(np.maximum(w2 @ M2 - m**2, 0.0))
+    lg, mu = c.lg[idx], c.mu[idx]
+    post = {"log10_surface_energy": [float(w @ lg), float(w2 @ lg)], "friction": [float(w @ mu), float(w2 @ mu)]}
+    return m, sd, p, post
+
+
+def evaluate(mix, draws: int, seed: int, use: bool) -> dict:
+    rng = np.random.default_rng(seed)
+    X3, y3 = mix.X_, mix.y_
+    top = float(y3[1])  # G-5, the measured maximum
+    Xall = np.array([BLENDS[k] for k in BLENDS], float) / 100.0
+    parts, ps, posts = [], [], []
+    for c in mix.components:
+        m, sd, p, post = conditioned(c, X3, y3, c.w_, c.alpha_, Xall, top, draws, rng, use)
+        parts.append((m, sd))
+        ps.append(p)
+        posts.append(post)
+    w = mix.weights_ * np.array(ps) if use else mix.weights_
+    w = w / w.sum()
+    m = sum(wk * pk[0] for wk, pk in zip(w, parts))
+    sd = np.sqrt(np.maximum(sum(wk * (pk[1] ** 2 + pk[0] ** 2) for wk, pk in zip(w, parts)) - m**2, 0.0))
+    loo = []
+    for i in range(y3.size):
+        tr = np.arange(y3.size) != i
+        means, logz = [], []
+        for c in mix.components:
+            sub = c.refit(X3[tr], y3[tr])  # the discrepancy amplitude rechosen on two, as the shipped LOO does
+            mi, _, pi, _ = conditioned(sub, X3[tr], y3[tr], sub.w_, sub.alpha_, X3[i : i + 1], top, draws, rng,
+                                       use and i != 1)
+            means.append(float(mi[0]))
+            logz.append(sub.log_evidence() + (math.log(max(pi, 1e-300)) if use and i != 1 else 0.0))
+        a = np.log(mix.prior_w) + np.array(logz)
+        wl = np.exp(a - a.max())
+        wl /= wl.sum()
+        pred = float(wl @ np.array(means))
+        loo.append({"blend": list(BLENDS)[[0, 4, 8][i]], "measured": float(y3[i]), "predicted": pred,
+                    "error": pred - float(y3[i])})
+    return {"conditioned": use, "p_six_below_g5": dict(zip(mix.labels, ps)),
+            "p_six_below_g5_mixture": float(mix.weights_ @ np.array(ps)),
+            "weights": dict(zip(mix.labels, map(float, w))), "posterior_mean_before_after": dict(zip(mix.labels, posts)),
+            "predictions": {k: {"mean": float(a), "std": float(b)} for k, a, b in zip(BLENDS, m, sd)},
+            "ranking": sorted(BLENDS, key=lambda k: -m[list(BLENDS).index(k)]),
+            "loo": loo, "loo_rmse": math.sqrt(sum(r["error"] ** 2 for r in loo) / len(loo))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--draws", type=int, default=4000, help="joint draws per grid point")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    from meltcast.errors import MeltcastError
+
+    try:
+        from meltcast.models.bridge import load_bridge
+
+        mix = load_bridge()
+        out = {"draws": a.draws, "seeds": [a.seed, a.seed + 1], "runs": []}
+        for seed in (a.seed, a.seed + 1):
+            for use in (False, True):
+                out["runs"].append({"seed": seed, **evaluate(mix, a.draws, seed, use)})
+    except MeltcastError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for r in out["runs"]:
+        tag = "conditioned on G-5 highest" if r["conditioned"] else "shipped (unconditioned)   "
+        preds = " ".join(f"{k} {v['mean']:.4f}+-{v['std']:.4f}" for k, v in r["predictions"].items() if k in HELD_BACK)
+        errs = ", ".join(f"{e['blend']} {e['error']:+.4f}" for e in r["loo"])
+        weights = ", ".join(f"{k} {v:.2f}" for k, v in r["weights"].items())
+        print(f"seed {r['seed']} {tag}: P(six below G-5) {r['p_six_below_g5_mixture']:.3f}, LOO {r['loo_rmse']:.4f} "
+              f"({errs}); weights {weights}")
+        print(f"    {preds}; ranking {','.join(r['ranking'])}")
+    RES.mkdir(parents=True, exist_ok=True)
+    (RES / "bridge_ordering.json").write_text(json.dumps(out, indent=1))
+    print(f"wrote {RES / 'bridge_ordering.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
