@@ -166,3 +166,46 @@ def test_a_run_gives_the_caller_its_thread_count_back():
         assert sim._governor.calls >= 2  # it did probe the other count at least once
     finally:
         numba.set_num_threads(before)
+
+
+def clump_bed(steps=12000):
+    """80 rods of three spheres and 80 single spheres dropped with random spins into a periodic
+    box: rigid-body kicks, free rotation and members on every chunk of the parallel integrator."""
+    from meltcast.dem.engine import BodyShape
+
+    rng = np.random.default_rng(5)
+    r = 0.4e-3
+    c = np.zeros((3, 3))
+    c[:, 0] = np.array([-1.0, 0.0, 1.0]) * 0.5e-3
+    vol = 3 * 4 / 3 * np.pi * r**3 * 0.9
+    rod = BodyShape(c, np.full(3, r), vol, (0.4 * vol * r**2, 1.3 * vol * r**2, 1.6 * vol * r**2))
+    ball = BodyShape.sphere(r)
+    L = 0.008
+    g = (np.arange(4) + 0.5) * 2.0e-3  # cells wider than a rod: nothing overlaps at the start
+    pos = np.array([(x, y, z) for z in np.arange(10) * 2.0e-3 + 1.0e-3 for y in g for x in g])
+    n = pos.shape[0]
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    shapes = [rod if k % 2 == 0 else ball for k in range(n)]
+    sim = Simulation.from_bodies(pos, q, shapes, Material(friction=0.4), Container("periodic", (L, L)),
+                                 spatial_sort=True)
+    sim.vel[:] = rng.normal(size=(n, 3)) * 0.1
+    sim.set_angular_velocity(rng.normal(size=(n, 3)) * 50.0)
+    sim.run(steps)
+    return sim
+
+
+def test_clumps_and_spheres_give_the_same_bits_on_one_and_two_threads():
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = clump_bed()
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        two = clump_bed()
+    finally:
+        numba.set_num_threads(before)
+    assert np.count_nonzero(np.any(one._nl[2] != 0, axis=1)) > 150  # a bed in contact, not a falling cloud
+    assert np.abs(one.angmom).max() > 0
+    for a, b in ((one.pos, two.pos), (one.quat, two.quat), (one.angmom, two.angmom), (one.vel, two.vel),
+                 (one._nl[2], two._nl[2])):
+        np.testing.assert_array_equal(a, b)
