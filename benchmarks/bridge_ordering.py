@@ -107,10 +107,7 @@ def evaluate(mix, draws: int, seed: int, use: bool) -> dict:
                                        use and i != 1)
             means.append(float(mi[0]))
             logz.append(sub.log_evidence() + (math.log(max(pi, 1e-300)) if use and i != 1 else 0.0))
-        a = np.log(mix.prior_w) + np.array(logz)
-        wl = np.exp(a - a.max())
-        wl /= wl.sum()
-        pred = float(wl @ np.array(means))
+        pred = float(mix._weights(logz, mix.prior_w) @ np.array(means))  # prior x evidence (x P(constraint))
         loo.append({"blend": list(BLENDS)[[0, 4, 8][i]], "measured": float(y3[i]), "predicted": pred,
                     "error": pred - float(y3[i])})
     return {"conditioned": use, "p_six_below_g5": dict(zip(mix.labels, ps)),

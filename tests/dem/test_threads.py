@@ -41,15 +41,21 @@ def digest(sim) -> str:
     return h.hexdigest()
 
 
-def test_one_two_and_three_threads_give_bit_identical_beds():
+def on_one_and_two_threads(make):
+    """``make()`` run on one thread, then on two (where Numba has them); the caller's count kept."""
     before = numba.get_num_threads()
     try:
         numba.set_num_threads(1)
-        one = frictional_bed()
+        one = make()
         numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
-        two = frictional_bed()
+        two = make()
     finally:
         numba.set_num_threads(before)
+    return one, two
+
+
+def test_one_two_and_three_threads_give_bit_identical_beds():
+    one, two = on_one_and_two_threads(frictional_bed)
     start, nbr, hist, _ = one._nl
     touching = int(np.count_nonzero(np.any(hist != 0, axis=1)))
     assert touching > one.n_particles  # a bed: more than one spring per sphere
@@ -196,14 +202,7 @@ def clump_bed(steps=12000):
 
 
 def test_clumps_and_spheres_give_the_same_bits_on_one_and_two_threads():
-    before = numba.get_num_threads()
-    try:
-        numba.set_num_threads(1)
-        one = clump_bed()
-        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
-        two = clump_bed()
-    finally:
-        numba.set_num_threads(before)
+    one, two = on_one_and_two_threads(clump_bed)
     assert np.count_nonzero(np.any(one._nl[2] != 0, axis=1)) > 150  # a bed in contact, not a falling cloud
     assert np.abs(one.angmom).max() > 0
     for a, b in ((one.pos, two.pos), (one.quat, two.quat), (one.angmom, two.angmom), (one.vel, two.vel),

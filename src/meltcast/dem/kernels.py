@@ -695,16 +695,21 @@ def _pair_energy(d, R, g, hertz, A):
 @njit(cache=True)
 def body_loads(sforce, storque, sarm, sbody, bmass, p, bforce, btorque):
     """Sum member forces into body force and torque about the centre of mass; add gravity."""
-    nb = bmass.size
-    for b in range(nb):
-        bforce[b, 0] = bmass[b] * p.gx
-        bforce[b, 1] = bmass[b] * p.gy
-        bforce[b, 2] = bmass[b] * p.gz
-        btorque[b, 0] = 0.0
-        btorque[b, 1] = 0.0
-        btorque[b, 2] = 0.0
+    for b in range(bmass.size):
+        _gravity_load(b, bmass, p.gx, p.gy, p.gz, bforce, btorque)
     for s in range(sbody.size):
         _add_member_load(s, sbody[s], sforce, storque, sarm, bforce, btorque)
+
+
+@njit(cache=True, inline="always")
+def _gravity_load(b, bmass, gx, gy, gz, bforce, btorque):
+    """Start body ``b``'s load: its weight, and no torque (members add theirs)."""
+    bforce[b, 0] = bmass[b] * gx
+    bforce[b, 1] = bmass[b] * gy
+    bforce[b, 2] = bmass[b] * gz
+    btorque[b, 0] = 0.0
+    btorque[b, 1] = 0.0
+    btorque[b, 2] = 0.0
 
 
 @njit(cache=True, inline="always")
@@ -927,12 +932,7 @@ def _load_kick(c, lo, hi, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, b
     last = -1
     val = 0.0
     for b in range(lo, hi):
-        bforce[b, 0] = bmass[b] * gx
-        bforce[b, 1] = bmass[b] * gy
-        bforce[b, 2] = bmass[b] * gz
-        btorque[b, 0] = 0.0
-        btorque[b, 1] = 0.0
-        btorque[b, 2] = 0.0
+        _gravity_load(b, bmass, gx, gy, gz, bforce, btorque)
         for k in range(mstart[b], mstart[b + 1]):
             _add_member_load(mlist[k], b, sforce, storque, sarm, bforce, btorque)
         im = inv_m[b]
