@@ -123,6 +123,8 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=4000, help="joint draws per grid point")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
+    if a.draws < 100:
+        ap.error(f"--draws {a.draws}: need at least 100 joint draws per grid point")
     from meltcast.errors import MeltcastError
 
     try:

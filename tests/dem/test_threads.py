@@ -208,3 +208,29 @@ def test_clumps_and_spheres_give_the_same_bits_on_one_and_two_threads():
     for a, b in ((one.pos, two.pos), (one.quat, two.quat), (one.angmom, two.angmom), (one.vel, two.vel),
                  (one._nl[2], two._nl[2])):
         np.testing.assert_array_equal(a, b)
+
+
+def test_the_speed_guard_names_the_last_offending_body_on_any_thread_count():
+    """The guard's flags are kept per chunk of bodies and read in chunk order: two runaway bodies
+    far apart in the body order (different chunks) report the later one, as one serial loop did,
+    on one thread and on two."""
+    from meltcast.dem.engine import UnstableSimulationError
+
+    def runaway():
+        g = (np.arange(8) + 0.5) * 1.2e-3
+        pos = np.array([(x, y, z) for z in np.arange(4) * 1.2e-3 + 0.6e-3 for y in g for x in g])  # 256 spheres
+        sim = Simulation.from_spheres(pos, np.full(len(pos), 0.5e-3), Material(), Container("periodic", (9.6e-3, 9.6e-3)))
+        v = 2.0 * sim.params.v_max
+        sim.vel[10] = (v, 0.0, 0.0)
+        sim.vel[200] = (0.0, 1.5 * v, 0.0)
+        try:
+            sim.run(10)
+        except UnstableSimulationError as exc:
+            return exc, sim
+        raise AssertionError("the speed guard did not stop the run")
+
+    (e1, s1), (e2, s2) = on_one_and_two_threads(runaway)
+    for e, s in ((e1, s1), (e2, s2)):
+        assert e.particle == 200 and "particle 200 reached" in str(e) and "\n" not in str(e)
+        assert e.value > 2.0 * s.params.v_max  # the later body's speed (it started 1.5x the other's)
+        assert np.all(np.isfinite(s.pos))
