@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -402,3 +403,96 @@ def test_calibrate_on_the_shipped_runs_reproduces_the_shipped_bridge(capsys):
     assert res["readings"] == pytest.approx(dict(zip(shipped["labels"], shipped["weights"])), abs=1e-12)
     assert main(["calibrate", "--measured", m, "--runs", "shipped", "--fidelity", "smoke"]) == 2
     assert "read-only" in capsys.readouterr().err
+
+
+# -- censored measurements ("G-5 gave the highest Phi_m of the nine") ---------------------------
+
+ONE_POINT = DiscrepancyPrior(bias_std=0.02, gp_std=0.01, log_gamma=(-4.0, -4.0, 1), friction=(0.4, 0.4, 1))
+
+
+def test_censored_moments_match_rejection_sampling_of_the_joint_gaussian():
+    """At one parameter point the calibrated model is one Gaussian: conditioned on two blends
+    measuring below bounds, its probability is the bivariate normal CDF (scipy, Genz), and the
+    mean and std at other blends are those of joint draws of (measured values, targets) kept
+    where the bounds hold: brute force, with none of the linear conditioning used by the model."""
+    from scipy.stats import multivariate_normal
+
+    r = MonoResponse(_rows())
+    y = np.array([0.7932, 0.8293, 0.7981])
+    plain = BridgeCalibration(r, prior=ONE_POINT).fit(X3, y)
+    Xb = np.array([[0.5, 0.4, 0.1], [0.6, 0.2, 0.2]])
+    mb, Sb = plain.predict_cov(Xb, measurement=True)
+    ub = mb + np.array([-0.5, 0.3]) * np.sqrt(np.diag(Sb))  # one bound binding hard, one mildly
+    m = BridgeCalibration(r, prior=ONE_POINT).fit(X3, y, below=(Xb, ub))
+    p = multivariate_normal(mean=mb, cov=Sb).cdf(ub)
+    assert m.censored_summary()["p_given_measured"] == pytest.approx(p, abs=4 * math.sqrt(p * (1 - p) / 16384))
+    assert m.log_evidence() == pytest.approx(plain.log_evidence() + math.log(m.censored_summary()["p_given_measured"]))
+    Xt = np.array([[0.5, 0.3, 0.2], [0.45, 0.45, 0.1], [0.2, 0.2, 0.6]])
+    mean, cov = plain._predict_grid(np.vstack([Xb, Xt]), plain.keep_, plain.X_, plain.alpha_, full=True)
+    cov[:2, :2] += plain.prior.noise_std**2 * np.eye(2)  # the censored values are measurements
+    z = np.random.default_rng(7).multivariate_normal(mean[:, 0], cov, size=400_000)
+    kept = z[np.all(z[:, :2] < ub, axis=1), 2:]
+    mu, sd = m.predict(Xt, return_std=True)
+    se = kept.std(axis=0) / math.sqrt(kept.shape[0])
+    np.testing.assert_allclose(mu, kept.mean(axis=0), atol=5 * se.max() + 3e-4 * sd.max())
+    np.testing.assert_allclose(sd, kept.std(axis=0), rtol=0.03)
+    # the binding bound pulls its own blend down and narrows it; unconditioned it was above half the time
+    mu_b, sd_b = m.predict(Xb, return_std=True)
+    assert mu_b[0] < plain.predict(Xb)[0] and sd_b[0] < np.sqrt(Sb[0, 0])
+
+
+def test_censored_calibration_saves_loads_and_its_draws_agree_with_its_moments(tmp_path):
+    r = MonoResponse(_rows())
+    y = np.array([0.7932, 0.8293, 0.7981])
+    Xb = np.array([b.mass_fractions for b in Blend.references() if b.name not in ("G-1", "G-5", "G-9")])
+    m = BridgeCalibration(r).fit(X3, y, below=(Xb, np.full(len(Xb), 0.8293)), below_source="b.csv")
+    again = load_bridge(m.save(tmp_path / "c.json"))
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    np.testing.assert_array_equal(again.predict(X), m.predict(X))
+    d = json.loads((tmp_path / "c.json").read_text())["censored"]
+    assert d["source"] == "b.csv" and len(d["below"]) == 6 and 0 < d["p_given_measured"] <= 1
+    mu, C = m.predict_cov(X)
+    np.testing.assert_allclose(np.sqrt(np.diag(C)), m.predict(X, return_std=True)[1], rtol=1e-9)
+    S = m.sample(X, 40000, seed=2)
+    sd = np.sqrt(np.diag(C))
+    np.testing.assert_allclose(S.mean(axis=0), mu, atol=4 * sd.max() / math.sqrt(40000))
+    np.testing.assert_allclose(np.cov(S.T), C, atol=0.05 * sd.max() ** 2)
+    # refitting without them is the plain calibration; suggest's refit keeps them
+    np.testing.assert_array_equal(m.refit(X3, y).predict(X), BridgeCalibration(r).fit(X3, y).predict(X))
+    from meltcast.study.suggest import _refit
+
+    np.testing.assert_array_equal(_refit(m, X3, y).predict(X), m.predict(X))
+
+
+def test_a_bound_equal_to_a_measured_value_leaves_with_it_in_the_leave_one_out():
+    r = MonoResponse(_rows())
+    y = np.array([0.7932, 0.8293, 0.7981])
+    Xb = np.array([[0.4, 0.4, 0.2], [0.6, 0.2, 0.2]])
+    m = BridgeCalibration(r).fit(X3, y, below=(Xb, np.array([0.8293, 0.81])))
+    assert m.below_without(0)[1].tolist() == [0.8293, 0.81]
+    assert m.below_without(1)[1].tolist() == [0.81]  # "below G-5's value" goes when G-5 is left out
+    # each left-out prediction is the refit on the others with the bounds that remain
+    for i in range(3):
+        tr = np.arange(3) != i
+        sub = BridgeCalibration(r, prior=replace(m.prior, gp_std=m.gp_std_)).fit(X3[tr], y[tr], below=m.below_without(i))
+        assert m.loo()["loo"][i]["predicted"] == pytest.approx(float(sub.predict(X3[i : i + 1])[0]), abs=1e-12)
+
+
+def test_impossible_or_malformed_bounds_are_one_line_errors(tmp_path, capsys):
+    r = MonoResponse(_rows())
+    y = np.array([0.7932, 0.8293, 0.7981])
+    with pytest.raises(DataError, match="probability 0"):
+        BridgeCalibration(r, prior=ONE_POINT).fit(X3, y, below=(X3[:1], np.array([0.5])))
+    with pytest.raises(DataError, match="one bound per censored blend"):
+        BridgeCalibration(r).fit(X3, y, below=(X3[:2], np.array([0.8])))
+    with pytest.raises(DataError, match=r"must lie in \(0, 1\)"):
+        BridgeCalibration(r).fit(X3, y, below=(X3[:1], np.array([1.2])))
+    from meltcast.cli import main
+    from meltcast.resources import shipped_path
+
+    b = tmp_path / "b.csv"
+    b.write_text("S-3,S-2,S-1,phi_m\n0.4,0.4,0.2,0.8293\n")
+    assert main(["calibrate", "--measured", str(shipped_path("hmx_measured.csv")), "--below", str(b),
+                 "--runs", "shipped"]) == 2
+    err = capsys.readouterr().err
+    assert "header must be S-3,S-2,S-1,below" in err and err.count("\n") == 1

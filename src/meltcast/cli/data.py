@@ -193,6 +193,7 @@ def _run_calibrate(a) -> int:
 
     mat = _materials(a)
     X, y = load_measured_csv(a.measured, mat.names)  # checked before any DEM run
+    below = load_measured_csv(a.below, mat.names, column="below") if a.below else None
     from meltcast.models.interaction import load_interaction
 
     interaction = load_interaction(a.interaction)  # so is the interaction file
@@ -237,7 +238,7 @@ def _run_calibrate(a) -> int:
         model = BridgeMixture([bridge(c) for c in readings.values()], prior, list(readings))
     else:
         model = bridge(mat.classes)
-    model.fit(X, y, source=str(a.measured))
+    model.fit(X, y, source=str(a.measured), below=below, below_source=str(a.below or ""))
     post = model.posterior_summary()
     loo = model.loo()
     model.meta_.update(runs=str(log.path), dem_design=fid.as_dict(), n_runs=len(rows), version=code_version(),
@@ -255,6 +256,7 @@ def _run_calibrate(a) -> int:
     out = {"params": post["params"], "std": post["std"], "correlation": post["correlation"], "map": post["map"],
            "loo_rmse": loo["loo_rmse"], "loo": loo["loo"], "log_evidence": model.log_evidence(),
            "gp_std": model.gp_std_, "K": model.K, "readings": post.get("readings"),
+           "censored": model.censored_summary() if below is not None else None,
            "interaction": {**interaction.describe(), "source": interaction.meta.get("path", "de Larrard")}, "runs": {**counts, "log": str(log.path),
            "used": len(rows)}, "reference_blends": {b.name: {"phi_m": float(m), "std": float(s)}
                                                    for b, m, s in zip(refs, pm, ps)},
@@ -280,6 +282,10 @@ def _run_calibrate(a) -> int:
     else:
         print(f"  log evidence    {out['log_evidence']:.3f} (discrepancy std {model.gp_std_:g}; compare materials "
               f"readings or K by its difference)")
+    if below is not None:
+        cen = out["censored"]
+        print(f"  censored        {below[1].size} blends measured below a bound ({a.below}); probability of the "
+              f"bounds given the measured values alone {cen['p_given_measured']:.2f}")
     print(f"  leave-one-out RMS error {loo['loo_rmse']:.4f}:")
     for r in loo["loo"]:
         print(f"    {':'.join(f'{100 * v:.0f}' for v in r['blend']):>9}  measured {r['measured']:.4f}  "
@@ -340,6 +346,10 @@ def register(sub) -> dict:
                                           "(Bayesian, through the scale bridge)")
     pc.add_argument("--measured", required=True, metavar="CSV",
                     help="measured Phi_m, header S-3,S-2,S-1,phi_m (the --materials file's class names)")
+    pc.add_argument("--below", default=None, metavar="CSV",
+                    help="censored measurements: blends known only to have measured below a bound, header "
+                         "S-3,S-2,S-1,below (e.g. 'G-5 gave the highest Phi_m': the other blends below G-5's value; "
+                         "a bound equal to a measured value leaves with that blend in the leave-one-out)")
     _add_materials_arg(pc)
     pc.add_argument("--fidelity", default="campaign", help="DEM design: campaign (default) or smoke (a pipeline test)")
     pc.add_argument("--runs", default="studies/calibration_runs.jsonl", metavar="FILE.jsonl|shipped",

@@ -46,6 +46,21 @@ of the discrepancy-corrected model (mean and variance by the law of total varian
 parameters' uncertainty carries into every std that ``predict`` and ``optimize`` print.
 Hyperparameters ``sigma_b, s, ell`` are fixed (three measurements cannot estimate them); their
 values are in :class:`DiscrepancyPrior` with the reasons.
+
+Censored measurements
+---------------------
+A measurement known only as a bound (``y_j < u_j``: "G-5 gave the highest Phi_m of the nine"
+says each of the other six measured below G-5's 0.8293) is an inequality observation. Given the
+measured values and ``theta``, the censored blends' measured values ``v = f(x_b) + eps`` are jointly
+Gaussian, ``N(m_b(theta), S)``; the bound makes them a truncated Gaussian (Da Veiga & Marrel,
+Ann. Fac. Sci. Toulouse 21 (2012) 529). Its probability ``P(theta) = P(v < u)`` multiplies the
+grid weight of ``theta`` (and the evidence), and since ``f(x) | v`` is Gaussian with a mean linear
+in ``v``, the prediction at any blend follows exactly from the truncated ``v``'s first two
+moments: ``E f(x) = m_x + B (E v - m_b)``, ``Var f(x) = Sigma_xx - B Sigma_bx + B Cov(v) B'`` with
+``B = Sigma_xb S^-1``. ``P``, ``E v`` and ``Cov v`` come from seeded joint draws of ``v`` (the same
+draws at every grid point: common random numbers), :data:`BridgeCalibration.CENSORED_DRAWS` of
+them; a joint draw of ``f`` takes a kept draw of ``v`` and the Gaussian around it, so ``sample``
+is exact up to that representation.
 """
 
 from __future__ import annotations
@@ -313,6 +328,16 @@ def _resample(w: np.ndarray, q: int) -> tuple[np.ndarray, np.ndarray]:
     return u, counts / q
 
 
+def _below_all(E: np.ndarray, slack: np.ndarray) -> np.ndarray:
+    """``(g, D)`` booleans: draw ``d`` of ``E (D, m)`` lies below ``slack[g]`` in every column
+    (a column at a time over contiguous rows: much faster than ``np.all`` over a short axis)."""
+    Ec = np.ascontiguousarray(E.T)
+    ok = Ec[0][None, :] < slack[:, :1]
+    for j in range(1, Ec.shape[0]):
+        ok &= Ec[j][None, :] < slack[:, j : j + 1]
+    return ok
+
+
 def _matern52(A: np.ndarray, B: np.ndarray, ell: float) -> np.ndarray:
     r = np.sqrt(np.maximum(((A[:, None, :] - B[None, :, :]) ** 2).sum(-1), 0.0)) / ell
     return (1.0 + math.sqrt(5) * r + 5.0 / 3.0 * r * r) * np.exp(-math.sqrt(5) * r)
@@ -343,6 +368,9 @@ class BridgeCalibration(PhiModel):
     #: grid points carried into predictions: a deterministic systematic resample of the whole
     #: posterior (Kitagawa 1996), so that a broad posterior is represented, not only its top
     MAX_POINTS = 48
+    #: joint draws of the censored measurements per fit, and their seed (module docstring)
+    CENSORED_DRAWS = 16384
+    CENSORED_SEED = 0
 
     def __init__(self, response: MonoResponse, *, K: float = CompactionIndex.VIBRATION,
                  prior: DiscrepancyPrior = DiscrepancyPrior(), classes=HMX_CLASSES, n_bins: int = 15,
@@ -391,13 +419,31 @@ class BridgeCalibration(PhiModel):
         w = np.exp(logw)
         return w / w.sum(), np.linalg.solve(C, R)
 
-    def fit(self, X, y, source: str = "") -> "BridgeCalibration":
-        """Posterior from measured Phi_m ``y (n,)`` at mass fractions ``X (n, k)`` (n >= 1)."""
+    def _check_below(self, below):
+        """``below`` as ``(Xb (m, k) mass fractions, ub (m,) bounds)`` checked, or None."""
+        if below is None:
+            return None
+        Xb, ub = below
+        Xb = self._check_X(Xb)
+        ub = np.asarray(ub, float).ravel()
+        if ub.size != Xb.shape[0] or ub.size < 1:
+            raise DataError(f"need one bound per censored blend, got {Xb.shape[0]} blends and {ub.size} bounds")
+        if not np.all(np.isfinite(ub) & (ub > 0) & (ub < 1)):
+            raise DataError(f"censored bounds {ub.tolist()} must lie in (0, 1)")
+        return Xb.copy(), ub.copy()
+
+    def fit(self, X, y, source: str = "", below=None, below_source: str = "") -> "BridgeCalibration":
+        """Posterior from measured Phi_m ``y (n,)`` at mass fractions ``X (n, k)`` (n >= 1), and
+        optionally censored measurements ``below = (Xb (m, k), ub (m,))``: blends known to have
+        measured below ``ub`` (module docstring). The discrepancy amplitude ("auto") is chosen
+        on the measured values alone."""
         X = self._check_X(X)
         y = np.asarray(y, float).ravel()
         if y.size != X.shape[0] or y.size < 1:
             raise DataError(f"need one measured Phi_m per blend, got {X.shape[0]} blends and {y.size} values")
+        below = self._check_below(below)
         self.X_, self.y_ = X.copy(), y.copy()
+        self.below_, self.below_source_ = None, ""  # the amplitude is chosen without the bounds
         self.H_ = self.grid.predict(self._mass_to_volume(X), prepared=self._prepared)
         self.gp_std_table_ = []
         if self.prior.gp_std == "auto":
@@ -410,57 +456,118 @@ class BridgeCalibration(PhiModel):
                     chosen = g
                     break
             self._p = replace(self.prior, gp_std=chosen if y.size >= 2 else 0.01)
-        self.w_, self.alpha_ = self._posterior(X, y, self.H_)
-        self.keep_, self.keep_w_ = _resample(self.w_, self.MAX_POINTS)
+        self.below_, self.below_source_ = below, str(below_source) if below is not None else ""
+        self.w_, self.alpha_, self.keep_, self.keep_w_, self.cond_, self.log_p_below_ = self._carry(
+            X, y, self.H_, below)
         self.source_ = str(source)
         return self
 
-    def refit(self, X, y, source: str = "") -> "BridgeCalibration":
+    def refit(self, X, y, source: str = "", below=None, below_source: str = "") -> "BridgeCalibration":
         """A new calibration with every setting of this one (response, K, prior, classes, bins,
-        interaction) fitted to ``X``, ``y``; this one is left as it was. The grid and its
-        prepared CPM depend on the settings alone, so they are shared, not rebuilt."""
+        interaction) fitted to ``X``, ``y`` (and ``below``, none unless given); this one is left
+        as it was. The grid and its prepared CPM depend on the settings alone, so they are
+        shared, not rebuilt."""
         new = copy.copy(self)
         new.meta_ = {}
-        return new.fit(X, y, source=source)
+        return new.fit(X, y, source=source, below=below, below_source=below_source)
 
-    def _predict_grid(self, X: np.ndarray, idx: np.ndarray, X_tr, alpha,
-                      full: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def _carry(self, X_tr, y_tr, H_tr, below):
+        """The posterior from measurements ``(X_tr, y_tr)`` (model ``H_tr`` over the grid) and
+        censored ``below``: ``(w, alpha, keep, keep_w, cond, log_p)``, the grid weights, GP
+        weights, the carried grid points and their weights, the censored moments at the carried
+        points (None without ``below``) and ``log P(bounds | measured)``."""
+        w, alpha = self._posterior(X_tr, y_tr, H_tr)
+        if below is None:
+            keep, kw = _resample(w, self.MAX_POINTS)
+            return w, alpha, keep, kw, None, 0.0
+        Xb, ub = below
+        idx = np.flatnonzero(w > 1e-12 * w.max())
+        mb, Sbb = self._predict_grid(Xb, idx, X_tr, alpha, full=True)  # f at the censored blends
+        S = Sbb + self._p.noise_std**2 * np.eye(ub.size)  # ... and their measured values
+        vals, vecs = np.linalg.eigh(S)
+        E = (np.random.default_rng(self.CENSORED_SEED).standard_normal((self.CENSORED_DRAWS, ub.size))
+             @ (vecs * np.sqrt(np.clip(vals, 0.0, None))).T)
+        slack = ub[None, :] - mb.T  # (|idx|, m): how far each grid point's mean lies below the bounds
+        P = np.concatenate([_below_all(E, slack[i : i + 64]).mean(axis=1) for i in range(0, idx.size, 64)])
+        p = float(w[idx] @ P)
+        if not p > 0.0:
+            raise DataError(f"the censored bounds {ub.tolist()} have probability 0 given the measured values "
+                            f"(none of {self.CENSORED_DRAWS} joint draws at any parameter value meets them)")
+        w2 = np.zeros_like(w)
+        w2[idx] = w[idx] * P / p
+        keep, kw = _resample(w2, self.MAX_POINTS)
+        mask = _below_all(E, slack[np.searchsorted(idx, keep)])  # (q, D)
+        mf = mask.astype(float)
+        cnt = mf.sum(axis=1)
+        d = (mf @ E) / cnt[:, None]  # E v - m_b at each carried point
+        m = ub.size
+        T = (mf @ (E[:, :, None] * E[:, None, :]).reshape(-1, m * m)).reshape(-1, m, m) / cnt[:, None, None]
+        T = T - d[:, :, None] * d[:, None, :]
+        cond = {"Xb": Xb, "S": S, "E": E, "mask": mask, "d": d, "T": T}
+        return w2, alpha, keep, kw, cond, math.log(p)
+
+    def _predict_grid(self, X: np.ndarray, idx: np.ndarray, X_tr, alpha, full: bool = False,
+                      cond: dict | None = None):
         """(n, q) means and (n,) variance of the corrected model at grid points ``idx``; ``full``:
-        the (n, n) covariance instead (the discrepancy's, the same at every grid point)."""
+        the (n, n) covariance instead (the discrepancy's, the same at every grid point).
+        ``cond``: conditioned on censored measurements (from :meth:`_carry`, carried points
+        ``idx``), which adds ``B`` (n, m) as a third item: the means include ``B d``; the
+        variance (or covariance) returned is the part common to every grid point, each point
+        adding ``B T_g B'``."""
         p = self._p
         H = self.grid.predict(self._mass_to_volume(X), prepared=self._at(idx))
         k = p.bias_std**2 + p.gp_std**2 * _matern52(X, X_tr, p.length_scale)  # (n, ntr)
         mean = H + k @ alpha[:, idx]
         CK = np.linalg.solve(self._cov(X_tr), k.T)
+        if cond is not None:
+            kb = p.bias_std**2 + p.gp_std**2 * _matern52(cond["Xb"], X_tr, p.length_scale)  # (m, ntr)
+            Sxb = p.bias_std**2 + p.gp_std**2 * _matern52(X, cond["Xb"], p.length_scale) - CK.T @ kb.T  # (n, m)
+            B = np.linalg.solve(cond["S"], Sxb.T).T
+            mean = mean + B @ cond["d"].T
         if full:
             cov = p.bias_std**2 + p.gp_std**2 * _matern52(X, X, p.length_scale) - k @ CK
+            if cond is not None:
+                cov = cov - B @ Sxb.T
+                return mean, 0.5 * (cov + cov.T), B
             return mean, 0.5 * (cov + cov.T)
         var = p.bias_std**2 + p.gp_std**2 - np.einsum("ij,ji->i", k, CK)
+        if cond is not None:
+            return mean, np.maximum(var - np.einsum("ij,ij->i", B, Sxb), 0.0), B
         return mean, np.maximum(var, 0.0)
+
+    def _moments(self, X, idx, w, X_tr, alpha, cond):
+        """Mean and std (n,) of the posterior mixture at ``X`` over carried points ``idx`` with
+        weights ``w`` (law of total variance)."""
+        if cond is None:
+            mean, var = self._predict_grid(X, idx, X_tr, alpha)
+            within = var
+        else:
+            mean, var, B = self._predict_grid(X, idx, X_tr, alpha, cond=cond)
+            within = var + np.einsum("ni,ij,nj->n", B, np.einsum("q,qij->ij", w, cond["T"]), B)
+        m = mean @ w
+        return m, np.sqrt(np.maximum(within + (mean**2) @ w - m**2, 0.0))
 
     def predict(self, X, return_std: bool = False):
         if not hasattr(self, "w_"):
             raise MeltcastError("the DEM bridge is not calibrated (fit it to measurements first)")
         X = self._check_X(X)
-        idx, w = self.keep_, self.keep_w_
-        mean, var = self._predict_grid(X, idx, self.X_, self.alpha_)
-        m = mean @ w
-        if not return_std:
-            return m
-        total = var + (mean**2) @ w - m**2
-        return m, np.sqrt(np.maximum(total, 0.0))
+        m, sd = self._moments(X, self.keep_, self.keep_w_, self.X_, self.alpha_, self.cond_)
+        return (m, sd) if return_std else m
 
-    def _joint(self, X, measurement: bool) -> tuple[np.ndarray, np.ndarray]:
-        """``(mean (n, q), cov (n, n))``: each carried grid point's corrected mean at ``X`` and the
+    def _joint(self, X, measurement: bool):
+        """``(mean (n, q), cov (n, n), B)``: each carried grid point's corrected mean at ``X``, the
         discrepancy GP's conditional covariance, which is the same at every grid point (it does
-        not depend on the parameters); ``measurement`` adds the noise of a new measurement."""
+        not depend on the parameters; with censored measurements each point adds
+        ``B T_g B'``, ``B`` None without them); ``measurement`` adds the noise of a new
+        measurement."""
         if not hasattr(self, "w_"):
             raise MeltcastError("the DEM bridge is not calibrated (fit it to measurements first)")
         X = self._check_X(X)
-        mean, gp = self._predict_grid(X, self.keep_, self.X_, self.alpha_, full=True)
+        out = self._predict_grid(X, self.keep_, self.X_, self.alpha_, full=True, cond=self.cond_)
+        mean, gp, B = out if self.cond_ is not None else (*out, None)
         if measurement:
             gp = gp + self._p.noise_std**2 * np.eye(X.shape[0])
-        return mean, gp
+        return mean, gp, B
 
     def predict_cov(self, X, measurement: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Mean ``(n,)`` and joint covariance ``(n, n)`` of Phi_m at the blends ``X`` (mass
@@ -469,31 +576,52 @@ class BridgeCalibration(PhiModel):
         (``predict(X, return_std=True)``'s std is the square root of its diagonal).
         ``measurement``: of a new tapped measurement at each blend (plus the prior's
         ``noise_std``, independent between blends)."""
-        mean, gp = self._joint(X, measurement)
+        mean, gp, B = self._joint(X, measurement)
         w = self.keep_w_
         m = mean @ w
         dev = mean - m[:, None]
+        if B is not None:
+            gp = gp + B @ np.einsum("q,qij->ij", w, self.cond_["T"]) @ B.T
         return m, gp + (dev * w) @ dev.T
 
     def sample(self, X, n: int, seed: int = 0, measurement: bool = False) -> np.ndarray:
         """``n`` joint draws ``(n, len(X))`` of Phi_m at the blends ``X`` from the posterior
         predictive: a carried grid point drawn by its weight, then the discrepancy's conditional
-        Gaussian around its mean (``measurement``: plus independent measurement noise). Seeded."""
-        mean, gp = self._joint(X, measurement)
+        Gaussian around its mean (``measurement``: plus independent measurement noise); with
+        censored measurements, around the mean given one of that point's kept draws of them
+        (module docstring). Seeded."""
+        mean, gp, B = self._joint(X, measurement)
         vals, vecs = np.linalg.eigh(gp)  # a square root that tolerates a singular covariance
         root = vecs * np.sqrt(np.clip(vals, 0.0, None))
         rng = np.random.default_rng(seed)
         w = self.keep_w_
         pick = rng.choice(w.size, size=int(n), p=w / w.sum())
-        return mean[:, pick].T + rng.standard_normal((int(n), mean.shape[0])) @ root.T
+        out = mean[:, pick].T + rng.standard_normal((int(n), mean.shape[0])) @ root.T
+        if B is not None:
+            c = self.cond_
+            for g in np.unique(pick):
+                rows = np.flatnonzero(pick == g)
+                kept = np.flatnonzero(c["mask"][g])
+                v = c["E"][kept[rng.integers(kept.size, size=rows.size)]] - c["d"][g]
+                out[rows] += v @ B.T
+        return out
 
     # -- reports -----------------------------------------------------------------------------
+    def censored_summary(self) -> dict:
+        """The censored measurements (blends, bounds, source), the probability of their bounds
+        given the measured values alone, and the sampling that represents them."""
+        Xb, ub = self.below_
+        return {"X": Xb.tolist(), "below": ub.tolist(), "source": self.below_source_,
+                "p_given_measured": math.exp(self.log_p_below_), "draws": self.CENSORED_DRAWS,
+                "seed": self.CENSORED_SEED}
+
     def posterior_summary(self) -> dict:
         """Mean, std and correlation of ``log10 gamma`` and ``mu``; the MAP point."""
         return _grid_summary(self.lg, self.mu, self.w_)
 
-    def log_evidence(self) -> float:
-        """Natural log of the marginal likelihood ``p(y | model)`` of the fitted measurements:
+    def log_evidence(self, censored: bool = True) -> float:
+        """Natural log of the marginal likelihood ``p(y | model)`` of the fitted measurements
+        (``censored``: times the probability of the censored bounds given them, ``p(y, v < u)``):
         the Gaussian density of ``y`` (offset, discrepancy and noise integrated out, module
         docstring) averaged over the uniform prior grid of ``theta``. Two structural choices
         fitted to the same measurements (a reading of the size spreads, ``K``, an interaction)
@@ -506,7 +634,7 @@ class BridgeCalibration(PhiModel):
         n = self.y_.size
         lp = -0.5 * (A * A).sum(axis=0) - float(np.log(np.diag(L)).sum()) - 0.5 * n * math.log(2.0 * math.pi)
         top = float(lp.max())
-        return top + math.log(float(np.exp(lp - top).mean()))
+        return top + math.log(float(np.exp(lp - top).mean())) + (self.log_p_below_ if censored else 0.0)
 
     def _loo_z(self) -> float:
         """RMS of the leave-one-out errors over their predictive std (a new measurement's:
@@ -515,19 +643,29 @@ class BridgeCalibration(PhiModel):
         nz = self._p.noise_std
         return math.sqrt(sum((e["error"] / math.hypot(e["std"], nz)) ** 2 for e in r) / len(r))
 
+    def below_without(self, i: int):
+        """The censored measurements that remain when measured blend ``i`` is left out: a bound
+        equal to its measured value is that measurement ("below G-5's 0.8293") and leaves with it;
+        None where none remain or none were given."""
+        if self.below_ is None:
+            return None
+        Xb, ub = self.below_
+        keep = np.abs(ub - self.y_[i]) > 1e-12
+        return (Xb[keep], ub[keep]) if keep.any() else None
+
     def loo(self) -> dict:
-        """Each measured blend predicted from the posterior refitted on the others."""
+        """Each measured blend predicted from the posterior refitted on the others (with the
+        censored measurements that do not depend on it, :meth:`below_without`)."""
         n = self.y_.size
         if n < 2:
             raise DataError("leave-one-out needs at least 2 measured blends")
         out = []
         for i in range(n):
             tr = np.arange(n) != i
-            w, alpha = self._posterior(self.X_[tr], self.y_[tr], self.H_[tr])
-            order, ww = _resample(w, self.MAX_POINTS)
-            mean, var = self._predict_grid(self.X_[i : i + 1], order, self.X_[tr], alpha)
-            m = float(mean[0] @ ww)
-            sd = math.sqrt(max(float(var[0] + (mean[0] ** 2) @ ww - m * m), 0.0))
+            _, alpha, order, ww, cond, _ = self._carry(self.X_[tr], self.y_[tr], self.H_[tr],
+                                                       self.below_without(i))
+            mm, ss = self._moments(self.X_[i : i + 1], order, ww, self.X_[tr], alpha, cond)
+            m, sd = float(mm[0]), float(ss[0])
             out.append({"blend": self.X_[i].tolist(), "measured": float(self.y_[i]), "predicted": m,
                         "std": sd, "error": m - float(self.y_[i])})
         rmse = math.sqrt(sum(r["error"] ** 2 for r in out) / n)
@@ -537,6 +675,8 @@ class BridgeCalibration(PhiModel):
         d = {"name": self.name, "K": self.K, "n_bins": self.n_bins, "span": self.span,
              "prior": asdict(self.prior), "gp_std": self.gp_std_, "interaction": self.interaction.describe(),
              "n_measured": int(self.y_.size) if hasattr(self, "y_") else 0}
+        if getattr(self, "below_", None) is not None:
+            d["censored"] = self.censored_summary()
         if hasattr(self, "w_"):
             d["posterior"] = self.posterior_summary()
         d.update(self.meta_)
@@ -549,6 +689,7 @@ class BridgeCalibration(PhiModel):
         return {"format": FORMAT, **classes_record(self.classes), "K": self.K, "n_bins": self.n_bins,
                 "span": self.span, "prior": asdict(self.prior), "response": self.response.to_dict(),
                 "measured": {"X": self.X_.tolist(), "y": self.y_.tolist(), "source": self.source_},
+                **({"censored": self.censored_summary()} if self.below_ is not None else {}),
                 "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
                 "gp_std": self.gp_std_, "gp_std_table": self.gp_std_table_,
                 "interaction": self.interaction.to_dict(), "meta": self.meta_}
@@ -569,7 +710,10 @@ class BridgeCalibration(PhiModel):
         inter = BinaryInteraction.from_dict(d["interaction"]) if d.get("interaction") is not None else None
         m = cls(MonoResponse.from_dict(d["response"]), K=d["K"], prior=DiscrepancyPrior(**pr),
                 classes=classes, n_bins=d["n_bins"], span=d["span"], interaction=inter)
-        m.fit(np.array(d["measured"]["X"]), np.array(d["measured"]["y"]), source=d["measured"].get("source", ""))
+        cen = d.get("censored")  # files before 2026-12-24 have none
+        below = (np.array(cen["X"]), np.array(cen["below"])) if cen else None
+        m.fit(np.array(d["measured"]["X"]), np.array(d["measured"]["y"]), source=d["measured"].get("source", ""),
+              below=below, below_source=cen.get("source", "") if cen else "")
         m.meta_ = dict(d.get("meta", {}))
         m.materials_fingerprint_ = fingerprint
         return m
@@ -611,10 +755,11 @@ class BridgeMixture(PhiModel):
         w = np.exp(a - a.max())
         return w / w.sum()
 
-    def fit(self, X, y, source: str = "") -> "BridgeMixture":
-        """Fit every reading to the measured ``y`` at mass fractions ``X``; weights by evidence."""
+    def fit(self, X, y, source: str = "", below=None, below_source: str = "") -> "BridgeMixture":
+        """Fit every reading to the measured ``y`` at mass fractions ``X`` (and the censored
+        ``below``, :meth:`BridgeCalibration.fit`); weights by evidence (of both)."""
         for c in self.components:
-            c.fit(X, y, source=source)
+            c.fit(X, y, source=source, below=below, below_source=below_source)
         return self.weigh()
 
     def weigh(self) -> "BridgeMixture":
@@ -622,20 +767,26 @@ class BridgeMixture(PhiModel):
         what :meth:`fit` does after fitting them, and what a mixture of fitted readings at other
         prior odds needs (``BridgeMixture(m.components, odds, m.labels).weigh()``)."""
         c0 = self.components[0]
-        if any(not np.array_equal(c.y_, c0.y_) or not np.array_equal(c.X_, c0.X_) for c in self.components):
+        def same(a, b):
+            return (a is None) == (b is None) and (a is None or all(np.array_equal(u, v) for u, v in zip(a, b)))
+
+        if any(not np.array_equal(c.y_, c0.y_) or not np.array_equal(c.X_, c0.X_) or not same(c.below_, c0.below_)
+               for c in self.components):
             raise MeltcastError("the readings of a bridge mixture must be fitted to the same measurements")
         self.X_, self.y_, self.source_ = c0.X_, c0.y_, c0.source_
+        self.below_, self.below_source_ = c0.below_, c0.below_source_
         self.weights_ = self._weights([c.log_evidence() for c in self.components], self.prior_w)
         return self
 
-    def refit(self, X, y, source: str = "") -> "BridgeMixture":
-        """A new mixture with every setting of this one fitted to ``X``, ``y`` (this one unchanged)."""
+    def refit(self, X, y, source: str = "", below=None, below_source: str = "") -> "BridgeMixture":
+        """A new mixture with every setting of this one fitted to ``X``, ``y`` (and ``below``,
+        none unless given; this one unchanged)."""
         new = copy.copy(self)
         new.components = [copy.copy(c) for c in self.components]
         for c in new.components:
             c.meta_ = {}
         new.meta_ = {}
-        return new.fit(X, y, source=source)
+        return new.fit(X, y, source=source, below=below, below_source=below_source)
 
     @property
     def gp_std_(self) -> dict:
@@ -671,11 +822,22 @@ class BridgeMixture(PhiModel):
             out = d if out is None else np.where((which == k)[:, None], d, out)
         return out
 
-    def log_evidence(self) -> float:
-        """Natural log of the prior-weighted marginal likelihood of the fitted measurements."""
-        z = np.array([c.log_evidence() for c in self.components])
+    def log_evidence(self, censored: bool = True) -> float:
+        """Natural log of the prior-weighted marginal likelihood of the fitted measurements
+        (``censored``: and of the censored bounds)."""
+        z = np.array([c.log_evidence(censored) for c in self.components])
         top = float(z.max())
         return top + math.log(float(self.prior_w @ np.exp(z - top)))
+
+    def censored_summary(self) -> dict:
+        """The censored measurements and the probability of their bounds given the measured
+        values alone, under the average (each reading's, weighted by its evidence on them)."""
+        d = self.components[0].censored_summary()
+        z0 = np.array([c.log_evidence(False) for c in self.components])
+        w0 = self._weights(z0, self.prior_w)
+        d["p_given_measured"] = float(w0 @ np.array([math.exp(c.log_p_below_) for c in self.components]))
+        d["p_given_measured_by_reading"] = {k: math.exp(c.log_p_below_) for k, c in zip(self.labels, self.components)}
+        return d
 
     def posterior_summary(self) -> dict:
         """The parameters' posterior pooled over the readings (their grids are the same prior
@@ -685,15 +847,16 @@ class BridgeMixture(PhiModel):
         return {**_grid_summary(c0.lg, c0.mu, pooled), "readings": dict(zip(self.labels, map(float, self.weights_)))}
 
     def loo(self) -> dict:
-        """Each measured blend predicted from the others: every reading refitted on them, and
-        the weights too (their evidence on the others)."""
+        """Each measured blend predicted from the others: every reading refitted on them (and
+        on the censored measurements that do not depend on it,
+        :meth:`BridgeCalibration.below_without`), and the weights too (their evidence on them)."""
         n = self.y_.size
         if n < 2:
             raise DataError("leave-one-out needs at least 2 measured blends")
         out = []
         for i in range(n):
             tr = np.arange(n) != i
-            sub = self.refit(self.X_[tr], self.y_[tr])
+            sub = self.refit(self.X_[tr], self.y_[tr], below=self.components[0].below_without(i))
             m, sd = sub.predict(self.X_[i : i + 1], return_std=True)
             out.append({"blend": self.X_[i].tolist(), "measured": float(self.y_[i]), "predicted": float(m[0]),
                         "std": float(sd[0]), "error": float(m[0]) - float(self.y_[i]),
@@ -705,12 +868,15 @@ class BridgeMixture(PhiModel):
              "readings": {k: {"prior": float(p), "weight": float(w)}
                           for k, p, w in zip(self.labels, self.prior_w, getattr(self, "weights_", self.prior_w))},
              "components": [c.describe() for c in self.components]}
+        if getattr(self, "below_", None) is not None:
+            d["censored"] = self.censored_summary()
         d.update(self.meta_)
         return d
 
     def to_dict(self) -> dict:
         return {"format": MIXTURE_FORMAT, "labels": self.labels, "prior": self.prior_w.tolist(),
                 "weights": self.weights_.tolist(), "components": [c.to_dict() for c in self.components],
+                **({"censored": self.censored_summary()} if self.below_ is not None else {}),
                 "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
                 "meta": self.meta_}
 

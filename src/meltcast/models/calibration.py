@@ -57,12 +57,13 @@ GP_LENGTH_SCALES = (0.1, 0.15, 0.2, 0.3, 0.5, 1.0)
 MEASUREMENT_STD = 0.005
 
 
-def load_measured_csv(path: str | Path, names=None) -> tuple[np.ndarray, np.ndarray]:
+def load_measured_csv(path: str | Path, names=None, column: str = "phi_m") -> tuple[np.ndarray, np.ndarray]:
     """``X (n, k)`` mass fractions and ``y (n,)`` measured Phi_m from a CSV (see module doc);
     ``names``: the class names the header must start with (default S-3, S-2, S-1), then
-    ``phi_m``."""
+    ``column`` (``phi_m``; ``below`` for the upper bounds of censored measurements,
+    :meth:`meltcast.models.bridge.BridgeCalibration.fit`)."""
     path = Path(path)
-    header = HEADER if names is None else (*names, "phi_m")
+    header = (*(HEADER[:-1] if names is None else names), column)
     k = len(header) - 1
     count = {3: "three", 4: "four", 5: "five", 6: "six"}.get(k + 1, str(k + 1))
     try:
@@ -89,7 +90,7 @@ def load_measured_csv(path: str | Path, names=None) -> tuple[np.ndarray, np.ndar
             raise DataError(f"{path}, line {i}: mass fractions {x.tolist()} must be >= 0 and sum to 1 "
                             f"(they sum to {x.sum():g})")
         if not (0.0 < vals[k] < 1.0):
-            raise DataError(f"{path}, line {i}: phi_m {vals[k]:g} must lie in (0, 1)")
+            raise DataError(f"{path}, line {i}: {column} {vals[k]:g} must lie in (0, 1)")
         X.append(x)
         y.append(vals[k])
     if not X:

@@ -96,8 +96,8 @@ def _refit(model, X, y, source=""):
     from meltcast.models.bridge import BridgeCalibration, BridgeMixture
     from meltcast.models.calibration import CalibratedModel
 
-    if isinstance(model, (BridgeCalibration, BridgeMixture)):
-        return model.refit(X, y, source=source)
+    if isinstance(model, (BridgeCalibration, BridgeMixture)):  # its censored measurements stay with it
+        return model.refit(X, y, source=source, below=model.below_, below_source=model.below_source_)
     if isinstance(model, CalibratedModel):
         return CalibratedModel(model.base, form=model.form, noise=model.noise).fit(X, y, source=source)
     raise MeltcastError(f"the {model.name} model cannot be refitted to measurements")

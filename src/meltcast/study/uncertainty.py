@@ -87,8 +87,11 @@ def uncertainty_covers(model) -> str:
                 f"in quadrature; the DEM fidelity's level error is absorbed by the calibration")
     if getattr(model, "name", None) == "dem":
         readings = getattr(model, "labels", None)
+        below = getattr(model, "below_", None)
         return ("the calibrated DEM bridge's posterior std: the DEM parameters' uncertainty (surface energy, "
                 "friction) and the model discrepancy left by the measurements"
+                + (f" and the {below[1].size} censored ones (blends known to measure below a bound)"
+                   if below is not None else "")
                 + (f", over the readings of the size spreads ({' and '.join(readings)}, averaged)" if readings else ""))
     fid = _fidelity_of(model)
     if fid in FIDELITY_ERROR:
