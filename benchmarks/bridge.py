@@ -210,8 +210,22 @@ def report(runs: Path, interaction: str = "shipped") -> int:
     from meltcast.models.bridge import HMX_LN_PRIOR, BridgeMixture
 
     cal_ln = BridgeCalibration(resp, interaction=inter, classes=_hmx(math.e)).fit(Xm, ym, source="science.md")
-    avg = BridgeMixture([cal, cal_ln], [1.0 - HMX_LN_PRIOR, HMX_LN_PRIOR], ["log10", "ln"]).fit(Xm, ym,
-                                                                                               source="science.md")
+    plain = BridgeMixture([cal, cal_ln], [1.0 - HMX_LN_PRIOR, HMX_LN_PRIOR], ["log10", "ln"]).fit(Xm, ym,
+                                                                                                 source="science.md")
+    # since 2026-12-24 the shipped default also takes "G-5 gave the highest Phi_m of the nine" as
+    # censored data: the other six measured below G-5's value (surrogate/hmx_below.csv)
+    from meltcast.models.calibration import load_measured_csv
+    from meltcast.resources import shipped_path
+
+    below = load_measured_csv(shipped_path("hmx_below.csv"), column="below")
+    avg = plain.refit(Xm, ym, source="science.md", below=below, below_source="hmx_below.csv")
+    pl_m = plain.predict(XR)
+    out["measured_only_average"] = {
+        "note": "the shipped average without the censored six (the default shipped before 2026-12-24)",
+        "weights": dict(zip(plain.labels, map(float, plain.weights_))), "loo": plain.loo(),
+        "nine": dict(zip(names, map(float, pl_m))), "ranking": [names[i] for i in np.argsort(-pl_m)],
+        "grid_optimum": {"blend": G[int(np.argmax(plain.predict(G)))].round(3).tolist(),
+                         "phi_m": float(plain.predict(G).max())}}
     am, asd = avg.predict(XR, return_std=True)
     shape = sum(wk * (c.grid.predict(c._mass_to_volume(XR), prepared=c._at(c.keep_)) @ c.keep_w_)
                 for wk, c in zip(avg.weights_, avg.components))
@@ -219,8 +233,10 @@ def report(runs: Path, interaction: str = "shipped") -> int:
     apg = avg.predict(G)
     out["shipped_average"] = {
         "note": "the shipped default (surrogate/hmx_dem.json): the log10 reading above and the ln reading, "
-                "averaged by evidence at prior odds 3:1 for log10; dem_bridge = the weighted DEM shapes",
+                "averaged by evidence at prior odds 3:1 for log10, conditioned on the six held-back blends "
+                "measuring below G-5 (censored); dem_bridge = the weighted DEM shapes",
         "weights": dict(zip(avg.labels, map(float, avg.weights_))), "posterior": avg.posterior_summary(),
+        "censored": {k: v for k, v in avg.censored_summary().items() if k not in ("X", "below")},
         "loo": avg.loo(),
         "nine": {n: {"dem_bridge": float(b), "calibrated": float(m), "std": float(s)}
                  for n, b, m, s in zip(names, shape, am, asd)},
@@ -335,6 +351,11 @@ def report(runs: Path, interaction: str = "shipped") -> int:
     fig.savefig(FIGS / "dem_bridge.png", dpi=120)
     print(json.dumps({k: out[k] for k in ("departure_from_cpm", "ranking", "grid_optimum", "loo_vs_K")}, indent=1))
     print("LOO", round(loo["loo_rmse"], 4), "posterior", post["params"], post["std"])
+    for key in ("measured_only_average", "shipped_average"):
+        sa = out[key]
+        print(f"{key}: LOO {sa['loo']['loo_rmse']:.4f}, weights {sa['weights']}, grid optimum {sa['grid_optimum']}")
+    sa = out["shipped_average"]
+    print(json.dumps({k: sa[k] for k in ("departure_from_cpm", "ranking", "censored")}, indent=1))
     return 0
 
 

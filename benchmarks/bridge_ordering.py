@@ -24,8 +24,12 @@ shipped calibration (``meltcast.models.bridge``) does not use. Two things follow
    six, never to the left-out blend (the finding also says G-1 and G-9 are below G-5; that
    would be information about the left-out value); leaving out G-5 drops the constraint.
 
-Nothing here changes the shipped model; it says how far the finding disagrees with it and what
-using it would do. Writes ``benchmarks/results/bridge_ordering.json``.
+Since 2026-12-24 the shipped model takes the finding as censored data itself (``meltcast calibrate
+--below surrogate/hmx_below.csv``: exact moments by linear conditioning on the truncated
+Gaussian, :mod:`meltcast.models.bridge`). This script therefore checks the measured-only model
+(the shipped one refitted without the six) and compares the shipped model with its own,
+independent rejection-sampling conditioning ("shipped_vs_script"): predictions, stds, weights
+and LOO must agree within the sampling error. Writes ``benchmarks/results/bridge_ordering.json``.
 """
 
 from __future__ import annotations
@@ -130,11 +134,28 @@ def main(argv=None) -> int:
     try:
         from meltcast.models.bridge import load_bridge
 
-        mix = load_bridge()
+        shipped = load_bridge()
+        mix = shipped.refit(shipped.X_, shipped.y_, source=shipped.source_)  # the measured values alone
         out = {"draws": a.draws, "seeds": [a.seed, a.seed + 1], "runs": []}
         for seed in (a.seed, a.seed + 1):
             for use in (False, True):
                 out["runs"].append({"seed": seed, **evaluate(mix, a.draws, seed, use)})
+        Xall = np.array([BLENDS[k] for k in BLENDS], float) / 100.0
+        sm, ss = shipped.predict(Xall, return_std=True)
+        sloo = shipped.loo()
+        mine = [r for r in out["runs"] if r["conditioned"]]
+        out["shipped_vs_script"] = {
+            "censored_in_shipped": shipped.below_ is not None,
+            "shipped": {"predictions": {k: {"mean": float(a), "std": float(b)} for k, a, b in zip(BLENDS, sm, ss)},
+                        "weights": dict(zip(shipped.labels, map(float, shipped.weights_))),
+                        "loo_rmse": sloo["loo_rmse"], "loo_errors": [r["error"] for r in sloo["loo"]],
+                        "p_six_below_g5": shipped.censored_summary()["p_given_measured"] if shipped.below_ is not None
+                        else None},
+            "max_abs_mean_difference": max(abs(r["predictions"][k]["mean"] - float(a)) for r in mine
+                                           for k, a in zip(BLENDS, sm)),
+            "max_abs_std_difference": max(abs(r["predictions"][k]["std"] - float(b)) for r in mine
+                                          for k, b in zip(BLENDS, ss)),
+            "max_abs_loo_difference": max(abs(e["error"] - f["error"]) for r in mine for e, f in zip(r["loo"], sloo["loo"]))}
     except MeltcastError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -146,6 +167,11 @@ def main(argv=None) -> int:
         print(f"seed {r['seed']} {tag}: P(six below G-5) {r['p_six_below_g5_mixture']:.3f}, LOO {r['loo_rmse']:.4f} "
               f"({errs}); weights {weights}")
         print(f"    {preds}; ranking {','.join(r['ranking'])}")
+    c = out["shipped_vs_script"]
+    print(f"shipped model ({'censored' if c['censored_in_shipped'] else 'measured only'}): LOO "
+          f"{c['shipped']['loo_rmse']:.4f}, weights {c['shipped']['weights']}; against this script's conditioning: "
+          f"means within {c['max_abs_mean_difference']:.4f}, stds within {c['max_abs_std_difference']:.4f}, "
+          f"LOO errors within {c['max_abs_loo_difference']:.4f}")
     RES.mkdir(parents=True, exist_ok=True)
     (RES / "bridge_ordering.json").write_text(json.dumps(out, indent=1))
     print(f"wrote {RES / 'bridge_ordering.json'}")

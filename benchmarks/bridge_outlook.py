@@ -92,7 +92,17 @@ def main() -> int:
     even = BridgeMixture(shipped.components, [0.5, 0.5], shipped.labels).weigh()
     models = {**cals, "averaged 1:1": even, "shipped 3:1": shipped}
     preds = {k: c.predict(XR) for k, c in models.items()}
-    draws = {k: c.sample(XR[i6], a.draws, seed=a.seed + j, measurement=True) for j, (k, c) in enumerate(models.items())}
+    def six(c, seed):
+        """Draws of the six's measured values: where the model holds them as censored data ("below
+        G-5's value", the shipped default since 2026-12-24), those measurements themselves,
+        truncated; otherwise new measurements."""
+        if getattr(c, "below_", None) is not None:
+            if not np.allclose(c.below_[0], XR[i6]):
+                raise RuntimeError("the censored blends are expected to be the six held back, in order")
+            return c.sample_censored(a.draws, seed=seed)
+        return c.sample(XR[i6], a.draws, seed=seed, measurement=True)
+
+    draws = {k: six(c, a.seed + j) for j, (k, c) in enumerate(models.items())}
     w_ln, w_ln13 = float(even.weights_[1]), float(shipped.weights_[1])
     out = {"note": "the shipped bridge's chance of passing the held-out check (MAE <= 0.012 over G-2, G-3, G-4, G-6, "
                    "G-7, G-8; Spearman >= 0.8 over the nine), by its own predictive distribution; rows: the "

@@ -244,9 +244,11 @@ def test_shipped_default_averages_the_readings_of_the_spreads_by_evidence():
     np.testing.assert_allclose(sd**2, w0 * (s0**2 + m0**2) + w1 * (s1**2 + m1**2) - mu**2, atol=1e-12)
     mc, C = m.predict_cov(X)
     np.testing.assert_allclose(np.sqrt(np.diag(C)), sd, rtol=1e-9)
-    # leave-one-out: G-9 predicted from G-1 and G-5, both readings and the weights refitted on them
+    # leave-one-out: G-9 predicted from G-1 and G-5 (and the six below G-5's value), both
+    # readings and the weights refitted on them
     loo = m.loo()["loo"][2]
-    subs = [c.refit(m.X_[:2], m.y_[:2]) for c in m.components]
+    assert m.below_ is not None and m.components[0].below_without(2)[1].size == 6
+    subs = [c.refit(m.X_[:2], m.y_[:2], below=m.below_) for c in m.components]
     zs = np.array([c.log_evidence() for c in subs])
     ws = m.prior_w * np.exp(zs - zs.max())
     ws /= ws.sum()
@@ -274,8 +276,8 @@ def test_calibrate_ln_prior_zero_is_the_single_reading(tmp_path, capsys):
     from meltcast.resources import shipped_path
 
     m = str(shipped_path("hmx_measured.csv"))
-    assert main(["calibrate", "--measured", m, "--runs", "shipped", "--ln-prior", "0", "--json",
-                 "-o", str(tmp_path / "one.json")]) == 0
+    assert main(["calibrate", "--measured", m, "--below", str(shipped_path("hmx_below.csv")), "--runs", "shipped",
+                 "--ln-prior", "0", "--json", "-o", str(tmp_path / "one.json")]) == 0
     res = json.loads(capsys.readouterr().out)
     one = load_bridge(tmp_path / "one.json")
     assert isinstance(one, BridgeCalibration) and res["readings"] is None
@@ -312,7 +314,7 @@ def test_refit_keeps_every_setting_and_leaves_the_original_alone():
     m = load_bridge()
     X = np.array([b.mass_fractions for b in Blend.references()])
     before = m.predict(X)
-    r = m.refit(m.X_, m.y_)
+    r = m.refit(m.X_, m.y_, below=m.below_)  # the censored six are data, given like the measurements
     assert r is not m and r.interaction.describe() == m.interaction.describe()
     assert np.array_equal(r.predict(X), before)
     from meltcast.study.suggest import _refit
@@ -391,9 +393,12 @@ def test_calibrate_on_the_shipped_runs_reproduces_the_shipped_bridge(capsys):
     from meltcast.resources import shipped_path
 
     m = str(shipped_path("hmx_measured.csv"))
-    assert main(["calibrate", "--measured", m, "--runs", "shipped", "--json"]) == 0
+    assert main(["calibrate", "--measured", m, "--below", str(shipped_path("hmx_below.csv")), "--runs", "shipped",
+                 "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["runs"]["submitted"] == 0
+    assert res["censored"]["p_given_measured"] == pytest.approx(
+        json.loads(shipped_path("hmx_dem.json").read_text())["censored"]["p_given_measured"], abs=1e-12)
     shipped = json.loads(shipped_path("hmx_dem.json").read_text())
     assert res["params"]["log10_surface_energy"] == pytest.approx(
         shipped["posterior"]["params"]["log10_surface_energy"], abs=1e-9)
@@ -431,7 +436,12 @@ def test_censored_moments_match_rejection_sampling_of_the_joint_gaussian():
     mean, cov = plain._predict_grid(np.vstack([Xb, Xt]), plain.keep_, plain.X_, plain.alpha_, full=True)
     cov[:2, :2] += plain.prior.noise_std**2 * np.eye(2)  # the censored values are measurements
     z = np.random.default_rng(7).multivariate_normal(mean[:, 0], cov, size=400_000)
-    kept = z[np.all(z[:, :2] < ub, axis=1), 2:]
+    ok = np.all(z[:, :2] < ub, axis=1)
+    kept = z[ok, 2:]
+    # the censored measured values themselves: below their bounds, distributed as the kept draws
+    v = m.sample_censored(20000, seed=1)
+    assert np.all(v < ub)
+    np.testing.assert_allclose(v.mean(axis=0), z[ok, :2].mean(axis=0), atol=4 * np.sqrt(Sb.max() / 20000))
     mu, sd = m.predict(Xt, return_std=True)
     se = kept.std(axis=0) / math.sqrt(kept.shape[0])
     np.testing.assert_allclose(mu, kept.mean(axis=0), atol=5 * se.max() + 3e-4 * sd.max())

@@ -606,6 +606,24 @@ class BridgeCalibration(PhiModel):
                 out[rows] += v @ B.T
         return out
 
+    def sample_censored(self, n: int, seed: int = 0) -> np.ndarray:
+        """``n`` joint draws ``(n, m)`` of the censored blends' measured values themselves (each
+        below its bound: the truncated Gaussian of the module docstring, noise included), not of a
+        new measurement there (which :meth:`sample` gives). Seeded."""
+        if getattr(self, "cond_", None) is None:
+            raise MeltcastError("this calibration has no censored measurements")
+        c = self.cond_
+        mb, _ = self._predict_grid(c["Xb"], self.keep_, self.X_, self.alpha_)  # (m, q), before the bounds
+        rng = np.random.default_rng(seed)
+        w = self.keep_w_
+        pick = rng.choice(w.size, size=int(n), p=w / w.sum())
+        out = np.empty((int(n), mb.shape[0]))
+        for g in np.unique(pick):
+            rows = np.flatnonzero(pick == g)
+            kept = np.flatnonzero(c["mask"][g])
+            out[rows] = mb[:, g] + c["E"][kept[rng.integers(kept.size, size=rows.size)]]
+        return out
+
     # -- reports -----------------------------------------------------------------------------
     def censored_summary(self) -> dict:
         """The censored measurements (blends, bounds, source), the probability of their bounds
@@ -819,6 +837,17 @@ class BridgeMixture(PhiModel):
         out = None
         for k, c in enumerate(self.components):
             d = c.sample(X, int(n), seed=int(rng.integers(2**31)), measurement=measurement)
+            out = d if out is None else np.where((which == k)[:, None], d, out)
+        return out
+
+    def sample_censored(self, n: int, seed: int = 0) -> np.ndarray:
+        """``n`` joint draws of the censored measured values (a reading drawn by its weight, then
+        :meth:`BridgeCalibration.sample_censored`). Seeded."""
+        rng = np.random.default_rng(seed)
+        which = rng.choice(len(self.components), size=int(n), p=self.weights_)
+        out = None
+        for k, c in enumerate(self.components):
+            d = c.sample_censored(int(n), seed=int(rng.integers(2**31)))
             out = d if out is None else np.where((which == k)[:, None], d, out)
         return out
 
