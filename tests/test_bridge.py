@@ -13,7 +13,7 @@ import pytest
 from meltcast.errors import DataError, MeltcastError
 from meltcast.materials import HMX_CLASSES, Blend
 from meltcast.models.base import CPMModel
-from meltcast.models.bridge import (BridgeCalibration, BridgeModel, DiscrepancyPrior, MonoResponse,
+from meltcast.models.bridge import (GP_STDS, BridgeCalibration, BridgeModel, DiscrepancyPrior, MonoResponse,
                                     bond_number, load_bridge)
 
 
@@ -280,7 +280,10 @@ def test_calibrate_ln_prior_zero_is_the_single_reading(tmp_path, capsys):
                  "--ln-prior", "0", "--json", "-o", str(tmp_path / "one.json")]) == 0
     res = json.loads(capsys.readouterr().out)
     one = load_bridge(tmp_path / "one.json")
-    assert isinstance(one, BridgeCalibration) and res["readings"] is None
+    from meltcast.models.bridge import AmplitudeAverage
+
+    assert isinstance(one, AmplitudeAverage) and res["readings"] is None  # one reading, its amplitude averaged
+    assert res["discrepancy"]["values"] == list(GP_STDS)
     shipped = load_bridge()
     X = np.array([b.mass_fractions for b in Blend.references()])
     np.testing.assert_allclose(one.predict(X), shipped.components[0].predict(X), atol=1e-14)
@@ -403,8 +406,10 @@ def test_calibrate_on_the_shipped_runs_reproduces_the_shipped_bridge(capsys):
     assert res["params"]["log10_surface_energy"] == pytest.approx(
         shipped["posterior"]["params"]["log10_surface_energy"], abs=1e-9)
     assert res["loo_rmse"] == pytest.approx(shipped["loo"]["loo_rmse"], abs=1e-9)
-    # the discrepancy amplitude each reading's fit chose, as shipped; the readings' weights too
-    assert res["gp_std"] == {k: c["gp_std"] for k, c in zip(shipped["labels"], shipped["components"])}
+    # each reading's amplitude posterior, as shipped; the readings' weights too
+    assert res["gp_std"] == {k: "average" for k in shipped["labels"]}
+    for k, c in zip(shipped["labels"], shipped["components"]):
+        assert res["discrepancy"][k]["weights"] == pytest.approx(c["amplitudes"]["weights"], abs=1e-12)
     assert res["readings"] == pytest.approx(dict(zip(shipped["labels"], shipped["weights"])), abs=1e-12)
     assert main(["calibrate", "--measured", m, "--runs", "shipped", "--fidelity", "smoke"]) == 2
     assert "read-only" in capsys.readouterr().err
@@ -506,3 +511,74 @@ def test_impossible_or_malformed_bounds_are_one_line_errors(tmp_path, capsys):
                  "--runs", "shipped"]) == 2
     err = capsys.readouterr().err
     assert "header must be S-3,S-2,S-1,below" in err and err.count("\n") == 1
+
+
+# -- the discrepancy amplitude integrated out (AmplitudeAverage) --------------------------------
+
+def test_amplitude_average_is_the_evidence_weighted_mixture_of_fixed_amplitudes(tmp_path):
+    """One calibration per amplitude, weights prior x evidence (with the censored bounds), the
+    mixture's moments; the shared CPM evaluation gives each amplitude's own prediction; saving
+    keeps it; refitting leaves the original alone."""
+    from meltcast.models.bridge import AmplitudeAverage
+
+    r = MonoResponse(_rows())
+    y = np.array([0.7932, 0.8293, 0.7981])
+    below = (np.array([[0.5, 0.4, 0.1], [0.6, 0.2, 0.2]]), np.array([0.8293, 0.8293]))
+    a = AmplitudeAverage(BridgeCalibration(r)).fit(X3, y, below=below)
+    fixed = [BridgeCalibration(r, prior=DiscrepancyPrior(gp_std=g)) for g in GP_STDS]
+    for f in fixed:
+        f.MAX_POINTS = AmplitudeAverage.POINTS_PER_AMPLITUDE
+        f.fit(X3, y, below=below)
+    z = np.array([f.log_evidence() for f in fixed])
+    w = np.exp(z - z.max())
+    np.testing.assert_allclose(a.weights_, w / w.sum(), rtol=1e-12)
+    assert a.amplitude_summary()["map"] == GP_STDS[int(np.argmax(z))]
+    X = np.array([b.mass_fractions for b in Blend.references()])
+    parts = [f.predict(X, return_std=True) for f in fixed]
+    np.testing.assert_allclose(a.predict(X), sum(wk * p[0] for wk, p in zip(a.weights_, parts)), atol=1e-13)
+    for (m1, s1), (m2, s2) in zip(a._parts(X), parts):  # the shared CPM changes nothing
+        np.testing.assert_allclose(m1, m2, atol=1e-13)
+        np.testing.assert_allclose(s1, s2, atol=1e-13)
+    again = load_bridge(a.save(tmp_path / "a.json"))
+    assert isinstance(again, AmplitudeAverage) and again.amplitudes == list(GP_STDS)
+    np.testing.assert_array_equal(again.predict(X), a.predict(X))
+    d = json.loads((tmp_path / "a.json").read_text())
+    assert d["prior"]["gp_std"] == "average" and len(d["amplitudes"]["weights"]) == len(GP_STDS)
+    before = a.predict(X)
+    sub = a.refit(X3[:2], y[:2])
+    assert not np.allclose(sub.predict(X), before) and np.array_equal(a.predict(X), before)
+    assert a.loo()["loo"][2]["predicted"] == pytest.approx(
+        float(a.refit(X3[:2], y[:2], below=below).predict(X3[2:])[0]), abs=1e-12)
+
+
+def test_shipped_default_integrates_each_reading_s_amplitude_out():
+    from meltcast.models.bridge import AmplitudeAverage
+
+    m = load_bridge()
+    assert all(isinstance(c, AmplitudeAverage) for c in m.components)
+    for c in m.components:
+        assert c.amplitudes == list(GP_STDS) and abs(sum(c.weights_) - 1) < 1e-12
+        assert max(c.weights_) < 0.9  # three measurements do not pin the amplitude
+    from meltcast.resources import shipped_path
+
+    shipped = json.loads(shipped_path("hmx_dem.json").read_text())
+    assert m.loo()["loo_rmse"] == pytest.approx(shipped["loo"]["loo_rmse"], abs=1e-12)
+
+
+def test_calibrate_discrepancy_options(tmp_path, capsys):
+    from meltcast.cli import main
+    from meltcast.resources import shipped_path
+
+    m = str(shipped_path("hmx_measured.csv"))
+    assert main(["calibrate", "--measured", m, "--runs", "shipped", "--ln-prior", "0", "--discrepancy", "auto",
+                 "--json", "-o", str(tmp_path / "auto.json")]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["discrepancy"] is None and res["gp_std"] in GP_STDS
+    assert isinstance(load_bridge(tmp_path / "auto.json"), BridgeCalibration)
+    assert main(["calibrate", "--measured", m, "--runs", "shipped", "--ln-prior", "0", "--discrepancy", "0.02",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["gp_std"] == 0.02
+    for bad in ("0", "-1", "big", "nan"):
+        assert main(["calibrate", "--measured", m, "--runs", "shipped", "--discrepancy", bad]) == 2
+        err = capsys.readouterr().err
+        assert "--discrepancy" in err and err.count("\n") == 1

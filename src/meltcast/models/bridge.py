@@ -81,7 +81,7 @@ from meltcast.models.cpm import CompactionIndex, cpm_packing_density_many
 from meltcast.models.interaction import BinaryInteraction
 
 __all__ = ["bond_number", "MonoResponse", "BridgeModel", "DiscrepancyPrior", "BridgeCalibration",
-           "BridgeMixture", "load_bridge", "FORMAT", "MIXTURE_FORMAT", "HMX_LN_PRIOR"]
+           "BridgeMixture", "AmplitudeAverage", "load_bridge", "FORMAT", "MIXTURE_FORMAT", "HMX_LN_PRIOR"]
 
 G = 9.81
 FORMAT = "meltcast-dem-bridge/1"
@@ -292,7 +292,12 @@ class DiscrepancyPrior:
       at fit time from :data:`GP_STDS` as the smallest whose leave-one-out standardised errors
       have an RMS of at most 1 (the predictive std is then honest on the measurements: Bachoc,
       Comput. Stat. Data Anal. 66 (2013) 55, the criterion the ``gp`` calibration form uses
-      too); a number given instead is used as is.
+      too); a number given instead is used as is. ``meltcast calibrate`` (since 2026-12-24,
+      ``--discrepancy average``) instead integrates the amplitude out: one calibration per value
+      of :data:`GP_STDS` (a near-geometric ladder, so equal prior weights are close to a
+      log-uniform prior between 0.005 and 0.08), averaged by their evidence
+      (:class:`AmplitudeAverage`); with three measurements a chosen amplitude is a noisy plug-in,
+      and in the leave-one-out, where it is chosen again on two, noisier still.
     - ``noise_std`` 0.005: repeatability of a tapped density
       (:data:`meltcast.models.calibration.MEASUREMENT_STD`).
     - ranges: ``log10 gamma`` in [-6, -1.3] (1e-6 to 0.05 J/m^2: from powders whose asperities
@@ -507,15 +512,17 @@ class BridgeCalibration(PhiModel):
         return w2, alpha, keep, kw, cond, math.log(p)
 
     def _predict_grid(self, X: np.ndarray, idx: np.ndarray, X_tr, alpha, full: bool = False,
-                      cond: dict | None = None):
+                      cond: dict | None = None, H: np.ndarray | None = None):
         """(n, q) means and (n,) variance of the corrected model at grid points ``idx``; ``full``:
         the (n, n) covariance instead (the discrepancy's, the same at every grid point).
         ``cond``: conditioned on censored measurements (from :meth:`_carry`, carried points
         ``idx``), which adds ``B`` (n, m) as a third item: the means include ``B d``; the
         variance (or covariance) returned is the part common to every grid point, each point
-        adding ``B T_g B'``."""
+        adding ``B T_g B'``. ``H``: the uncorrected model at ``X`` and ``idx``, where the caller
+        has it (an :class:`AmplitudeAverage` shares it between amplitudes)."""
         p = self._p
-        H = self.grid.predict(self._mass_to_volume(X), prepared=self._at(idx))
+        if H is None:
+            H = self.grid.predict(self._mass_to_volume(X), prepared=self._at(idx))
         k = p.bias_std**2 + p.gp_std**2 * _matern52(X, X_tr, p.length_scale)  # (n, ntr)
         mean = H + k @ alpha[:, idx]
         CK = np.linalg.solve(self._cov(X_tr), k.T)
@@ -535,14 +542,14 @@ class BridgeCalibration(PhiModel):
             return mean, np.maximum(var - np.einsum("ij,ij->i", B, Sxb), 0.0), B
         return mean, np.maximum(var, 0.0)
 
-    def _moments(self, X, idx, w, X_tr, alpha, cond):
+    def _moments(self, X, idx, w, X_tr, alpha, cond, H=None):
         """Mean and std (n,) of the posterior mixture at ``X`` over carried points ``idx`` with
         weights ``w`` (law of total variance)."""
         if cond is None:
-            mean, var = self._predict_grid(X, idx, X_tr, alpha)
+            mean, var = self._predict_grid(X, idx, X_tr, alpha, H=H)
             within = var
         else:
-            mean, var, B = self._predict_grid(X, idx, X_tr, alpha, cond=cond)
+            mean, var, B = self._predict_grid(X, idx, X_tr, alpha, cond=cond, H=H)
             within = var + np.einsum("ni,ij,nj->n", B, np.einsum("q,qij->ij", w, cond["T"]), B)
         m = mean @ w
         return m, np.sqrt(np.maximum(within + (mean**2) @ w - m**2, 0.0))
@@ -700,23 +707,42 @@ class BridgeCalibration(PhiModel):
         d.update(self.meta_)
         return d
 
+    def with_amplitude(self, gp_std: float) -> "BridgeCalibration":
+        """This calibration's settings at a fixed discrepancy amplitude ``gp_std``, unfitted; the
+        grid and its prepared CPM are shared, not rebuilt."""
+        g = float(gp_std)
+        if not (math.isfinite(g) and g > 0):
+            raise MeltcastError(f"discrepancy amplitude {gp_std!r} must be a finite number > 0")
+        new = copy.copy(self)
+        for k in ("X_", "y_", "H_", "w_", "alpha_", "keep_", "keep_w_", "cond_", "below_"):
+            new.__dict__.pop(k, None)
+        new.prior = new._p = replace(self.prior, gp_std=g)
+        new.meta_ = {}
+        return new
+
     # -- persistence -------------------------------------------------------------------------
-    def to_dict(self) -> dict:
+    def _record(self) -> dict:
+        """Settings, response, interaction and data: what a file needs to refit this."""
         from meltcast.materials_file import classes_record
 
         return {"format": FORMAT, **classes_record(self.classes), "K": self.K, "n_bins": self.n_bins,
                 "span": self.span, "prior": asdict(self.prior), "response": self.response.to_dict(),
                 "measured": {"X": self.X_.tolist(), "y": self.y_.tolist(), "source": self.source_},
                 **({"censored": self.censored_summary()} if self.below_ is not None else {}),
-                "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
-                "gp_std": self.gp_std_, "gp_std_table": self.gp_std_table_,
-                "interaction": self.interaction.to_dict(), "meta": self.meta_}
+                "interaction": self.interaction.to_dict()}
+
+    def to_dict(self) -> dict:
+        return {**self._record(), "posterior": self.posterior_summary(),
+                "loo": self.loo() if self.y_.size >= 2 else None,
+                "gp_std": self.gp_std_, "gp_std_table": self.gp_std_table_, "meta": self.meta_}
 
     def save(self, path: str | Path) -> Path:
         return save_json(path, self.to_dict())
 
     @classmethod
-    def from_dict(cls, d: dict) -> "BridgeCalibration":
+    def from_dict(cls, d: dict) -> "BridgeCalibration | AmplitudeAverage":
+        """A saved calibration, refitted to its data; one saved with its discrepancy amplitude
+        averaged (``prior.gp_std`` "average") comes back as an :class:`AmplitudeAverage`."""
         if d.get("format") != FORMAT:
             raise DataError(f"not a meltcast DEM bridge (format {d.get('format')!r})")
         from meltcast.materials_file import classes_from_record
@@ -724,10 +750,15 @@ class BridgeCalibration(PhiModel):
         classes, fingerprint = classes_from_record(d, "bridge")
         pr = dict(d["prior"])
         pr["log_gamma"], pr["friction"] = tuple(pr["log_gamma"]), tuple(pr["friction"])
+        amps = d.get("amplitudes") if pr.get("gp_std") == AmplitudeAverage.GP_STD else None
+        if amps is not None:
+            pr["gp_std"] = float(amps["values"][0])
         # files written before the interaction was recorded used de Larrard's functions
         inter = BinaryInteraction.from_dict(d["interaction"]) if d.get("interaction") is not None else None
         m = cls(MonoResponse.from_dict(d["response"]), K=d["K"], prior=DiscrepancyPrior(**pr),
                 classes=classes, n_bins=d["n_bins"], span=d["span"], interaction=inter)
+        if amps is not None:
+            m = AmplitudeAverage(m, amps["values"], amps["prior"])
         cen = d.get("censored")  # files before 2026-12-24 have none
         below = (np.array(cen["X"]), np.array(cen["below"])) if cen else None
         m.fit(np.array(d["measured"]["X"]), np.array(d["measured"]["y"]), source=d["measured"].get("source", ""),
@@ -798,23 +829,49 @@ class BridgeMixture(PhiModel):
 
     def refit(self, X, y, source: str = "", below=None, below_source: str = "") -> "BridgeMixture":
         """A new mixture with every setting of this one fitted to ``X``, ``y`` (and ``below``,
-        none unless given; this one unchanged)."""
+        none unless given; this one unchanged, nested mixtures too)."""
         new = copy.copy(self)
-        new.components = [copy.copy(c) for c in self.components]
-        for c in new.components:
-            c.meta_ = {}
+        new.components = [c.refit(X, y, source=source, below=below, below_source=below_source)
+                          for c in self.components]
         new.meta_ = {}
-        return new.fit(X, y, source=source, below=below, below_source=below_source)
+        return new.weigh()
+
+    # what a mixture of mixtures needs from its components (AmplitudeAverage inside a reading)
+    @property
+    def w_(self) -> np.ndarray:
+        """The parameters' posterior grid weights, pooled over the components."""
+        return sum(wk * c.w_ for wk, c in zip(self.weights_, self.components))
+
+    @property
+    def lg(self) -> np.ndarray:
+        return self.components[0].lg
+
+    @property
+    def mu(self) -> np.ndarray:
+        return self.components[0].mu
+
+    @property
+    def log_p_below_(self) -> float:
+        """``log P(censored bounds | measured values)`` under the mixture."""
+        return self.log_evidence(True) - self.log_evidence(False)
+
+    def below_without(self, i: int):
+        """:meth:`BridgeCalibration.below_without` (the components share their data)."""
+        return self.components[0].below_without(i)
 
     @property
     def gp_std_(self) -> dict:
         """Each reading's discrepancy amplitude in use, by label."""
         return {k: c.gp_std_ for k, c in zip(self.labels, self.components)}
 
+    def _parts(self, X):
+        """Each component's mean and std at ``X``."""
+        return [c.predict(X, return_std=True) for c in self.components]
+
     def predict(self, X, return_std: bool = False):
         if not hasattr(self, "weights_"):
             raise MeltcastError("the DEM bridge is not calibrated (fit it to measurements first)")
-        parts = [c.predict(X, return_std=True) for c in self.components]
+        parts = self._parts(X)
         w = self.weights_
         m = sum(wk * pk[0] for wk, pk in zip(w, parts))
         if not return_std:
@@ -916,11 +973,79 @@ class BridgeMixture(PhiModel):
     def from_dict(cls, d: dict) -> "BridgeMixture":
         if d.get("format") != MIXTURE_FORMAT:
             raise DataError(f"not a meltcast DEM bridge mixture (format {d.get('format')!r})")
-        comps = [BridgeCalibration.from_dict(c) for c in d["components"]]
+        comps = [(BridgeMixture if c.get("format") == MIXTURE_FORMAT else BridgeCalibration).from_dict(c)
+                 for c in d["components"]]
         m = cls(comps, d["prior"], d["labels"]).weigh()  # each component refitted on load: same weights
         m.meta_ = dict(d.get("meta", {}))
         m.materials_fingerprint_ = comps[0].materials_fingerprint_
         return m
+
+
+class AmplitudeAverage(BridgeMixture):
+    """One calibration with its discrepancy amplitude ``s`` integrated out: a
+    :class:`BridgeCalibration` per amplitude (default :data:`GP_STDS`, equal prior weights, close
+    to a log-uniform prior over 0.005-0.08), each fitted to the same data, weighted by its
+    evidence (with the censored bounds, where given). The hierarchical treatment of a GP
+    hyperparameter (Rasmussen & Williams, "Gaussian Processes for Machine Learning", MIT Press
+    2006, section 5.2) in place of a plug-in choice, which three measurements make noisy. Saved
+    as one calibration record whose ``prior.gp_std`` is "average", with the amplitudes, their
+    prior and their weights; the shipped default holds one per reading of the spreads."""
+
+    GP_STD = "average"
+    #: grid points each amplitude carries into predictions (a single calibration carries
+    #: ``BridgeCalibration.MAX_POINTS``, 48): with six amplitudes a reading carries 96, and
+    #: predictions differ from carrying 48 each by less than 0.0007 over the simplex (of stds
+    #: 0.0045-0.039) at a third of the CPM evaluations
+    POINTS_PER_AMPLITUDE = 16
+
+    def __init__(self, base: BridgeCalibration, amplitudes: Sequence[float] = GP_STDS,
+                 prior: Sequence[float] | None = None):
+        amps = [float(g) for g in amplitudes]
+        comps = [base.with_amplitude(g) for g in amps]
+        for c in comps:
+            c.MAX_POINTS = self.POINTS_PER_AMPLITUDE
+        super().__init__(comps, prior if prior is not None else [1.0] * len(amps), [f"{g:g}" for g in amps])
+        self.amplitudes = amps
+        self.prior = replace(base.prior, gp_std=self.GP_STD)
+
+    @property
+    def gp_std_(self) -> str:
+        return self.GP_STD
+
+    def _parts(self, X):
+        """Each amplitude's mean and std at ``X``: the amplitudes share the grid, so the CPM is
+        evaluated once at the union of their carried grid points."""
+        X = self._check_X(X)
+        cs = self.components
+        union = np.unique(np.concatenate([c.keep_ for c in cs]))
+        Hu = cs[0].grid.predict(cs[0]._mass_to_volume(X), prepared=cs[0]._at(union))
+        return [c._moments(X, c.keep_, c.keep_w_, c.X_, c.alpha_, c.cond_, H=Hu[:, np.searchsorted(union, c.keep_)])
+                for c in cs]
+
+    def amplitude_summary(self) -> dict:
+        """The amplitudes' posterior: weights, mean and the MAP value."""
+        w = self.weights_
+        return {"values": self.amplitudes, "prior": self.prior_w.tolist(), "weights": w.tolist(),
+                "mean": float(w @ np.array(self.amplitudes)), "map": self.amplitudes[int(np.argmax(w))]}
+
+    def posterior_summary(self) -> dict:
+        c0 = self.components[0]
+        return {**_grid_summary(c0.lg, c0.mu, self.w_), "amplitudes": self.amplitude_summary()}
+
+    def describe(self) -> dict:
+        d = {**self.components[0].describe(), "prior": asdict(self.prior), "gp_std": self.GP_STD,
+             "amplitudes": self.amplitude_summary()}
+        d.pop("posterior", None)
+        if hasattr(self, "weights_"):
+            d["posterior"] = self.posterior_summary()
+        d.update(self.meta_)
+        return d
+
+    def to_dict(self) -> dict:
+        rec = self.components[0]._record()
+        return {**rec, "prior": asdict(self.prior), "amplitudes": self.amplitude_summary(),
+                "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
+                "gp_std": self.GP_STD, "meta": self.meta_}
 
 
 _LOADED: dict = {}
@@ -949,7 +1074,7 @@ def _read_bridge(path: Path) -> "BridgeCalibration | BridgeMixture":
     d = load_json(path, "DEM bridge")
     try:
         m = (BridgeMixture if isinstance(d, dict) and d.get("format") == MIXTURE_FORMAT
-             else BridgeCalibration).from_dict(d)
+             else BridgeCalibration).from_dict(d)  # an amplitude average is a calibration record
     except (KeyError, TypeError, ValueError) as exc:
         raise DataError(f"DEM bridge {path} is malformed: {exc}") from None
     m.meta_["path"] = "shipped:hmx_dem.json" if is_shipped(path) else str(path)
