@@ -218,23 +218,35 @@ def report(runs: Path, interaction: str = "shipped") -> int:
     from meltcast.resources import shipped_path
 
     below = load_measured_csv(shipped_path("hmx_below.csv"), column="below")
-    avg = plain.refit(Xm, ym, source="science.md", below=below, below_source="hmx_below.csv")
+    # ... and integrates each reading's discrepancy amplitude out (calibrate --discrepancy average)
+    from meltcast.models.bridge import AmplitudeAverage
+
+    avg = BridgeMixture([AmplitudeAverage(cal), AmplitudeAverage(cal_ln)], [1.0 - HMX_LN_PRIOR, HMX_LN_PRIOR],
+                        ["log10", "ln"]).fit(Xm, ym, source="science.md", below=below, below_source="hmx_below.csv")
     pl_m = plain.predict(XR)
     out["measured_only_average"] = {
-        "note": "the shipped average without the censored six (the default shipped before 2026-12-24)",
+        "note": "the shipped average without the censored six and with each reading's amplitude chosen "
+                "(the default shipped until the re-ships of 2026-12-24)",
         "weights": dict(zip(plain.labels, map(float, plain.weights_))), "loo": plain.loo(),
         "nine": dict(zip(names, map(float, pl_m))), "ranking": [names[i] for i in np.argsort(-pl_m)],
         "grid_optimum": {"blend": G[int(np.argmax(plain.predict(G)))].round(3).tolist(),
                          "phi_m": float(plain.predict(G).max())}}
     am, asd = avg.predict(XR, return_std=True)
-    shape = sum(wk * (c.grid.predict(c._mass_to_volume(XR), prepared=c._at(c.keep_)) @ c.keep_w_)
-                for wk, c in zip(avg.weights_, avg.components))
+    def dem_shape(model):
+        """The bridge without its discrepancy at the posterior's carried points (nested mixtures
+        weighted through)."""
+        if hasattr(model, "components"):
+            return sum(wk * dem_shape(c) for wk, c in zip(model.weights_, model.components))
+        return model.grid.predict(model._mass_to_volume(XR), prepared=model._at(model.keep_)) @ model.keep_w_
+
+    shape = dem_shape(avg)
     adep = shape - cpm
     apg = avg.predict(G)
     out["shipped_average"] = {
         "note": "the shipped default (surrogate/hmx_dem.json): the log10 reading above and the ln reading, "
-                "averaged by evidence at prior odds 3:1 for log10, conditioned on the six held-back blends "
-                "measuring below G-5 (censored); dem_bridge = the weighted DEM shapes",
+                "averaged by evidence at prior odds 3:1 for log10, each with its discrepancy amplitude integrated "
+                "out, conditioned on the six held-back blends measuring below G-5 (censored); dem_bridge = the "
+                "weighted DEM shapes",
         "weights": dict(zip(avg.labels, map(float, avg.weights_))), "posterior": avg.posterior_summary(),
         "censored": {k: v for k, v in avg.censored_summary().items() if k not in ("X", "below")},
         "loo": avg.loo(),

@@ -86,18 +86,34 @@ def conditioned(c, X_tr, y_tr, w_full, alpha, Xt, top, draws: int, rng, use: boo
     return m, sd, p, post
 
 
+def leaves(model, prior: float = 1.0, label: str = ""):
+    """``(prior, label, calibration)`` for every :class:`BridgeCalibration` inside a (nested)
+    mixture: a mixture of mixtures weighs its leaves by prior x evidence, like one flat mixture."""
+    if not hasattr(model, "components"):
+        return [(prior, label, model)]
+    out = []
+    for pk, lk, c in zip(model.prior_w, model.labels, model.components):
+        out += leaves(c, prior * float(pk), f"{label}/{lk}" if label else lk)
+    return out
+
+
 def evaluate(mix, draws: int, seed: int, use: bool) -> dict:
     rng = np.random.default_rng(seed)
     X3, y3 = mix.X_, mix.y_
     top = float(y3[1])  # G-5, the measured maximum
     Xall = np.array([BLENDS[k] for k in BLENDS], float) / 100.0
+    flat = leaves(mix)
+    prior_w = np.array([f[0] for f in flat])
+    labels = [f[1] for f in flat]
+    cals = [f[2] for f in flat]
+    w0 = mix._weights([c.log_evidence() for c in cals], prior_w)  # the unconditioned leaf weights
     parts, ps, posts = [], [], []
-    for c in mix.components:
+    for c in cals:
         m, sd, p, post = conditioned(c, X3, y3, c.w_, c.alpha_, Xall, top, draws, rng, use)
         parts.append((m, sd))
         ps.append(p)
         posts.append(post)
-    w = mix.weights_ * np.array(ps) if use else mix.weights_
+    w = w0 * np.array(ps) if use else w0
     w = w / w.sum()
     m = sum(wk * pk[0] for wk, pk in zip(w, parts))
     sd = np.sqrt(np.maximum(sum(wk * (pk[1] ** 2 + pk[0] ** 2) for wk, pk in zip(w, parts)) - m**2, 0.0))
@@ -105,18 +121,21 @@ def evaluate(mix, draws: int, seed: int, use: bool) -> dict:
     for i in range(y3.size):
         tr = np.arange(y3.size) != i
         means, logz = [], []
-        for c in mix.components:
+        for c in cals:
             sub = c.refit(X3[tr], y3[tr])  # the discrepancy amplitude rechosen on two, as the shipped LOO does
             mi, _, pi, _ = conditioned(sub, X3[tr], y3[tr], sub.w_, sub.alpha_, X3[i : i + 1], top, draws, rng,
                                        use and i != 1)
             means.append(float(mi[0]))
             logz.append(sub.log_evidence() + (math.log(max(pi, 1e-300)) if use and i != 1 else 0.0))
-        pred = float(mix._weights(logz, mix.prior_w) @ np.array(means))  # prior x evidence (x P(constraint))
+        pred = float(mix._weights(logz, prior_w) @ np.array(means))  # prior x evidence (x P(constraint))
         loo.append({"blend": list(BLENDS)[[0, 4, 8][i]], "measured": float(y3[i]), "predicted": pred,
                     "error": pred - float(y3[i])})
-    return {"conditioned": use, "p_six_below_g5": dict(zip(mix.labels, ps)),
-            "p_six_below_g5_mixture": float(mix.weights_ @ np.array(ps)),
-            "weights": dict(zip(mix.labels, map(float, w))), "posterior_mean_before_after": dict(zip(mix.labels, posts)),
+    readings = list(dict.fromkeys(lab.split("/")[0] for lab in labels))
+    by = {r: np.array([lab.split("/")[0] == r for lab in labels]) for r in readings}
+    return {"conditioned": use, "p_six_below_g5": {r: float(w0[b] @ np.array(ps)[b] / w0[b].sum()) for r, b in by.items()},
+            "p_six_below_g5_mixture": float(w0 @ np.array(ps)),
+            "weights": {r: float(w[b].sum()) for r, b in by.items()}, "leaf_weights": dict(zip(labels, map(float, w))),
+            "posterior_mean_before_after": dict(zip(labels, posts)),
             "predictions": {k: {"mean": float(a), "std": float(b)} for k, a, b in zip(BLENDS, m, sd)},
             "ranking": sorted(BLENDS, key=lambda k: -m[list(BLENDS).index(k)]),
             "loo": loo, "loo_rmse": math.sqrt(sum(r["error"] ** 2 for r in loo) / len(loo))}

@@ -105,7 +105,7 @@ def test_a_study_never_mixes_trials_of_two_phi_m_models(in_tmp, capsys):
     from meltcast.models.interaction import BinaryInteraction
 
     default = run_json(capsys, ["optimize", "--trials", "3", "--no-polish", "--json"])
-    b = load_bridge().components[0]  # the shipped file averages two readings: the first is a plain bridge
+    b = load_bridge().components[0]  # the shipped file averages two readings (each an amplitude average)
     other = BinaryInteraction(6.0, 2.0, b.interaction.B0)
     alt = BridgeCalibration(b.response, K=b.K, interaction=other).fit(b.X_, b.y_)
     alt.save(in_tmp / "alt.json")

@@ -44,8 +44,10 @@ a grid (uniform prior in ``log10 gamma`` and ``mu`` over the ranges given), whic
 two parameters and needs no sampler tuning. A prediction is the posterior mixture over the grid
 of the discrepancy-corrected model (mean and variance by the law of total variance), so the
 parameters' uncertainty carries into every std that ``predict`` and ``optimize`` print.
-Hyperparameters ``sigma_b, s, ell`` are fixed (three measurements cannot estimate them); their
-values are in :class:`DiscrepancyPrior` with the reasons.
+Hyperparameters ``sigma_b, ell`` are fixed (three measurements cannot estimate them); their
+values are in :class:`DiscrepancyPrior` with the reasons. The amplitude ``s`` is chosen by a
+leave-one-out rule there, or integrated out over a ladder of values by evidence
+(:class:`AmplitudeAverage`, what ``meltcast calibrate`` does by default).
 
 Censored measurements
 ---------------------
@@ -1011,6 +1013,11 @@ class AmplitudeAverage(BridgeMixture):
     @property
     def gp_std_(self) -> str:
         return self.GP_STD
+
+    @property
+    def response(self) -> MonoResponse:
+        """The DEM response the amplitudes share (like their other settings)."""
+        return self.components[0].response
 
     def _parts(self, X):
         """Each amplitude's mean and std at ``X``: the amplitudes share the grid, so the CPM is
