@@ -88,8 +88,11 @@ def uncertainty_covers(model) -> str:
     if getattr(model, "name", None) == "dem":
         readings = getattr(model, "labels", None)
         below = getattr(model, "below_", None)
+        averaged = getattr(model, "gp_std_", None) == "average" or (
+            isinstance(getattr(model, "gp_std_", None), dict) and set(model.gp_std_.values()) == {"average"})
         return ("the calibrated DEM bridge's posterior std: the DEM parameters' uncertainty (surface energy, "
-                "friction) and the model discrepancy left by the measurements"
+                "friction) and the model discrepancy" + (" (its amplitude integrated out)" if averaged else "")
+                + " left by the measurements"
                 + (f" and the {below[1].size} censored ones (blends known to measure below a bound)"
                    if below is not None else "")
                 + (f", over the readings of the size spreads ({' and '.join(readings)}, averaged)" if readings else ""))
