@@ -1039,9 +1039,18 @@ class AmplitudeAverage(BridgeMixture):
         c0 = self.components[0]
         return {**_grid_summary(c0.lg, c0.mu, self.w_), "amplitudes": self.amplitude_summary()}
 
+    def _own(self) -> dict:
+        """What differs from the first amplitude's record: the prior, the amplitudes, and the
+        censored bounds' probability under the average."""
+        d = {"prior": asdict(self.prior), "gp_std": self.GP_STD}
+        if hasattr(self, "weights_"):
+            d["amplitudes"] = self.amplitude_summary()
+            if self.below_ is not None:
+                d["censored"] = self.censored_summary()
+        return d
+
     def describe(self) -> dict:
-        d = {**self.components[0].describe(), "prior": asdict(self.prior), "gp_std": self.GP_STD,
-             "amplitudes": self.amplitude_summary()}
+        d = {**self.components[0].describe(), **self._own()}
         d.pop("posterior", None)
         if hasattr(self, "weights_"):
             d["posterior"] = self.posterior_summary()
@@ -1049,10 +1058,8 @@ class AmplitudeAverage(BridgeMixture):
         return d
 
     def to_dict(self) -> dict:
-        rec = self.components[0]._record()
-        return {**rec, "prior": asdict(self.prior), "amplitudes": self.amplitude_summary(),
-                "posterior": self.posterior_summary(), "loo": self.loo() if self.y_.size >= 2 else None,
-                "gp_std": self.GP_STD, "meta": self.meta_}
+        return {**self.components[0]._record(), **self._own(), "posterior": self.posterior_summary(),
+                "loo": self.loo() if self.y_.size >= 2 else None, "meta": self.meta_}
 
 
 _LOADED: dict = {}
