@@ -396,8 +396,7 @@ def test_calibrate_on_the_shipped_runs_reproduces_the_shipped_bridge(capsys):
     from meltcast.resources import shipped_path
 
     m = str(shipped_path("hmx_measured.csv"))
-    assert main(["calibrate", "--measured", m, "--below", str(shipped_path("hmx_below.csv")), "--runs", "shipped",
-                 "--json"]) == 0
+    assert main(["calibrate", "--measured", "shipped", "--below", "shipped", "--runs", "shipped", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["runs"]["submitted"] == 0
     assert res["censored"]["p_given_measured"] == pytest.approx(

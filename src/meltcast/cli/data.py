@@ -205,6 +205,13 @@ def _run_calibrate(a) -> int:
     from meltcast.cli.common import _materials
 
     mat = _materials(a)
+    from meltcast.resources import shipped_path
+
+    # 'shipped': the study's three tapped densities and the paper's ordering, wherever meltcast is installed
+    if a.measured.strip().lower() == SHIPPED:
+        a.measured = str(shipped_path("hmx_measured.csv"))
+    if a.below is not None and a.below.strip().lower() == SHIPPED:
+        a.below = str(shipped_path("hmx_below.csv"))
     X, y = load_measured_csv(a.measured, mat.names)  # checked before any DEM run
     below = load_measured_csv(a.below, mat.names, column="below") if a.below else None
     from meltcast.models.interaction import load_interaction
@@ -227,8 +234,6 @@ def _run_calibrate(a) -> int:
                                 f"(Phi_m units)")
     if a.output:
         writable_file(a.output, "--output")
-    from meltcast.resources import shipped_path
-
     log = RunLog(shipped_path("hmx_calibration_runs.jsonl") if a.runs.strip().lower() == SHIPPED else a.runs)
     log.rows()  # a foreign or broken run log is refused before any run
     quiet = a.quiet or a.json
@@ -383,12 +388,14 @@ def register(sub) -> dict:
     pg.add_argument("--quiet", action="store_true")
     pc = sub.add_parser("calibrate", help="calibrate the DEM's micro-parameters to measured tapped densities "
                                           "(Bayesian, through the scale bridge)")
-    pc.add_argument("--measured", required=True, metavar="CSV",
-                    help="measured Phi_m, header S-3,S-2,S-1,phi_m (the --materials file's class names)")
-    pc.add_argument("--below", default=None, metavar="CSV",
+    pc.add_argument("--measured", required=True, metavar="CSV|shipped",
+                    help="measured Phi_m, header S-3,S-2,S-1,phi_m (the --materials file's class names); 'shipped': "
+                         "the study's three tapped densities (surrogate/hmx_measured.csv)")
+    pc.add_argument("--below", default=None, metavar="CSV|shipped",
                     help="censored measurements: blends known only to have measured below a bound, header "
                          "S-3,S-2,S-1,below (e.g. 'G-5 gave the highest Phi_m': the other blends below G-5's value; "
-                         "a bound equal to a measured value leaves with that blend in the leave-one-out)")
+                         "a bound equal to a measured value leaves with that blend in the leave-one-out); 'shipped': "
+                         "that finding of the study (surrogate/hmx_below.csv)")
     _add_materials_arg(pc)
     pc.add_argument("--fidelity", default="campaign", help="DEM design: campaign (default) or smoke (a pipeline test)")
     pc.add_argument("--runs", default="studies/calibration_runs.jsonl", metavar="FILE.jsonl|shipped",
