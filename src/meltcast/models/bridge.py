@@ -607,12 +607,18 @@ class BridgeCalibration(PhiModel):
         pick = rng.choice(w.size, size=int(n), p=w / w.sum())
         out = mean[:, pick].T + rng.standard_normal((int(n), mean.shape[0])) @ root.T
         if B is not None:
-            c = self.cond_
-            for g in np.unique(pick):
-                rows = np.flatnonzero(pick == g)
-                kept = np.flatnonzero(c["mask"][g])
-                v = c["E"][kept[rng.integers(kept.size, size=rows.size)]] - c["d"][g]
-                out[rows] += v @ B.T
+            out += (self._kept_draws(pick, rng) - self.cond_["d"][pick]) @ B.T
+        return out
+
+    def _kept_draws(self, pick, rng) -> np.ndarray:
+        """``(len(pick), m)``: for each carried grid point in ``pick``, one of its kept draws of
+        the censored values' deviations ``v - m_b`` (uniformly among them)."""
+        c = self.cond_
+        out = np.empty((pick.size, c["E"].shape[1]))
+        for g in np.unique(pick):
+            rows = np.flatnonzero(pick == g)
+            kept = np.flatnonzero(c["mask"][g])
+            out[rows] = c["E"][kept[rng.integers(kept.size, size=rows.size)]]
         return out
 
     def sample_censored(self, n: int, seed: int = 0) -> np.ndarray:
@@ -626,12 +632,7 @@ class BridgeCalibration(PhiModel):
         rng = np.random.default_rng(seed)
         w = self.keep_w_
         pick = rng.choice(w.size, size=int(n), p=w / w.sum())
-        out = np.empty((int(n), mb.shape[0]))
-        for g in np.unique(pick):
-            rows = np.flatnonzero(pick == g)
-            kept = np.flatnonzero(c["mask"][g])
-            out[rows] = mb[:, g] + c["E"][kept[rng.integers(kept.size, size=rows.size)]]
-        return out
+        return mb[:, pick].T + self._kept_draws(pick, rng)
 
     # -- reports -----------------------------------------------------------------------------
     def censored_summary(self) -> dict:
@@ -889,26 +890,24 @@ class BridgeMixture(PhiModel):
         cov = sum(wk * (pk[1] + np.outer(pk[0] - m, pk[0] - m)) for wk, pk in zip(w, parts))
         return m, cov
 
-    def sample(self, X, n: int, seed: int = 0, measurement: bool = False) -> np.ndarray:
-        """``n`` joint draws (a reading drawn by its weight, then its own draw). Seeded."""
+    def _draw(self, n: int, seed: int, draw) -> np.ndarray:
+        """``n`` draws: a component drawn by its weight, then ``draw(component, n, seed)``'s row."""
         rng = np.random.default_rng(seed)
         which = rng.choice(len(self.components), size=int(n), p=self.weights_)
         out = None
         for k, c in enumerate(self.components):
-            d = c.sample(X, int(n), seed=int(rng.integers(2**31)), measurement=measurement)
+            d = draw(c, int(n), int(rng.integers(2**31)))
             out = d if out is None else np.where((which == k)[:, None], d, out)
         return out
+
+    def sample(self, X, n: int, seed: int = 0, measurement: bool = False) -> np.ndarray:
+        """``n`` joint draws (a reading drawn by its weight, then its own draw). Seeded."""
+        return self._draw(n, seed, lambda c, k, s: c.sample(X, k, seed=s, measurement=measurement))
 
     def sample_censored(self, n: int, seed: int = 0) -> np.ndarray:
         """``n`` joint draws of the censored measured values (a reading drawn by its weight, then
         :meth:`BridgeCalibration.sample_censored`). Seeded."""
-        rng = np.random.default_rng(seed)
-        which = rng.choice(len(self.components), size=int(n), p=self.weights_)
-        out = None
-        for k, c in enumerate(self.components):
-            d = c.sample_censored(int(n), seed=int(rng.integers(2**31)))
-            out = d if out is None else np.where((which == k)[:, None], d, out)
-        return out
+        return self._draw(n, seed, lambda c, k, s: c.sample_censored(k, seed=s))
 
     def log_evidence(self, censored: bool = True) -> float:
         """Natural log of the prior-weighted marginal likelihood of the fitted measurements
