@@ -12,7 +12,9 @@ uniform in the amplitude itself), with and without the censored six, and reports
 leave-one-out, its amplitude posterior means and its ranking of the nine. It also charts the
 steps from the calibration first shipped to the one shipped now (amplitude chosen or averaged,
 with or without the censored six): each measured blend's leave-one-out error and std, and the
-nine blends' predictions. Seconds. Writes ``benchmarks/results/bridge_amplitude.json`` and
+nine blends' predictions; and the compaction index K (shipped 4.75, de Larrard's for vibration,
+fixed a priori) refitted at other values in the shipped structure, by LOO and evidence. Seconds.
+Writes ``benchmarks/results/bridge_amplitude.json`` and
 ``docs/figures/dem_bridge_steps.png``.
 """
 
@@ -68,8 +70,10 @@ def main() -> int:
                   f"({', '.join(f'{e:+.4f}' for e in r['loo_errors'])})  amplitude means "
                   f"{', '.join(f'{k} {v:.4f}' for k, v in r['amplitude_mean'].items())}  ranking {','.join(r['ranking'])}")
     steps = _steps(m, XR, names)
+    ks = _compaction(m, XR, names)
     RES.mkdir(parents=True, exist_ok=True)
-    (RES / "bridge_amplitude.json").write_text(json.dumps({"rows": rows, "steps": steps}, indent=1))
+    (RES / "bridge_amplitude.json").write_text(json.dumps({"rows": rows, "steps": steps, "compaction_index": ks},
+                                                          indent=1))
     print(f"wrote {RES / 'bridge_amplitude.json'}")
     _chart(steps, names, m.y_)
     return 0
@@ -96,6 +100,31 @@ def _steps(m, XR, names) -> dict:
                                                          for r in loo["loo"]],
                     "nine": {n: {"mean": float(a), "std": float(b)} for n, a, b in zip(names, mu, sd)}}
         print(f"{key:34s} LOO {loo['loo_rmse']:.4f}")
+    return out
+
+
+def _compaction(m, XR, names) -> list:
+    """The shipped structure (readings of amplitude averages, six censored) at other compaction
+    indices: LOO, log evidence, P(six below G-5 | three) and the top of the ranking."""
+    from meltcast.models.bridge import AmplitudeAverage, BridgeCalibration, BridgeMixture
+
+    out = []
+    for K in (4.1, 4.75, 6.0, 9.0, 12.0):
+        comps = []
+        for a in m.components:
+            c = a.components[0]
+            comps.append(AmplitudeAverage(BridgeCalibration(c.response, K=K, classes=c.classes, n_bins=c.n_bins,
+                                                            span=c.span, interaction=c.interaction)))
+        mix = BridgeMixture(comps, m.prior_w, m.labels).fit(m.X_, m.y_, source=m.source_, below=m.below_)
+        loo = mix.loo()
+        mu = mix.predict(XR)
+        out.append({"K": K, "loo_rmse": loo["loo_rmse"], "loo_errors": [r["error"] for r in loo["loo"]],
+                    "log_evidence": mix.log_evidence(), "p_censored_given_three": float(np.exp(mix.log_p_below_)),
+                    "ranking": [names[i] for i in np.argsort(-mu)]})
+        r = out[-1]
+        print(f"K {K:5.2f}: LOO {r['loo_rmse']:.4f} ({', '.join(f'{e:+.4f}' for e in r['loo_errors'])}), log evidence "
+              f"{r['log_evidence']:.2f}, P(six below G-5 | three) {r['p_censored_given_three']:.2f}, top "
+              f"{','.join(r['ranking'][:4])}")
     return out
 
 
