@@ -504,6 +504,11 @@ def test_impossible_or_malformed_bounds_are_one_line_errors(tmp_path, capsys):
     from meltcast.cli import main
     from meltcast.resources import shipped_path
 
+    low = tmp_path / "low.csv"  # G-2 below 0.797: deep in the model's lower tail, a warning, not an error
+    low.write_text("S-3,S-2,S-1,below\n0.4,0.4,0.2,0.797\n")
+    assert main(["calibrate", "--measured", "shipped", "--below", str(low), "--runs", "shipped"]) == 0
+    cap = capsys.readouterr()
+    assert "1 blend measured below a bound" in cap.out and "censored moments there are rough" in cap.err
     b = tmp_path / "b.csv"
     b.write_text("S-3,S-2,S-1,phi_m\n0.4,0.4,0.2,0.8293\n")
     assert main(["calibrate", "--measured", str(shipped_path("hmx_measured.csv")), "--below", str(b),

@@ -328,8 +328,13 @@ def _run_calibrate(a) -> int:
               + " at equal prior weights, weighted by evidence")
     if below is not None:
         cen = out["censored"]
-        print(f"  censored        {below[1].size} blends measured below a bound ({a.below}); probability of the "
+        nb = below[1].size
+        print(f"  censored        {nb} blend{'s' if nb != 1 else ''} measured below a bound ({a.below}); probability of the "
               f"bounds given the measured values alone {cen['p_given_measured']:.2f}")
+        if cen["min_kept_draws"] < 200:
+            print(f"  warning: at some parameter values only {cen['min_kept_draws']} of {cen['draws']} joint draws meet "
+                  f"the bounds; the censored moments there are rough (the bounds lie far in the model's lower tail)",
+                  file=sys.stderr)
     print(f"  leave-one-out RMS error {loo['loo_rmse']:.4f}:")
     for r in loo["loo"]:
         print(f"    {':'.join(f'{100 * v:.0f}' for v in r['blend']):>9}  measured {r['measured']:.4f}  "

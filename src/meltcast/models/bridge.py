@@ -637,11 +637,13 @@ class BridgeCalibration(PhiModel):
     # -- reports -----------------------------------------------------------------------------
     def censored_summary(self) -> dict:
         """The censored measurements (blends, bounds, source), the probability of their bounds
-        given the measured values alone, and the sampling that represents them."""
+        given the measured values alone, and the sampling that represents them (``min_kept_draws``:
+        the fewest draws that meet the bounds at a carried grid point, on which that point's
+        truncated moments rest)."""
         Xb, ub = self.below_
         return {"X": Xb.tolist(), "below": ub.tolist(), "source": self.below_source_,
                 "p_given_measured": math.exp(self.log_p_below_), "draws": self.CENSORED_DRAWS,
-                "seed": self.CENSORED_SEED}
+                "seed": self.CENSORED_SEED, "min_kept_draws": int(self.cond_["mask"].sum(axis=1).min())}
 
     def posterior_summary(self) -> dict:
         """Mean, std and correlation of ``log10 gamma`` and ``mu``; the MAP point."""
@@ -919,11 +921,13 @@ class BridgeMixture(PhiModel):
     def censored_summary(self) -> dict:
         """The censored measurements and the probability of their bounds given the measured
         values alone, under the average (each reading's, weighted by its evidence on them)."""
-        d = self.components[0].censored_summary()
+        d = {k: v for k, v in self.components[0].censored_summary().items() if not k.startswith("p_given_measured_by_")}
         z0 = np.array([c.log_evidence(False) for c in self.components])
         w0 = self._weights(z0, self.prior_w)
         d["p_given_measured"] = float(w0 @ np.array([math.exp(c.log_p_below_) for c in self.components]))
-        d["p_given_measured_by_reading"] = {k: math.exp(c.log_p_below_) for k, c in zip(self.labels, self.components)}
+        by = "amplitude" if isinstance(self, AmplitudeAverage) else "reading"
+        d[f"p_given_measured_by_{by}"] = {k: math.exp(c.log_p_below_) for k, c in zip(self.labels, self.components)}
+        d["min_kept_draws"] = min(c.censored_summary()["min_kept_draws"] for c in self.components)
         return d
 
     def posterior_summary(self) -> dict:
