@@ -83,7 +83,7 @@ from meltcast.models.cpm import CompactionIndex, cpm_packing_density_many
 from meltcast.models.interaction import BinaryInteraction
 
 __all__ = ["bond_number", "MonoResponse", "BridgeModel", "DiscrepancyPrior", "BridgeCalibration",
-           "BridgeMixture", "AmplitudeAverage", "load_bridge", "FORMAT", "MIXTURE_FORMAT", "HMX_LN_PRIOR"]
+           "BridgeMixture", "AmplitudeAverage", "amplitude_posteriors", "load_bridge", "FORMAT", "MIXTURE_FORMAT", "HMX_LN_PRIOR"]
 
 G = 9.81
 FORMAT = "meltcast-dem-bridge/1"
@@ -335,6 +335,13 @@ def _resample(w: np.ndarray, q: int) -> tuple[np.ndarray, np.ndarray]:
     return u, counts / q
 
 
+def _psd_root(C: np.ndarray) -> np.ndarray:
+    """A square root ``R`` of a covariance (``R R' = C``) that tolerates a singular one (from its
+    eigendecomposition, negative round-off clipped)."""
+    vals, vecs = np.linalg.eigh(C)
+    return vecs * np.sqrt(np.clip(vals, 0.0, None))
+
+
 def _below_all(E: np.ndarray, slack: np.ndarray) -> np.ndarray:
     """``(g, D)`` booleans: draw ``d`` of ``E (D, m)`` lies below ``slack[g]`` in every column
     (a column at a time over contiguous rows: much faster than ``np.all`` over a short axis)."""
@@ -491,9 +498,7 @@ class BridgeCalibration(PhiModel):
         idx = np.flatnonzero(w > 1e-12 * w.max())
         mb, Sbb = self._predict_grid(Xb, idx, X_tr, alpha, full=True)  # f at the censored blends
         S = Sbb + self._p.noise_std**2 * np.eye(ub.size)  # ... and their measured values
-        vals, vecs = np.linalg.eigh(S)
-        E = (np.random.default_rng(self.CENSORED_SEED).standard_normal((self.CENSORED_DRAWS, ub.size))
-             @ (vecs * np.sqrt(np.clip(vals, 0.0, None))).T)
+        E = np.random.default_rng(self.CENSORED_SEED).standard_normal((self.CENSORED_DRAWS, ub.size)) @ _psd_root(S).T
         slack = ub[None, :] - mb.T  # (|idx|, m): how far each grid point's mean lies below the bounds
         P = np.concatenate([_below_all(E, slack[i : i + 64]).mean(axis=1) for i in range(0, idx.size, 64)])
         p = float(w[idx] @ P)
@@ -503,14 +508,15 @@ class BridgeCalibration(PhiModel):
         w2 = np.zeros_like(w)
         w2[idx] = w[idx] * P / p
         keep, kw = _resample(w2, self.MAX_POINTS)
-        mask = _below_all(E, slack[np.searchsorted(idx, keep)])  # (q, D)
+        pos = np.searchsorted(idx, keep)
+        mask = _below_all(E, slack[pos])  # (q, D)
         mf = mask.astype(float)
         cnt = mf.sum(axis=1)
         d = (mf @ E) / cnt[:, None]  # E v - m_b at each carried point
         m = ub.size
         T = (mf @ (E[:, :, None] * E[:, None, :]).reshape(-1, m * m)).reshape(-1, m, m) / cnt[:, None, None]
         T = T - d[:, :, None] * d[:, None, :]
-        cond = {"Xb": Xb, "S": S, "E": E, "mask": mask, "d": d, "T": T}
+        cond = {"Xb": Xb, "S": S, "E": E, "mask": mask, "d": d, "T": T, "mb": mb[:, pos]}
         return w2, alpha, keep, kw, cond, math.log(p)
 
     def _predict_grid(self, X: np.ndarray, idx: np.ndarray, X_tr, alpha, full: bool = False,
@@ -600,8 +606,7 @@ class BridgeCalibration(PhiModel):
         censored measurements, around the mean given one of that point's kept draws of them
         (module docstring). Seeded."""
         mean, gp, B = self._joint(X, measurement)
-        vals, vecs = np.linalg.eigh(gp)  # a square root that tolerates a singular covariance
-        root = vecs * np.sqrt(np.clip(vals, 0.0, None))
+        root = _psd_root(gp)
         rng = np.random.default_rng(seed)
         w = self.keep_w_
         pick = rng.choice(w.size, size=int(n), p=w / w.sum())
@@ -627,12 +632,10 @@ class BridgeCalibration(PhiModel):
         new measurement there (which :meth:`sample` gives). Seeded."""
         if getattr(self, "cond_", None) is None:
             raise MeltcastError("this calibration has no censored measurements")
-        c = self.cond_
-        mb, _ = self._predict_grid(c["Xb"], self.keep_, self.X_, self.alpha_)  # (m, q), before the bounds
         rng = np.random.default_rng(seed)
         w = self.keep_w_
         pick = rng.choice(w.size, size=int(n), p=w / w.sum())
-        return mb[:, pick].T + self._kept_draws(pick, rng)
+        return self.cond_["mb"][:, pick].T + self._kept_draws(pick, rng)  # means before the bounds
 
     # -- reports -----------------------------------------------------------------------------
     def censored_summary(self) -> dict:
@@ -921,21 +924,18 @@ class BridgeMixture(PhiModel):
     def censored_summary(self) -> dict:
         """The censored measurements and the probability of their bounds given the measured
         values alone, under the average (each reading's, weighted by its evidence on them)."""
-        d = {k: v for k, v in self.components[0].censored_summary().items() if not k.startswith("p_given_measured_by_")}
-        z0 = np.array([c.log_evidence(False) for c in self.components])
-        w0 = self._weights(z0, self.prior_w)
-        d["p_given_measured"] = float(w0 @ np.array([math.exp(c.log_p_below_) for c in self.components]))
+        parts = [c.censored_summary() for c in self.components]
+        d = {k: v for k, v in parts[0].items() if not k.startswith("p_given_measured_by_")}
+        d["p_given_measured"] = math.exp(self.log_p_below_)
         by = "amplitude" if isinstance(self, AmplitudeAverage) else "reading"
-        d[f"p_given_measured_by_{by}"] = {k: math.exp(c.log_p_below_) for k, c in zip(self.labels, self.components)}
-        d["min_kept_draws"] = min(c.censored_summary()["min_kept_draws"] for c in self.components)
+        d[f"p_given_measured_by_{by}"] = {k: c["p_given_measured"] for k, c in zip(self.labels, parts)}
+        d["min_kept_draws"] = min(c["min_kept_draws"] for c in parts)
         return d
 
     def posterior_summary(self) -> dict:
         """The parameters' posterior pooled over the readings (their grids are the same prior
         grid): mean, std, correlation, MAP; plus each reading's weight."""
-        c0 = self.components[0]
-        pooled = sum(wk * c.w_ for wk, c in zip(self.weights_, self.components))
-        return {**_grid_summary(c0.lg, c0.mu, pooled), "readings": dict(zip(self.labels, map(float, self.weights_)))}
+        return {**_grid_summary(self.lg, self.mu, self.w_), "readings": dict(zip(self.labels, map(float, self.weights_)))}
 
     def loo(self) -> dict:
         """Each measured blend predicted from the others: every reading refitted on them (and
@@ -1039,8 +1039,7 @@ class AmplitudeAverage(BridgeMixture):
                 "mean": float(w @ np.array(self.amplitudes)), "map": self.amplitudes[int(np.argmax(w))]}
 
     def posterior_summary(self) -> dict:
-        c0 = self.components[0]
-        return {**_grid_summary(c0.lg, c0.mu, self.w_), "amplitudes": self.amplitude_summary()}
+        return {**_grid_summary(self.lg, self.mu, self.w_), "amplitudes": self.amplitude_summary()}
 
     def _own(self) -> dict:
         """What differs from the first amplitude's record: the prior, the amplitudes, and the
@@ -1063,6 +1062,17 @@ class AmplitudeAverage(BridgeMixture):
     def to_dict(self) -> dict:
         return {**self.components[0]._record(), **self._own(), "posterior": self.posterior_summary(),
                 "loo": self.loo() if self.y_.size >= 2 else None, "meta": self.meta_}
+
+
+def amplitude_posteriors(model):
+    """The discrepancy amplitudes' posterior of a bridge: one summary (an
+    :class:`AmplitudeAverage`), one per reading (a mixture of readings of amplitude averages), or
+    None (a chosen or fixed amplitude)."""
+    if isinstance(model, AmplitudeAverage):
+        return model.amplitude_summary()
+    if isinstance(model, BridgeMixture) and all(isinstance(c, AmplitudeAverage) for c in model.components):
+        return {k: c.amplitude_summary() for k, c in zip(model.labels, model.components)}
+    return None
 
 
 _LOADED: dict = {}
