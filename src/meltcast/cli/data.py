@@ -177,23 +177,11 @@ def _readings(classes) -> dict:
     return {k: tuple(c if b == base else c.with_(log_base=b) for c in classes) for k, b in order}
 
 
-def _amplitudes(model):
-    """The discrepancy amplitudes' posterior: one summary (an amplitude average), one per reading
-    (readings of amplitude averages), or None (a fixed or chosen amplitude)."""
-    from meltcast.models.bridge import AmplitudeAverage, BridgeMixture
-
-    if isinstance(model, AmplitudeAverage):
-        return model.amplitude_summary()
-    if isinstance(model, BridgeMixture) and all(isinstance(c, AmplitudeAverage) for c in model.components):
-        return {k: c.amplitude_summary() for k, c in zip(model.labels, model.components)}
-    return None
-
-
 def _run_calibrate(a) -> int:
     from meltcast.campaign.calibrate import CAL_FIDELITIES, RunLog, run_mono_design, training_rows
     from meltcast.campaign.executor import get_executor
     from meltcast.models.bridge import (HMX_LN_PRIOR, AmplitudeAverage, BridgeCalibration, BridgeMixture,
-                                        DiscrepancyPrior, MonoResponse)
+                                        DiscrepancyPrior, MonoResponse, amplitude_posteriors)
     from meltcast.models.calibration import load_measured_csv
     from meltcast.paths import writable_file
 
@@ -224,7 +212,9 @@ def _run_calibrate(a) -> int:
         raise MeltcastError(f"--ln-prior {a.ln_prior!r} must be a probability in [0, 1): the prior weight of the "
                             f"ln reading (0: the materials' own reading alone)")
     disc = a.discrepancy.strip().lower()
-    if disc not in ("average", "auto"):
+    if disc in ("average", "auto"):
+        disc_prior = DiscrepancyPrior()
+    else:
         try:
             amp = float(disc)
         except ValueError:
@@ -232,6 +222,7 @@ def _run_calibrate(a) -> int:
         if not (math.isfinite(amp) and amp > 0):
             raise MeltcastError(f"--discrepancy {a.discrepancy!r} must be 'average', 'auto' or an amplitude > 0 "
                                 f"(Phi_m units)")
+        disc_prior = DiscrepancyPrior(gp_std=amp)
     if a.output:
         writable_file(a.output, "--output")
     log = RunLog(shipped_path("hmx_calibration_runs.jsonl") if a.runs.strip().lower() == SHIPPED else a.runs)
@@ -257,8 +248,8 @@ def _run_calibrate(a) -> int:
     response = MonoResponse(rows)
 
     def bridge(classes):
-        prior = DiscrepancyPrior() if disc in ("average", "auto") else DiscrepancyPrior(gp_std=float(disc))
-        base = BridgeCalibration(response, K=a.compaction_index, classes=classes, interaction=interaction, prior=prior)
+        base = BridgeCalibration(response, K=a.compaction_index, classes=classes, interaction=interaction,
+                                 prior=disc_prior)
         return AmplitudeAverage(base) if disc == "average" else base
 
     if p_ln > 0.0:
@@ -285,7 +276,7 @@ def _run_calibrate(a) -> int:
     out = {"params": post["params"], "std": post["std"], "correlation": post["correlation"], "map": post["map"],
            "loo_rmse": loo["loo_rmse"], "loo": loo["loo"], "log_evidence": model.log_evidence(),
            "gp_std": model.gp_std_, "K": model.K, "readings": post.get("readings"),
-           "discrepancy": _amplitudes(model),
+           "discrepancy": amplitude_posteriors(model),
            "censored": model.censored_summary() if below is not None else None,
            "interaction": {**interaction.describe(), "source": interaction.meta.get("path", "de Larrard")}, "runs": {**counts, "log": str(log.path),
            "used": len(rows)}, "reference_blends": {b.name: {"phi_m": float(m), "std": float(s)}
@@ -304,27 +295,24 @@ def _run_calibrate(a) -> int:
                                   f"DEM-fitted: ratio exponent 1 + ((r - 1) / {it['r1']:g})^{it['n']:g}, cohesive "
                                   f"loosening B0 {format(it['B0'], '.3g') if it['B0'] is not None else 'none'} "
                                   f"({interaction.meta.get('path', '')})"))
-    amps = out["discrepancy"]
+    def amp(c):
+        """A reading's (or the model's) discrepancy amplitude, in words."""
+        if isinstance(c, AmplitudeAverage):
+            return f"discrepancy std averaged, mean {c.amplitude_summary()['mean']:.3g}"
+        return f"discrepancy std {c.gp_std_:g}"
 
-    def amp(label=None):
-        if label is None and isinstance(amps, dict) and "mean" in amps:
-            return f"discrepancy std averaged, mean {amps['mean']:.3g}"
-        if isinstance(amps, dict) and label in amps:
-            return f"discrepancy std averaged, mean {amps[label]['mean']:.3g}"
-        g = model.gp_std_[label] if label is not None else model.gp_std_
-        return f"discrepancy std {g:g}"
-
-    if isinstance(model, BridgeMixture) and not isinstance(model, AmplitudeAverage):
-        print("  readings        " + ", ".join(f"{k} {w:.2f} (prior {p:.2f}, {amp(k)})"
-                                             for k, w, p in zip(model.labels, model.weights_, model.prior_w))
+    readings = isinstance(model, BridgeMixture) and not isinstance(model, AmplitudeAverage)
+    if readings:
+        print("  readings        " + ", ".join(f"{k} {w:.2f} (prior {p:.2f}, {amp(c)})" for k, w, p, c in
+                                             zip(model.labels, model.weights_, model.prior_w, model.components))
               + ": the size spreads' base, averaged by evidence")
         print(f"  log evidence    {out['log_evidence']:.3f} (of the average)")
     else:
-        print(f"  log evidence    {out['log_evidence']:.3f} ({amp()}; compare materials readings or K by its "
+        print(f"  log evidence    {out['log_evidence']:.3f} ({amp(model)}; compare materials readings or K by its "
               f"difference)")
-    if amps is not None:
-        vals = (amps if "values" in amps else next(iter(amps.values())))["values"]
-        print("  discrepancy     its amplitude integrated out: " + ", ".join(f"{v:g}" for v in vals)
+    if disc == "average":
+        first = model.components[0] if readings else model
+        print("  discrepancy     its amplitude integrated out: " + ", ".join(f"{v:g}" for v in first.amplitudes)
               + " at equal prior weights, weighted by evidence")
     if below is not None:
         cen = out["censored"]

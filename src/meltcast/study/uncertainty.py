@@ -87,9 +87,10 @@ def uncertainty_covers(model) -> str:
                 f"in quadrature; the DEM fidelity's level error is absorbed by the calibration")
     if getattr(model, "name", None) == "dem":
         readings = getattr(model, "labels", None)
+        from meltcast.models.bridge import amplitude_posteriors
+
         below = getattr(model, "below_", None)
-        averaged = getattr(model, "gp_std_", None) == "average" or (
-            isinstance(getattr(model, "gp_std_", None), dict) and set(model.gp_std_.values()) == {"average"})
+        averaged = amplitude_posteriors(model) is not None
         return ("the calibrated DEM bridge's posterior std: the DEM parameters' uncertainty (surface energy, "
                 "friction) and the model discrepancy" + (" (its amplitude integrated out)" if averaged else "")
                 + " left by the measurements"
