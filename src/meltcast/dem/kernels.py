@@ -362,6 +362,18 @@ def contact_law(d, nx, ny, nz, vx, vy, vz, R, m, hist, row, dt, hertz, A, B, C, 
     return fn, fx, fy, fz
 
 
+@njit(cache=True, inline="always")
+def _put_reaction(pbuf, r, fx, fy, fz, jx, jy, jz):
+    """A pair's row of the reaction buffer (row ``r``, the partner's order): the force on the
+    owner and the torque on the partner, ``PAIR_SLOTS`` values."""
+    pbuf[r, 0] = fx
+    pbuf[r, 1] = fy
+    pbuf[r, 2] = fz
+    pbuf[r, 3] = jx
+    pbuf[r, 4] = jy
+    pbuf[r, 5] = jz
+
+
 @njit(cache=True)
 def force_work(start, nbr):
     """Work arrays of :func:`compute_forces` for one neighbour list, built once per list build.
@@ -456,13 +468,7 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                         fxi += fx
                         fyi += fy
                         fzi += fz
-                        r = rpos[q]
-                        pbuf[r, 0] = fx
-                        pbuf[r, 1] = fy
-                        pbuf[r, 2] = fz
-                        pbuf[r, 3] = 0.0
-                        pbuf[r, 4] = 0.0
-                        pbuf[r, 5] = 0.0
+                        _put_reaction(pbuf, rpos[q], fx, fy, fz, 0.0, 0.0, 0.0)
                         continue
                 # apart (about half the list): no square root, and no store unless the pair
                 # touched at the last call (stores, not arithmetic, dominate this branch)
@@ -471,18 +477,14 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                     hist[q, 0] = 0.0
                     hist[q, 1] = 0.0
                     hist[q, 2] = 0.0
-                    r = rpos[q]
-                    for k in range(PAIR_SLOTS):
-                        pbuf[r, k] = 0.0
+                    _put_reaction(pbuf, rpos[q], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
                 continue
             if touch[q] == 0:
                 touch[q] = 1
             dist = math.sqrt(r2)
             if dist <= 0.0:  # coincident centres: no normal; flagged below
                 worst = math.inf
-                r = rpos[q]
-                for k in range(PAIR_SLOTS):
-                    pbuf[r, k] = 0.0
+                _put_reaction(pbuf, rpos[q], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
                 continue
             d = rs - dist
             inv = 1.0 / dist
@@ -525,13 +527,7 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                 jx -= mx
                 jy -= my
                 jz -= mz
-            r = rpos[q]
-            pbuf[r, 0] = fx
-            pbuf[r, 1] = fy
-            pbuf[r, 2] = fz
-            pbuf[r, 3] = jx
-            pbuf[r, 4] = jy
-            pbuf[r, 5] = jz
+            _put_reaction(pbuf, rpos[q], fx, fy, fz, jx, jy, jz)
         sforce[i, 0] = fxi
         sforce[i, 1] = fyi
         sforce[i, 2] = fzi
