@@ -37,6 +37,25 @@ LADDERS = {"shipped 0.005-0.08 (6)": (0.005, 0.01, 0.02, 0.03, 0.05, 0.08),
            "linear 0.005-0.08 (6)": tuple(np.linspace(0.005, 0.08, 6))}
 
 
+def _refitted(m, make, below):
+    """The shipped mixture's readings rebuilt by ``make(reading)`` and fitted to its measurements
+    (and ``below``), at its readings' prior."""
+    from meltcast.models.bridge import BridgeMixture
+
+    return BridgeMixture([make(a) for a in m.components], m.prior_w, m.labels).fit(m.X_, m.y_, source=m.source_,
+                                                                                  below=below)
+
+
+def _like(a, **settings):
+    """A fresh calibration with the settings of reading ``a``'s first amplitude, ``settings``
+    (``K``, ``prior``) changed."""
+    from meltcast.models.bridge import BridgeCalibration
+
+    c = a.components[0]
+    kw = {"K": c.K, "classes": c.classes, "n_bins": c.n_bins, "span": c.span, "interaction": c.interaction, **settings}
+    return BridgeCalibration(c.response, **kw)
+
+
 def main() -> int:
     from meltcast.errors import MeltcastError
     from meltcast.materials import Blend
@@ -56,8 +75,7 @@ def main() -> int:
     rows = []
     for name, ladder in LADDERS.items():
         for below in (m.below_, None):
-            comps = [AmplitudeAverage(c.components[0], ladder) for c in m.components]
-            mix = BridgeMixture(comps, m.prior_w, m.labels).fit(m.X_, m.y_, source=m.source_, below=below)
+            mix = _refitted(m, lambda a: AmplitudeAverage(a.components[0], ladder), below)
             loo = mix.loo()
             mu = mix.predict(XR)
             rows.append({"ladder": name, "values": [float(v) for v in ladder], "censored": below is not None,
@@ -82,18 +100,13 @@ def main() -> int:
 def _steps(m, XR, names) -> dict:
     """The four calibrations from the one first shipped (three measurements, amplitude chosen)
     to the shipped one (six censored, amplitude averaged): LOO and the nine's predictions."""
-    from meltcast.models.bridge import AmplitudeAverage, BridgeCalibration, BridgeMixture, DiscrepancyPrior
-
-    def chosen(a):
-        c = a.components[0]
-        return BridgeCalibration(c.response, K=c.K, prior=DiscrepancyPrior(), classes=c.classes, n_bins=c.n_bins,
-                                 span=c.span, interaction=c.interaction)
+    from meltcast.models.bridge import AmplitudeAverage, DiscrepancyPrior
 
     out = {}
     for key, avg, below in (("chosen, three only", False, None), ("chosen, six censored", False, m.below_),
                             ("averaged, three only", True, None), ("averaged, six censored (shipped)", True, m.below_)):
-        comps = [AmplitudeAverage(a.components[0]) if avg else chosen(a) for a in m.components]
-        mix = BridgeMixture(comps, m.prior_w, m.labels).fit(m.X_, m.y_, source=m.source_, below=below)
+        mix = _refitted(m, lambda a: AmplitudeAverage(a.components[0]) if avg else _like(a, prior=DiscrepancyPrior()),
+                        below)
         loo = mix.loo()
         mu, sd = mix.predict(XR, return_std=True)
         out[key] = {"loo_rmse": loo["loo_rmse"], "loo": [{k: r[k] for k in ("predicted", "std", "error")}
@@ -106,16 +119,11 @@ def _steps(m, XR, names) -> dict:
 def _compaction(m, XR, names) -> list:
     """The shipped structure (readings of amplitude averages, six censored) at other compaction
     indices: LOO, log evidence, P(six below G-5 | three) and the top of the ranking."""
-    from meltcast.models.bridge import AmplitudeAverage, BridgeCalibration, BridgeMixture
+    from meltcast.models.bridge import AmplitudeAverage
 
     out = []
     for K in (4.1, 4.75, 6.0, 9.0, 12.0):
-        comps = []
-        for a in m.components:
-            c = a.components[0]
-            comps.append(AmplitudeAverage(BridgeCalibration(c.response, K=K, classes=c.classes, n_bins=c.n_bins,
-                                                            span=c.span, interaction=c.interaction)))
-        mix = BridgeMixture(comps, m.prior_w, m.labels).fit(m.X_, m.y_, source=m.source_, below=m.below_)
+        mix = _refitted(m, lambda a: AmplitudeAverage(_like(a, K=K)), m.below_)
         loo = mix.loo()
         mu = mix.predict(XR)
         out.append({"K": K, "loo_rmse": loo["loo_rmse"], "loo_errors": [r["error"] for r in loo["loo"]],
