@@ -548,6 +548,11 @@ def test_amplitude_average_is_the_evidence_weighted_mixture_of_fixed_amplitudes(
     np.testing.assert_array_equal(again.predict(X), a.predict(X))
     d = json.loads((tmp_path / "a.json").read_text())
     assert d["prior"]["gp_std"] == "average" and len(d["amplitudes"]["weights"]) == len(GP_STDS)
+    for broken in ({**d, "amplitudes": {**d["amplitudes"], "values": []}},  # no amplitude at all
+                   {**d, "censored": {"X": [[0.4, 0.4, 0.2]]}} if "censored" in d else {**d, "amplitudes": None}):
+        (tmp_path / "broken.json").write_text(json.dumps(broken))
+        with pytest.raises(DataError, match="is malformed"):
+            load_bridge(tmp_path / "broken.json")
     before = a.predict(X)
     sub = a.refit(X3[:2], y[:2])
     assert not np.allclose(sub.predict(X), before) and np.array_equal(a.predict(X), before)

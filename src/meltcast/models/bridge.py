@@ -1102,7 +1102,7 @@ def _read_bridge(path: Path) -> "BridgeCalibration | BridgeMixture":
     try:
         m = (BridgeMixture if isinstance(d, dict) and d.get("format") == MIXTURE_FORMAT
              else BridgeCalibration).from_dict(d)  # an amplitude average is a calibration record
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
         raise DataError(f"DEM bridge {path} is malformed: {exc}") from None
     m.meta_["path"] = "shipped:hmx_dem.json" if is_shipped(path) else str(path)
     return m
