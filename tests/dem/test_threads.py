@@ -115,8 +115,9 @@ def test_forces_do_not_depend_on_which_sphere_owns_a_pair():
 def test_force_work_is_the_transpose_of_the_list():
     start = np.array([0, 2, 3, 3, 4], np.int64)  # 0: 1, 3; 1: 2; 2: -; 3: 2
     nbr = np.array([1, 3, 2, 2], np.int64)
-    rstart, rpos, pbuf, touch, sov = K.force_work(start, nbr)
+    rstart, rpos, pbuf, touch, sov, ahead = K.force_work(start, nbr)
     assert rstart.tolist() == [0, 0, 1, 3, 4]
+    assert not ahead  # a short list: no prefetching
     # buffer rows by partner, in pair order: partner 1: pair 0; partner 2: pairs 2, 3; partner 3: pair 1
     assert rpos.tolist() == [0, 3, 1, 2]
     assert pbuf.shape == (4, K.PAIR_SLOTS) and touch.all() and sov.shape == (4,)

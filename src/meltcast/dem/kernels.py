@@ -69,6 +69,10 @@ the partner's reaction to a per-pair buffer laid out by partner (the transposed 
 :func:`force_work`, built once per list); then every sphere reads its run of reactions in
 sequence and adds its walls, in a fixed order. Results are bit-identical for any thread count
 and any scheduling (the engine schedules the loops dynamically, in chunks).
+
+Memory: on long lists (:data:`PREFETCH_MIN_PAIRS`) the pair loop prefetches the partner rows of
+the pair :data:`PREFETCH_AHEAD` places ahead (:mod:`meltcast.dem.prefetch`), which the hardware
+cannot predict through the list's indirection; a hint only, the results are the same bits.
 """
 
 from __future__ import annotations
@@ -80,6 +84,7 @@ import numpy as np
 from numba import njit, prange
 
 from meltcast.dem.neighbours import _min_image, build_neighbours, counting_sort, image_scale
+from meltcast.dem.prefetch import prefetch_row
 
 ST_OK = 0
 ST_NONFINITE = 1
@@ -204,6 +209,13 @@ def sphere_positions(bpos, bquat, sbody, soff, spos, sarm):
 # its reactions in a fixed order, so any thread count gives the same bits (no shared
 # accumulators, no fixed number of chunks).
 PAIR_SLOTS = 6  #: per pair: force on the owner (3), torque on the partner (3)
+#: The contact loop prefetches partner data this many list pairs ahead ...
+PREFETCH_AHEAD = 16
+#: ... on lists longer than this (about 13,000 spheres of a packed bed), where the bed's data
+#: outgrow the caches. Settled mono beds, contact loop alone, one thread (docs/validation.md,
+#: "Prefetching the partners"): 1.23x at 200,000 spheres, 1.15x at 50,000, 1.0x at 10,000;
+#: 0.95x at 2,000 when it was on there, hence the threshold.
+PREFETCH_MIN_PAIRS = 60_000
 
 #: LLVM fast-math flags of the contact loop: fused multiply-add, ``x / y`` as ``x * (1 / y)``
 #: and no signed zeros, about 7 % of the loop. Not ``nnan``/``ninf`` (the guards must see NaN
@@ -379,11 +391,12 @@ def force_work(start, nbr):
     """Work arrays of :func:`compute_forces` for one neighbour list, built once per list build.
 
     Returns ``(rstart (ns+1,) int64, rpos (n_pairs,) int64, pbuf (n_pairs, PAIR_SLOTS) float,
-    touch (n_pairs,) uint8, sov (ns,) float)``: the transpose of the CSR list, as row offsets
-    ``rstart`` (the reactions on sphere ``j`` are ``pbuf[rstart[j]:rstart[j+1]]``, in increasing
+    touch (n_pairs,) uint8, sov (ns,) float, ahead bool)``: the transpose of the CSR list, as row
+    offsets ``rstart`` (the reactions on sphere ``j`` are ``pbuf[rstart[j]:rstart[j+1]]``, in increasing
     pair order) and ``rpos[q]``, the row of pair ``q`` in that buffer; whether each pair touched
     at the last call (a pair apart whose rows are already zero is not written again); and the
-    per-sphere worst overlap. O(n_pairs) (a counting sort).
+    per-sphere worst overlap; whether the contact loop prefetches partners (a list longer than
+    :data:`PREFETCH_MIN_PAIRS`; a hint that changes no result). O(n_pairs) (a counting sort).
 
     The buffer is in partner order, not pair order: the owner's pass scatters each reaction to
     its row (stores, which do not stall the loop) and the partner's pass reads its rows in
@@ -397,7 +410,8 @@ def force_work(start, nbr):
     for k in range(npairs):
         rpos[rpair[k]] = k
     # touch = 1 everywhere: the first call clears the rows of every pair not in contact
-    return rstart, rpos, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns)
+    return (rstart, rpos, np.empty((npairs, PAIR_SLOTS)), np.ones(npairs, np.uint8), np.empty(ns),
+            npairs > PREFETCH_MIN_PAIRS)
 
 
 @njit(cache=True, parallel=True, fastmath=FAST_MATH)
@@ -421,7 +435,7 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     and its wall contacts. The summation order of every
     sphere is fixed by the list alone, so the result does not depend on the thread count.
     """
-    rstart, rpos, pbuf, touch, sov = work
+    rstart, rpos, pbuf, touch, sov, ahead = work
     ns = srad.size
     w0, iw0 = image_scale(p.lx, p.per_x)
     w1, iw1 = image_scale(p.ly, p.per_y)
@@ -432,6 +446,7 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
     hertz, cA, cB, cC, ct = law_coefficients(p)
     adh = p.adh != 0.0
     reach = p.adh_reach
+    npairs = nbr.size
     for i in prange(ns):
         ri = srad[i]
         bi = sbody[i]
@@ -443,6 +458,16 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
         txi = tyi = tzi = 0.0
         worst = 0.0
         for q in range(start[i], start[i + 1]):
+            qa = q + PREFETCH_AHEAD
+            if ahead and qa < npairs:  # the partner's rows of a pair ahead (a hint: no result changes)
+                ja = nbr[qa]
+                ba = sbody[ja]
+                prefetch_row(spos, ja)
+                prefetch_row(sarm, ja)
+                prefetch_row(srad, ja)
+                prefetch_row(bvel, ba)
+                prefetch_row(bomega, ba)
+                prefetch_row(bmass, ba)
             j = nbr[q]
             rj = srad[j]
             dx = _min_image(xi - spos[j, 0], w0, iw0)
