@@ -139,6 +139,26 @@ def test_time_step_follows_the_rayleigh_bound():
     assert 0.2 * rayleigh_time(R, Material(density=1910.0)) == pytest.approx(1.07e-5, rel=0.01)
 
 
+def _crush_time(dt_scale):
+    """A 1 mm sphere thrown down at 0.5 m/s onto a 20 um one lying on the floor: the fine
+    sphere, pinned, is crushed past the overlap guard. The simulated time the guard stops it."""
+    pos = np.array([[0.015, 0.015, 10e-6], [0.015, 0.015, 20e-6 + 0.5e-3 + 5e-6]])
+    sim = Simulation.from_spheres(pos, np.array([10e-6, 0.5e-3]), Material(friction=0.0),
+                                  Container("periodic", (0.03, 0.03)), gravity=0.0, dt_scale=dt_scale)
+    sim.vel[1, 2] = -0.5
+    with pytest.raises(UnstableSimulationError) as ei:
+        sim.run(200_000)
+    return sim.time, str(ei.value)
+
+
+def test_an_overloaded_contact_is_told_apart_from_a_long_step():
+    # the guard stops the crush at the same instant whatever the step: the load, not the step
+    t1, msg = _crush_time(1.0)
+    t2, _ = _crush_time(0.5)
+    assert t2 == pytest.approx(t1, rel=0.02)
+    assert "overloaded" in msg and "sizes 50 times apart" in msg and "\n" not in msg
+
+
 def test_too_large_a_step_is_stopped_by_the_guard():
     sim = two_spheres(Material(restitution=0.5, friction=0.0), v=2.0)
     sim.set_params(dt=20 * sim.dt)

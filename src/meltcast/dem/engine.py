@@ -847,8 +847,16 @@ class Simulation:
             value = float("nan")
         elif status & K.ST_OVERLAP:
             value = float(info[1])
+            # A step too long and a contact overloaded read the same to the guard; only a rerun
+            # tells them apart (a shorter step that stops at the same instant: the load). Beds of
+            # very unequal spheres meet the second: a coarse sphere landing on a pinned fine one
+            # crushes it past any guard at a soft modulus (docs/validation.md, "Steps to settle").
+            ratio = float(self.srad.max() / self.srad.min()) if self.srad.size else 1.0
+            sizes = f" (sphere sizes {ratio:.0f} times apart here)" if ratio >= 3.0 else ""
             msg = (f"unstable simulation: overlap {100 * value:.1f} % of the smaller radius at "
-                   f"particle {i}, above the {100 * self.params.max_overlap:.0f} % guard ({where}); {hint}")
+                   f"particle {i}, above the {100 * self.params.max_overlap:.0f} % guard ({where}); {hint}; "
+                   f"if a shorter step stops at the same instant, the contact is overloaded, not "
+                   f"under-resolved{sizes}: stiffen the material or soften the fall")
         else:
             value = float(info[2])
             msg = (f"unstable simulation: particle {i} reached {value:.3g} m/s, above the "
