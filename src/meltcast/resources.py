@@ -42,8 +42,9 @@ def is_shipped(path: str | Path) -> bool:
         return False
 
 
-def dataset_path(spec: str | Path) -> str:
-    """``spec`` with the word :data:`SHIPPED` replaced by the installed shipped dataset's path
-    (anything else, a path or a database URL, is returned as given)."""
+def dataset_path(spec: str | Path, name: str = SHIPPED_DATASET) -> str:
+    """``spec`` with the word :data:`SHIPPED` replaced by the installed path of the shipped file
+    ``name`` (default the campaign dataset); anything else, a path or a database URL, is returned
+    as given."""
     s = str(spec)
-    return str(shipped_path(SHIPPED_DATASET)) if s.strip().lower() == SHIPPED else s
+    return str(shipped_path(name)) if s.strip().lower() == SHIPPED else s

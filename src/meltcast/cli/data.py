@@ -193,13 +193,12 @@ def _run_calibrate(a) -> int:
     from meltcast.cli.common import _materials
 
     mat = _materials(a)
-    from meltcast.resources import shipped_path
+    from meltcast.resources import dataset_path
 
     # 'shipped': the study's three tapped densities and the paper's ordering, wherever meltcast is installed
-    if a.measured.strip().lower() == SHIPPED:
-        a.measured = str(shipped_path("hmx_measured.csv"))
-    if a.below is not None and a.below.strip().lower() == SHIPPED:
-        a.below = str(shipped_path("hmx_below.csv"))
+    a.measured = dataset_path(a.measured, "hmx_measured.csv")
+    if a.below is not None:
+        a.below = dataset_path(a.below, "hmx_below.csv")
     X, y = load_measured_csv(a.measured, mat.names)  # checked before any DEM run
     below = load_measured_csv(a.below, mat.names, column="below") if a.below else None
     from meltcast.models.interaction import load_interaction
@@ -225,7 +224,7 @@ def _run_calibrate(a) -> int:
         disc_prior = DiscrepancyPrior(gp_std=amp)
     if a.output:
         writable_file(a.output, "--output")
-    log = RunLog(shipped_path("hmx_calibration_runs.jsonl") if a.runs.strip().lower() == SHIPPED else a.runs)
+    log = RunLog(dataset_path(a.runs, "hmx_calibration_runs.jsonl"))
     log.rows()  # a foreign or broken run log is refused before any run
     quiet = a.quiet or a.json
     ex = get_executor(a.scheduler, a.workers)
