@@ -947,7 +947,7 @@ class BridgeMixture(PhiModel):
         out = []
         for i in range(n):
             tr = np.arange(n) != i
-            sub = self.refit(self.X_[tr], self.y_[tr], below=self.components[0].below_without(i))
+            sub = self.refit(self.X_[tr], self.y_[tr], below=self.below_without(i))
             m, sd = sub.predict(self.X_[i : i + 1], return_std=True)
             out.append({"blend": self.X_[i].tolist(), "measured": float(self.y_[i]), "predicted": float(m[0]),
                         "std": float(sd[0]), "error": float(m[0]) - float(self.y_[i]),
@@ -978,8 +978,7 @@ class BridgeMixture(PhiModel):
     def from_dict(cls, d: dict) -> "BridgeMixture":
         if d.get("format") != MIXTURE_FORMAT:
             raise DataError(f"not a meltcast DEM bridge mixture (format {d.get('format')!r})")
-        comps = [(BridgeMixture if c.get("format") == MIXTURE_FORMAT else BridgeCalibration).from_dict(c)
-                 for c in d["components"]]
+        comps = [_from_record(c) for c in d["components"]]
         m = cls(comps, d["prior"], d["labels"]).weigh()  # each component refitted on load: same weights
         m.meta_ = dict(d.get("meta", {}))
         m.materials_fingerprint_ = comps[0].materials_fingerprint_
@@ -1075,6 +1074,13 @@ def amplitude_posteriors(model):
     return None
 
 
+def _from_record(d) -> "BridgeCalibration | BridgeMixture":
+    """A saved bridge record, by its format: a mixture of readings, or a calibration (an
+    amplitude average is a calibration record)."""
+    return (BridgeMixture if isinstance(d, dict) and d.get("format") == MIXTURE_FORMAT
+            else BridgeCalibration).from_dict(d)
+
+
 _LOADED: dict = {}
 
 
@@ -1100,8 +1106,7 @@ def _read_bridge(path: Path) -> "BridgeCalibration | BridgeMixture":
 
     d = load_json(path, "DEM bridge")
     try:
-        m = (BridgeMixture if isinstance(d, dict) and d.get("format") == MIXTURE_FORMAT
-             else BridgeCalibration).from_dict(d)  # an amplitude average is a calibration record
+        m = _from_record(d)
     except (KeyError, IndexError, TypeError, ValueError) as exc:
         raise DataError(f"DEM bridge {path} is malformed: {exc}") from None
     m.meta_["path"] = "shipped:hmx_dem.json" if is_shipped(path) else str(path)
