@@ -219,3 +219,93 @@ def test_compress_refuses_adhesion_before_any_work():
     # adhesive contacts at rest keep an elastic overlap: no zero-energy state, no jamming point
     with pytest.raises(MeltcastError, match="compress protocol jams repulsive contacts"):
         pack(**{**SPHERES, "bond_number": 1.0})
+
+
+# --------------------------------------------------------------------------------------------
+# wide size ranges: the first step's cap, the cube's size, and mass scaling
+# --------------------------------------------------------------------------------------------
+def _touching_pair(ratio, gap=1e-9):
+    """A coarse sphere and a fine one ``ratio`` times smaller, ``gap`` (relative) from touching,
+    alone in a periodic cube."""
+    R = 0.5e-3
+    r = R / ratio
+    c = np.array([2e-3, 2e-3, 2e-3])
+    pos = np.array([c, c + [(R + r) * (1 + gap), 0, 0]])
+    return Simulation.from_spheres(pos, np.array([R, r]), Material(friction=0.0), Container("cube", (8e-3,)),
+                                   gravity=0.0)
+
+
+def test_the_first_growth_overlaps_a_touching_fine_sphere_by_at_most_the_cap():
+    from meltcast.dem.pack import RunSettings
+
+    ratio = 50.0
+    sim = _touching_pair(ratio)
+    proto = Protocol(sim, RunSettings(protocol="compress", max_steps=200))
+    dphi = proto.state["dphi"]
+    assert dphi == pytest.approx((1 + Protocol._GROWTH_OVERLAP / (1 + ratio)) ** 3 - 1, rel=1e-12)
+    assert dphi < Protocol._DPHI0
+    r_fine = sim.srad[1]
+    proto.step(progress_stub())  # the growth, then FIRE's first chunk
+    # the overlap the growth made, over the grown fine radius: the cap (the 2 % step would be 34 %)
+    grown = (1 + dphi) ** (1 / 3)
+    made = (grown - 1) * (sim.srad[0] / grown + r_fine) / (r_fine * grown)
+    assert made == pytest.approx(Protocol._GROWTH_OVERLAP / grown, rel=1e-6)
+    while not proto.step(progress_stub()):
+        pass  # runs to its budget without the overlap guard stopping it
+
+
+def progress_stub():
+    class _P:
+        def advance(self, n):
+            pass
+    return _P()
+
+
+def test_a_narrow_size_range_keeps_the_two_percent_first_step():
+    from meltcast.dem.pack import RunSettings
+
+    sim = _touching_pair(10.0)  # (1 + 0.1 / 11)^3 - 1 = 2.75 % > 2 %
+    assert Protocol(sim, RunSettings(protocol="compress")).state["dphi"] == Protocol._DPHI0
+
+
+def test_a_compress_cube_too_small_for_its_grown_particles_is_refused_with_the_count_it_needs():
+    from meltcast.errors import MeltcastError
+
+    with pytest.raises(MeltcastError, match=r"compress cube for 10 particles .* use about (\d+) particles or more") as e:
+        pack(mono_mm=1.0, n_particles=10, protocol="compress")
+    need = int(e.value.args[0].split("use about ")[1].split()[0])
+    r = pack(mono_mm=1.0, n_particles=need, protocol="compress", max_steps=10)  # the count it names is enough
+    assert r.n_particles == need
+
+
+def test_growing_spheres_past_the_periodic_length_is_refused():
+    from meltcast.errors import MeltcastError
+
+    sim = _touching_pair(2.0)
+    with pytest.raises(MeltcastError, match="no longer fit the periodic length"):
+        sim.scale_radii(4.0)  # a pair of 4 mm coarse spheres reaches 4.1 mm with the skin: past half the 8 mm cube
+    assert sim.srad[0] == 0.5e-3  # nothing changed
+
+
+def test_mass_scaling_changes_nothing_for_equal_spheres(jammed):
+    again = pack(**SPHERES, mass_scaling=True)
+    np.testing.assert_array_equal(again.positions, jammed.positions)
+    assert again.history == jammed.history and again.dt == jammed.dt
+
+
+def test_mass_scaling_gives_every_sphere_the_coarse_ones_period_and_restores_the_masses():
+    from meltcast.dem.pack import RunSettings, _phi_cube
+
+    sim = _touching_pair(8.0, gap=0.05)
+    m0, i0, dt0 = sim.mass.copy(), sim.inertia.copy(), sim.dt
+    phi0 = _phi_cube(sim)
+    proto = Protocol(sim, RunSettings(protocol="compress", mass_scaling=True, max_steps=100))
+    np.testing.assert_allclose(sim.mass, m0 * [1.0, 64.0], rtol=1e-12)  # (R / r)^2
+    np.testing.assert_allclose(sim.inertia, i0 * np.array([[1.0], [64.0]]), rtol=1e-12)
+    assert sim.dt == pytest.approx(8.0 * dt0, rel=1e-12)  # Rayleigh's step of the coarse sphere
+    assert _phi_cube(sim, proto._mass_factors()) == pytest.approx(phi0, rel=1e-12)
+    while not proto.step(progress_stub()):
+        pass
+    grown = (sim.srad[0] / 0.5e-3) ** 3  # the radii grew; the masses follow them, unscaled again
+    np.testing.assert_allclose(sim.mass, m0 * grown, rtol=1e-9)
+    assert sim.dt == dt0

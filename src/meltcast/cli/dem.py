@@ -83,6 +83,7 @@ def _run_pack(a) -> int:
                    youngs_modulus=a.youngs_modulus, law=a.law, protocol=a.protocol,
                    container=a.container, container_diameter_mm=a.container_diameter,
                    lateral_mm=a.lateral, seed=a.seed, dt_scale=a.dt_scale, max_steps=a.max_steps,
+                   mass_scaling=a.mass_scaling,
                    span=a.span, d_min_um=a.d_min, shape=a.shape, clump_rho=a.rho, clump_theta=a.theta,
                    clump_max_spheres=a.max_spheres, surface_energy=gamma, density=density,
                    bond_number=a.bond_number, size_exponent=a.size_exponent, tap_mode=a.tap_mode,
@@ -221,6 +222,10 @@ def register(sub) -> dict:
     pk.add_argument("--seed", type=int, default=0)
     pk.add_argument("--dt-scale", type=_fraction, default=1.0)
     pk.add_argument("--max-steps", type=int, default=5_000_000)
+    pk.add_argument("--mass-scaling", action=argparse.BooleanOptionalAction, default=False,
+                    help="compress: minimise with each particle's mass times (largest radius / its radius)^2, "
+                         "so the step grows by the size ratio (the jammed state is an energy minimum; default "
+                         "%(default)s)")
     pk.add_argument("--threads", type=int, default=None,
                     help="Numba threads (default 1: safe on a busy machine; results are the same for any count)")
     pk.add_argument("--save", default=None, metavar="FILE", help="write particles (.npz, .vtk or .xyz)")

@@ -667,6 +667,13 @@ class Simulation:
     def scale_radii(self, factor: float) -> None:
         """Inflate every sphere (and body offset) by ``factor`` at fixed centres; masses and
         inertias follow; the neighbour list is rebuilt (springs of surviving pairs kept)."""
+        p = self.params
+        # the constructor's check for the grown bodies: the minimum-image convention would miss contacts
+        rmax = factor * float(np.max(np.linalg.norm(self.soff, axis=1) + self.srad))
+        for L, per in ((p.lx, p.per_x), (p.ly, p.per_y), (p.lz, p.per_z)):
+            if per and 2 * rmax + p.skin >= 0.5 * L:
+                raise MeltcastError(f"particles grown to diameter {2e3 * rmax:.3g} mm no longer fit the periodic "
+                                    f"length {L * 1e3:.3g} mm (needs more than {2e3 * (2 * rmax + p.skin):.3g} mm)")
         self.srad *= factor
         self.soff *= factor
         self.mass *= factor**3

@@ -327,6 +327,12 @@ class RunSettings:
     core_margin : float
         Band left out of the core region next to the floor, walls and free surface, in largest
         diameters.
+    mass_scaling : bool
+        ``compress`` only: minimise with every body's mass and inertia multiplied by
+        ``(R_max / R)^2`` (``R`` its bounding radius), which gives every body the largest one's
+        vibration period and lets the step grow by the size ratio (see
+        :meth:`Protocol._compress_scale_masses`). The jammed state is an energy minimum, which
+        masses do not move; they only change the path FIRE takes to it.
     """
 
     protocol: str = "pour"
@@ -348,6 +354,7 @@ class RunSettings:
     tap_frequency: float = 30.0
     cylinder_mm: float = 50.0
     core_margin: float = 3.0
+    mass_scaling: bool = False
 
     def __post_init__(self):
         import numba
@@ -622,7 +629,19 @@ def scene_container(scene: SceneSettings, run: RunSettings, diam: np.ndarray, d_
         # a random loose gas at phi_init in the final cube (phi of the insertion spheres: the
         # bounding spheres of clumps); growing the particles brings it to jamming
         vol = float(np.sum(math.pi / 6 * d_ins**3))
-        return Container("cube", ((vol / scene.phi_init) ** (1 / 3),))
+        L = (vol / scene.phi_init) ** (1 / 3)
+        # the particles grow at fixed centres, by at most (1 / phi_init)^(1/3) (to phi = 1), and the
+        # minimum-image convention needs the cube wider than twice a pair's reach (the engine's
+        # check, made here for the grown size; its Verlet skin is 0.2 smallest diameters): about a
+        # solid volume above (2 d_max)^3, whatever phi_init
+        need = 2.0 * (float(d_ins.max()) * scene.phi_init ** (-1 / 3) + 0.2 * float(d_ins.min())) * 1.001
+        if L <= need:
+            n = d_ins.size
+            raise MeltcastError(
+                f"the compress cube for {n} particles ({L * 1e3:.3g} mm wide at phi_init {scene.phi_init:g}) must "
+                f"stay wider than two of the largest particles ({d_ins.max() * 1e3:.3g} mm) as they grow: use about "
+                f"{math.ceil(1.05 * n * (need / L) ** 3):d} particles or more (--n-particles), or a narrower size range")
+        return Container("cube", (L,))
     if scene.container == "cylinder":
         D = (scene.container_diameter_mm * 1e-3 if scene.container_diameter_mm is not None
              else _auto_lateral(d_ins, "cylinder", min_dmax=scene.lateral_min_dmax))
@@ -933,7 +952,11 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
         settings["wall_correction"] = wall_correction(scene, m.phi_core, run.cylinder_mm)
     if run.protocol == "compress":
         settings["compress"] = {"method": "FIRE minimisation after each growth step, bisection to jamming "
-                                          "(O'Hern et al. 2003)", "first_dphi": Protocol._DPHI0,
+                                          "(O'Hern et al. 2003)",
+                                "first_dphi": abs(history[0]["dphi"]) if history else None,
+                                "first_dphi_rule": f"{Protocol._DPHI0:g}, or less where a touching pair of the largest "
+                                                   f"and smallest spheres would overlap by more than "
+                                                   f"{Protocol._GROWTH_OVERLAP:g} of the small radius",
                                 "phi_tol": Protocol._PHI_TOL, "zero_energy_per_particle": Protocol._U_ZERO}
     warnings = list(bodies.warnings) + adh_warnings + ([m.warning] if m.warning else [])
     return PackResult(
@@ -1179,7 +1202,8 @@ class Protocol:
     # the energy at the start of the current plateau window). ``history`` gets one row per
     # minimisation: ``step``, ``phi`` (:func:`_phi_cube`), ``energy_per_particle``,
     # ``jammed``, ``dphi`` (signed: the step that led there) and ``min_steps``.
-    _DPHI0 = 0.02  #: first step, relative change of phi
+    _DPHI0 = 0.02  #: first step, relative change of phi (at most :meth:`_growth_cap`)
+    _GROWTH_OVERLAP = 0.1  #: a growth step overlaps two touching spheres by at most this x the smaller radius
     _PHI_TOL = 1e-4  #: stop at a jammed state reached by a growth step at most this (relative)
     _U_ZERO = 1e-15  #: energy per particle (units of _energy_unit) below which it counts as zero
     _PLATEAU_STEPS = 1000  #: a jammed minimum: the energy fell by less than _PLATEAU_REL over this
@@ -1190,9 +1214,60 @@ class Protocol:
     _DT_SAFETY = 0.8  #: FIRE's step at most this times 2 / omega_max (:func:`_network_omega`)
 
     def _compress_begin(self) -> None:
+        self.state.update(stage="compress", dphi=min(self._DPHI0, self._growth_cap()), dir=1, jammed_once=False,
+                          phi_unjammed=None, phi_jammed=None, min=None, dt_true=self.sim.dt)
+        if self.run.mass_scaling:
+            self._compress_scale_masses(1.0)
         self.sim.set_params(damp=0.0, fire=1.0, fire_dt_max=self._DT_CAP * self.sim.dt)
-        self.state.update(stage="compress", dphi=self._DPHI0, dir=1, jammed_once=False, phi_unjammed=None,
-                          phi_jammed=None, min=None)
+
+    def _mass_factors(self) -> np.ndarray:
+        """Per body, ``(R_max / R)^2`` with ``R`` the body's bounding radius (member offset plus
+        radius): the same at every stage of the growth, which scales all lengths alike."""
+        sim = self.sim
+        bound = np.zeros(sim.n_particles)
+        np.maximum.at(bound, sim.sbody, np.linalg.norm(sim.soff, axis=1) + sim.srad)
+        return (bound.max() / bound) ** 2
+
+    def _compress_scale_masses(self, power: float) -> None:
+        """Multiply masses and inertias by the mass factors to ``power`` (1: on, -1: off) and set
+        the nominal step to match.
+
+        Density scaling is the quasi-static DEM's standard device (Thornton, Geotechnique 50
+        (2000) 43-53, scaled the density of every particle alike to lengthen the step). Here it
+        is per body: a sphere of radius ``r`` has the Hertz contact frequency ``omega ~ sqrt(k /
+        m) ~ 1 / r`` (``k ~ E* r``, ``m ~ rho r^3``), so with HMX at its true sizes the fines
+        vibrate 52 times faster than the coarse crystals and set a step 52 times shorter than
+        the coarse network's relaxation needs. A mass ``m (R_max / r)^2`` gives every sphere the
+        largest one's frequency, and the step (Rayleigh's, 0.2 of it: each member's radius
+        times the square root of its body's factor, the smallest over members) grows by the size
+        ratio. With ``power`` -1 the true masses and step come back (at the end of the run).
+        """
+        sim = self.sim
+        f = self._mass_factors() ** power
+        sim.mass *= f
+        sim.inertia *= f[:, None]
+        if power > 0:
+            r = sim.srad
+            dt = self.state["dt_true"] * float(np.min(np.sqrt(f[sim.sbody]) * r) / r.min())
+        else:
+            dt = self.state["dt_true"]
+        sim.set_params(dt=dt)
+
+    def _growth_cap(self) -> float:
+        """The largest first step (relative change of phi) that overlaps a touching pair of the
+        largest and the smallest sphere by at most ``_GROWTH_OVERLAP`` of the small one's radius.
+
+        Every radius grows by the same factor ``s``, so two touching spheres of radii ``r < R``
+        overlap by ``(s - 1)(r + R)`` afterwards: relative to ``r`` that is ``(s - 1)(1 + R / r)``,
+        1 + ratio times the relative growth. A minimised unjammed state leaves many pairs just
+        touching, so with a wide size range (HMX at its true sizes: R / r = 52) the 2 % first
+        step (0.66 % in radius) would push a fine 35 % of its radius into a coarse one, past the
+        engine's overlap guard (25 %); at size ratios below about 14 the cap is above 2 % and
+        changes nothing. The step only halves after that, so capping the first caps them all.
+        """
+        r = self.sim.srad
+        ratio = float(r.max() / r.min())
+        return (1.0 + self._GROWTH_OVERLAP / (1.0 + ratio)) ** 3 - 1.0
 
     def _compress_energy(self) -> float:
         """Elastic energy per particle in units of :func:`_energy_unit` (dimensionless)."""
@@ -1248,7 +1323,7 @@ class Protocol:
     def _compress_judge(self, jammed: bool, u: float) -> None:
         """Record a finished minimisation and choose the next step (or stop)."""
         s, sim = self.state, self.sim
-        phi = _phi_cube(sim)
+        phi = _phi_cube(sim, self._mass_factors() if self.run.mass_scaling else None)
         self.history.append({"step": sim.steps, "phi": phi, "energy_per_particle": u, "jammed": jammed,
                              "dphi": s["dir"] * s["dphi"], "min_steps": sim.steps - s["min"]["start"]})
         s["min"] = None
@@ -1264,6 +1339,8 @@ class Protocol:
 
     def _compress_end(self) -> None:
         sim = self.sim
+        if self.run.mass_scaling:
+            self._compress_scale_masses(-1.0)
         sim.set_params(fire=0.0, fire_dt_max=0.0, damp=0.0)
         sim.vel[:] = 0.0
         sim.omega[:] = 0.0
@@ -1271,8 +1348,8 @@ class Protocol:
         sim.fire[:] = 0.0
         s = self.state
         s["stage"] = "done"
-        for k in ("dphi", "dir", "jammed_once", "phi_unjammed", "phi_jammed", "min"):
-            del s[k]
+        for k in ("dphi", "dir", "jammed_once", "phi_unjammed", "phi_jammed", "min", "dt_true"):
+            s.pop(k, None)  # dt_true: absent from checkpoints of earlier code
 
 
 def _energy_unit(sim) -> float:
@@ -1288,10 +1365,12 @@ def _energy_unit(sim) -> float:
     return 0.5 * p.kn * r * r
 
 
-def _phi_cube(sim) -> float:
-    """Solid fraction of the periodic cube: the bodies' true volumes (mass / density) over L^3."""
+def _phi_cube(sim, mass_factors=None) -> float:
+    """Solid fraction of the periodic cube: the bodies' true volumes (mass / density, the masses
+    divided by ``mass_factors`` where they are scaled) over L^3."""
     L = sim.container.size[0]
-    return float(np.sum(sim.mass) / sim.material.density / L**3)
+    m = sim.mass if mass_factors is None else sim.mass / mass_factors
+    return float(np.sum(m) / sim.material.density / L**3)
 
 
 def _network_omega(sim) -> float:
