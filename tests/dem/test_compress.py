@@ -288,7 +288,7 @@ def test_growing_spheres_past_the_periodic_length_is_refused():
 
 
 def test_mass_scaling_changes_nothing_for_equal_spheres(jammed):
-    again = pack(**SPHERES, mass_scaling=True)
+    again = pack(**SPHERES, mass_scaling=False)  # on by default
     np.testing.assert_array_equal(again.positions, jammed.positions)
     assert again.history == jammed.history and again.dt == jammed.dt
 

@@ -222,7 +222,7 @@ def register(sub) -> dict:
     pk.add_argument("--seed", type=int, default=0)
     pk.add_argument("--dt-scale", type=_fraction, default=1.0)
     pk.add_argument("--max-steps", type=int, default=5_000_000)
-    pk.add_argument("--mass-scaling", action=argparse.BooleanOptionalAction, default=False,
+    pk.add_argument("--mass-scaling", action=argparse.BooleanOptionalAction, default=True,
                     help="compress: minimise with each particle's mass times (largest radius / its radius)^2, "
                          "so the step grows by the size ratio (the jammed state is an energy minimum; default "
                          "%(default)s)")

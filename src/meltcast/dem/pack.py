@@ -39,7 +39,11 @@ Protocols
     at every change of direction once a jammed state was seen, and the run ends at a jammed
     state reached by a growth of phi below 1e-4 (relative): that packing, just past the jamming
     point, is the result (``history``: one row per minimisation). The cheapest route to an
-    intrinsic Phi_m: no walls, no free surface. Frictionless monodisperse spheres jam at random
+    intrinsic Phi_m: no walls, no free surface. Over a wide size range two things keep it
+    workable: the first step is capped so that it overlaps a touching fine sphere by at most a
+    tenth of its radius (:meth:`Protocol._growth_cap`), and by default the masses are scaled
+    while minimising (``RunSettings.mass_scaling``: every body gets the largest one's vibration
+    period, so the step grows by the size ratio). Frictionless monodisperse spheres jam at random
     close packing (0.635-0.645); with friction the minimisation stops in the first mechanically
     stable state it reaches, a looser one.
 
@@ -328,11 +332,12 @@ class RunSettings:
         Band left out of the core region next to the floor, walls and free surface, in largest
         diameters.
     mass_scaling : bool
-        ``compress`` only: minimise with every body's mass and inertia multiplied by
+        ``compress`` only (default on): minimise with every body's mass and inertia multiplied by
         ``(R_max / R)^2`` (``R`` its bounding radius), which gives every body the largest one's
         vibration period and lets the step grow by the size ratio (see
-        :meth:`Protocol._compress_scale_masses`). The jammed state is an energy minimum, which
-        masses do not move; they only change the path FIRE takes to it.
+        :meth:`Protocol._compress_scale_masses`). A frictionless jammed state is an energy
+        minimum, which masses do not move; they only change the path FIRE takes to it (with
+        friction the state depends on the path). Measured in ``benchmarks/dem_compress.py``.
     """
 
     protocol: str = "pour"
@@ -354,7 +359,7 @@ class RunSettings:
     tap_frequency: float = 30.0
     cylinder_mm: float = 50.0
     core_margin: float = 3.0
-    mass_scaling: bool = False
+    mass_scaling: bool = True
 
     def __post_init__(self):
         import numba
@@ -957,7 +962,9 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
                                 "first_dphi_rule": f"{Protocol._DPHI0:g}, or less where a touching pair of the largest "
                                                    f"and smallest spheres would overlap by more than "
                                                    f"{Protocol._GROWTH_OVERLAP:g} of the small radius",
-                                "phi_tol": Protocol._PHI_TOL, "zero_energy_per_particle": Protocol._U_ZERO}
+                                "phi_tol": Protocol._PHI_TOL, "zero_energy_per_particle": Protocol._U_ZERO,
+                                "mass_scaling": "masses times (R_max / R)^2 while minimising" if run.mass_scaling
+                                else "off: true masses"}
     warnings = list(bodies.warnings) + adh_warnings + ([m.warning] if m.warning else [])
     return PackResult(
         phi_core=m.phi_core, phi_bulk=m.phi_bulk, profile_z=m.profile_z, profile_phi=m.profile_phi,
