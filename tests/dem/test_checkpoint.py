@@ -238,6 +238,27 @@ def test_resume_any_code_without_a_checkpoint_is_refused(tmp_path, capsys):
     assert err.count("\n") == 1 and "--checkpoint-dir" in err and not ds.exists()
 
 
+def test_a_peek_into_a_mass_scaled_compress_measures_the_true_sizes(tmp_path, monkeypatch):
+    """Mid-way through compress the minimiser's masses are scaled (``mass_scaling``, on by
+    default); a peek measures the spheres' true volumes, not the scaled masses."""
+    from meltcast.campaign.runs import reduced_classes
+    from meltcast.materials import HMX_CLASSES, Blend
+
+    kw = dict(blend=Blend((0.5, 0.3, 0.2), reduced_classes(HMX_CLASSES, 0.2)), n_particles=200,
+              protocol="compress", seed=1, max_steps=20_000)
+    ck = tmp_path / "poly.npz"
+    with monkeypatch.context() as m:
+        _kill_after_write(m, lambda st, sim: st["stage"] == "compress" and sim.steps > 1500)
+        with pytest.raises(_Killed):
+            pack(checkpoint=ck, checkpoint_every=0, **kw)
+    _, arrays = C.read_checkpoint(ck)
+    assert arrays["srad"].max() / arrays["srad"].min() > 4  # a size range: the masses were scaled
+    p = pack(checkpoint=ck, peek=True, **kw)
+    L = p.settings["container_size_mm"][0] * 1e-3
+    phi = float(np.sum(4 / 3 * math.pi * arrays["srad"] ** 3)) / L**3  # spheres: radii are not scaled
+    assert p.phi_core == pytest.approx(phi, rel=1e-9) and 0.25 <= p.phi_core < 0.6
+
+
 def test_peek_measures_a_running_checkpoint_without_touching_it(tmp_path, monkeypatch, plain, capsys):
     """pack(peek=True): the state a checkpoint holds now, measured, not stepped, not written; the
     run then resumes to the uninterrupted result, and a finished run's peek is its result."""

@@ -303,7 +303,7 @@ def test_mass_scaling_gives_every_sphere_the_coarse_ones_period_and_restores_the
     np.testing.assert_allclose(sim.mass, m0 * [1.0, 64.0], rtol=1e-12)  # (R / r)^2
     np.testing.assert_allclose(sim.inertia, i0 * np.array([[1.0], [64.0]]), rtol=1e-12)
     assert sim.dt == pytest.approx(8.0 * dt0, rel=1e-12)  # Rayleigh's step of the coarse sphere
-    assert _phi_cube(sim, proto._mass_factors()) == pytest.approx(phi0, rel=1e-12)
+    assert _phi_cube(sim, proto.true_masses()) == pytest.approx(phi0, rel=1e-12)
     while not proto.step(progress_stub()):
         pass
     grown = (sim.srad[0] / 0.5e-3) ** 3  # the radii grew; the masses follow them, unscaled again

@@ -917,7 +917,8 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
         ck_info["written"] = ckpt.written
         ck_info["lineage"] = ckpt.lineage  # more than one entry: resumed across DEM code
     pos_out = sim.pos.copy()
-    rad_out = _body_radii(sim)
+    # a peek into a compress run mid-way sees the minimiser's scaled masses: measure the true ones
+    rad_out = _body_radii(sim, proto.true_masses() if peek else sim.mass)
     reach = _reach(sim)
     if bodies.shapes is not None:
         # The DEM packs the sphere union, so phi counts the union's volume (the true shape's
@@ -1023,9 +1024,10 @@ def _reach(sim) -> float:
     return 1.0 if sim.sbody.size == sim.pos.shape[0] else 2.0
 
 
-def _body_radii(sim) -> np.ndarray:
-    """Volume-equivalent radius of each body's true shape (the radius, for spheres)."""
-    return np.cbrt(3.0 * sim.mass / (4.0 * math.pi * sim.material.density))
+def _body_radii(sim, mass) -> np.ndarray:
+    """Volume-equivalent radius of each body's true shape (the radius, for spheres), from the
+    bodies' true masses ``mass``."""
+    return np.cbrt(3.0 * mass / (4.0 * math.pi * sim.material.density))
 
 
 class Protocol:
@@ -1093,7 +1095,7 @@ class Protocol:
     def _pour_begin(self, t_min, t_max, keep) -> dict:
         sim = self.sim
         e0 = sim.kinetic_energy() + sim.potential_energy()
-        releasable = max(e0 - float(np.sum(sim.mass * sim.gravity * _body_radii(sim))), 1e-300)
+        releasable = max(e0 - float(np.sum(sim.mass * sim.gravity * _body_radii(sim, sim.mass))), 1e-300)
         return {"check": max(1, int(round(0.01 / sim.dt))), "scale_ke": sim.energy_scale(), "e0": e0,
                 "releasable": releasable, "t_begin": sim.time, "t_end": sim.time + t_max, "t_min": t_min,
                 "keep": keep}
@@ -1163,7 +1165,7 @@ class Protocol:
             self._tap_settled()
 
     def _measure(self) -> tuple[float, float]:
-        m = measure_packing(self.sim.pos, _body_radii(self.sim), self.sim.container, margin=self.run.core_margin,
+        m = measure_packing(self.sim.pos, _body_radii(self.sim, self.sim.mass), self.sim.container, margin=self.run.core_margin,
                             reach=_reach(self.sim))
         return float(m.phi_core), float(m.phi_bulk)
 
@@ -1226,6 +1228,13 @@ class Protocol:
         if self.run.mass_scaling:
             self._compress_scale_masses(1.0)
         self.sim.set_params(damp=0.0, fire=1.0, fire_dt_max=self._DT_CAP * self.sim.dt)
+
+    def true_masses(self) -> np.ndarray:
+        """The bodies' physical masses, kg: ``sim.mass`` unless a compress minimisation has them
+        scaled (``RunSettings.mass_scaling``, from the start of the stage to its end)."""
+        if self.run.mass_scaling and self.state.get("stage") == "compress":
+            return self.sim.mass / self._mass_factors()
+        return self.sim.mass
 
     def _mass_factors(self) -> np.ndarray:
         """Per body, ``(R_max / R)^2`` with ``R`` the body's bounding radius (member offset plus
@@ -1330,7 +1339,7 @@ class Protocol:
     def _compress_judge(self, jammed: bool, u: float) -> None:
         """Record a finished minimisation and choose the next step (or stop)."""
         s, sim = self.state, self.sim
-        phi = _phi_cube(sim, self._mass_factors() if self.run.mass_scaling else None)
+        phi = _phi_cube(sim, self.true_masses())
         self.history.append({"step": sim.steps, "phi": phi, "energy_per_particle": u, "jammed": jammed,
                              "dphi": s["dir"] * s["dphi"], "min_steps": sim.steps - s["min"]["start"]})
         s["min"] = None
@@ -1372,12 +1381,11 @@ def _energy_unit(sim) -> float:
     return 0.5 * p.kn * r * r
 
 
-def _phi_cube(sim, mass_factors=None) -> float:
-    """Solid fraction of the periodic cube: the bodies' true volumes (mass / density, the masses
-    divided by ``mass_factors`` where they are scaled) over L^3."""
+def _phi_cube(sim, mass=None) -> float:
+    """Solid fraction of the periodic cube: the bodies' volumes, their true masses ``mass``
+    (default ``sim.mass``; :meth:`Protocol.true_masses`) over the density, over L^3."""
     L = sim.container.size[0]
-    m = sim.mass if mass_factors is None else sim.mass / mass_factors
-    return float(np.sum(m) / sim.material.density / L**3)
+    return float(np.sum(sim.mass if mass is None else mass) / sim.material.density / L**3)
 
 
 def _network_omega(sim) -> float:
