@@ -224,8 +224,8 @@ def register(sub) -> dict:
     pk.add_argument("--max-steps", type=int, default=5_000_000)
     pk.add_argument("--mass-scaling", action=argparse.BooleanOptionalAction, default=True,
                     help="compress: minimise with each particle's mass times (largest radius / its radius)^2, "
-                         "so the step grows by the size ratio (the jammed state is an energy minimum; default "
-                         "%(default)s)")
+                         "so the step grows by the size ratio (a frictionless jammed state is an energy minimum, "
+                         "which masses do not move; default on)")
     pk.add_argument("--threads", type=int, default=None,
                     help="Numba threads (default 1: safe on a busy machine; results are the same for any count)")
     pk.add_argument("--save", default=None, metavar="FILE", help="write particles (.npz, .vtk or .xyz)")
