@@ -50,6 +50,17 @@ class DataError(MeltcastError):
     """An input data file is missing, unreadable, or has the wrong columns or values."""
 
 
+class Terminated(KeyboardInterrupt):
+    """A SIGTERM (a batch scheduler's or ``kill``'s stop), raised where a Ctrl-C would be, so that
+    whatever a Ctrl-C keeps (a run's checkpoint, a campaign's finished rows) is kept for it too.
+    The command line installs the handler (:func:`raise_terminated`) and exits with 143."""
+
+
+def raise_terminated(signum, frame):
+    """The SIGTERM handler of the command line: raise :class:`Terminated`."""
+    raise Terminated()
+
+
 def is_interrupt(exc: BaseException) -> bool:
     """Whether ``exc`` is, or was caused by, a Ctrl-C. A KeyboardInterrupt raised while compiled
     (Numba) code runs reaches Python as ``SystemError: ... returned a result with an exception

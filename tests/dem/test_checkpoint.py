@@ -163,6 +163,48 @@ def test_kill_with_sigkill_and_rerun_the_same_command(tmp_path, monkeypatch, cap
     assert {k: v for k, v in out.items() if k not in ("wall_s", "psteps_per_s")} == want
 
 
+def test_sigterm_saves_the_run_like_a_ctrl_c_and_exits_143(tmp_path, monkeypatch, capsys, plain):
+    """A batch scheduler's stop (SIGTERM) keeps the state a Ctrl-C keeps: with no timed
+    checkpoint due, the file that the same command resumes is the one the signal wrote."""
+    ref = _plain(plain, "tap", TAP)
+    args = ["pack", "--mono", "1", "--n-particles", "200", "--lateral", "5", "--seed", "2", "--protocol", "tap",
+            "--max-taps", "3", "--checkpoint", "ck.npz", "--checkpoint-every", "1e9", "--json", "--quiet"]
+    monkeypatch.chdir(tmp_path)
+    code = ("import sys, pathlib; import meltcast.dem.pack as P; import meltcast.dem.engine as E; "
+            "from meltcast.cli import main; "
+            "orig = P.pack; P.pack = lambda **kw: orig(core_margin=1.0, **kw); "
+            "run = E.Simulation.run; "
+            "E.Simulation.run = lambda self, n, **k: (pathlib.Path('stepping').touch(), run(self, n, **k))[1]; "
+            "sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "stepping").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.5)  # well into the pour
+        assert proc.poll() is None and not (tmp_path / "ck.npz").exists()  # running, nothing written yet
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 143
+    assert "terminated (SIGTERM)" in err and "Traceback" not in err
+    header, _ = C.read_checkpoint(tmp_path / "ck.npz")
+    assert not header["done"] and header["steps"] > 0
+    import meltcast.dem.pack as P
+
+    orig = P.pack
+    monkeypatch.setattr(P, "pack", lambda **kw: orig(core_margin=1.0, **kw))
+    capsys.readouterr()
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    want = {k: v for k, v in ref.items() if k not in ("positions", "radii", "class_index")}
+    assert {k: v for k, v in out.items() if k not in ("wall_s", "psteps_per_s")} == want
+
+
 def test_a_finished_run_gives_its_result_again_without_stepping(in_tmp, monkeypatch, capsys):
     args = ["pack", "--mono", "1", "--n-particles", "100", "--lateral", "5", "--seed", "1", "--max-steps", "300",
             "--checkpoint", "ck.npz", "--json"]

@@ -1,7 +1,8 @@
 """Command-line interface: ``meltcast <command>`` and the ``optimize`` shortcut.
 
 Every user error ends in one line on stderr (``meltcast: error: ...``) and exit code 2, never a
-traceback; Ctrl-C ends with exit code 130 after saying what was kept. ``--json`` output goes to
+traceback; Ctrl-C ends with exit code 130 after saying what was kept, and SIGTERM (``kill``, a
+batch scheduler's stop) is taken the same way, with exit code 143. ``--json`` output goes to
 stdout alone (progress bars, if any, go to stderr). A :class:`~meltcast.errors.MeltcastWarning`
 (e.g. a blend renormalised from ``33.3:33.3:33.3``) is one ``meltcast: warning: ...`` line on stderr.
 """
@@ -12,8 +13,9 @@ import sys
 import warnings
 from typing import Sequence
 
-from meltcast.cli.common import CALIBRATION_FORMS, EXIT_INTERRUPTED, EXIT_USAGE, _add_version, _Parser
-from meltcast.errors import MeltcastError, MeltcastWarning, is_interrupt
+from meltcast.cli.common import (CALIBRATION_FORMS, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE, _add_version,
+                                  _Parser)
+from meltcast.errors import MeltcastError, MeltcastWarning, Terminated, is_interrupt, raise_terminated
 
 __all__ = ["main", "optimize_main", "build_parser", "CALIBRATION_FORMS", "EXIT_USAGE", "EXIT_INTERRUPTED"]
 
@@ -40,6 +42,7 @@ def _ignore_further_interrupts() -> None:
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # restored by _sigterm_as_interrupt on the way out
 
 
 def _guarded(fn, args) -> int:
@@ -52,10 +55,33 @@ def _guarded(fn, args) -> int:
         else:
             before(message, category, filename, lineno, file, line)
 
-    with warnings.catch_warnings():  # restores the filters and showwarning afterwards
+    with warnings.catch_warnings(), _sigterm_as_interrupt():  # restores the filters and showwarning afterwards
         warnings.simplefilter("always", MeltcastWarning)  # every renormalised blend, not the first only
         warnings.showwarning = show
         return _run(fn, args)
+
+
+class _sigterm_as_interrupt:
+    """Within: a SIGTERM raises :class:`~meltcast.errors.Terminated` (a KeyboardInterrupt), in the
+    main thread only, where the OS default would kill the process with nothing kept; the DEM
+    engine defers it past a running kernel as it does a Ctrl-C."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self.old = None
+        if threading.current_thread() is threading.main_thread():
+            if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+                self.old = signal.signal(signal.SIGTERM, raise_terminated)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGTERM, self.old)
+        return False
 
 
 def _run(fn, args) -> int:
@@ -64,21 +90,31 @@ def _run(fn, args) -> int:
     except MeltcastError as exc:
         print(f"meltcast: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         _ignore_further_interrupts()  # a second Ctrl-C while we say goodbye must not traceback
-        print("meltcast: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted(exc)
     except SystemError as exc:  # Ctrl-C inside a compiled kernel (see errors.is_interrupt)
         if not is_interrupt(exc):
             raise
-        print("meltcast: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return _interrupted(exc)
     except BrokenPipeError:
         # the reader (e.g. `| head`) went away: stop quietly, as Unix tools do
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+
+
+def _interrupted(exc: BaseException) -> int:
+    """Say so in one line; 143 for a SIGTERM, 130 for a Ctrl-C."""
+    seen = 0
+    while exc is not None and not isinstance(exc, Terminated) and seen < 20:
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    if isinstance(exc, Terminated):
+        print("meltcast: terminated (SIGTERM)", file=sys.stderr)
+        return EXIT_TERMINATED
+    print("meltcast: interrupted", file=sys.stderr)
+    return EXIT_INTERRUPTED
 
 
 #: commands that run DEM kernels: the ``meltcast`` command re-executes itself once for them with

@@ -17,6 +17,7 @@ from meltcast.validation import Interval, argtype
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143  #: 128 + SIGTERM, as a shell reports a process that SIGTERM ended
 
 
 class _Parser(argparse.ArgumentParser):

@@ -8,7 +8,8 @@ advances it in chunks of kernel steps and turns a kernel status flag into
 
 Ctrl-C
 ------
-SIGINT is held back (``pthread_sigmask``) while a kernel runs and delivered between two kernel
+SIGINT (and SIGTERM, which the command line turns into :class:`~meltcast.errors.Terminated`) is
+held back (``pthread_sigmask``) while a kernel runs and delivered between two kernel
 calls, where the state is consistent, as a plain :class:`KeyboardInterrupt`: a signal that lands
 inside Numba's dispatcher or an OpenMP parallel region could otherwise leave an exception set
 under compiled code (a ``SystemError``) or crash a threaded run. Kernel calls last about
@@ -76,61 +77,69 @@ def kernel_params(**fields) -> K.Params:
 
 
 class _DeferredInterrupt:
-    """Ctrl-C deferred to the gaps between kernel calls (see the module's "Ctrl-C" note).
+    """Ctrl-C (and SIGTERM) deferred to the gaps between kernel calls (see the module's "Ctrl-C"
+    note).
 
-    Within ``with _DeferredInterrupt() as di:`` a SIGINT only records itself (a Python handler
-    that raises nothing, so no exception can be set while Numba's dispatcher boxes a kernel's
-    result), ``with di.held():`` blocks SIGINT on this thread around one kernel call, and
-    :meth:`check` calls the handler that was installed before (Python's default raises
-    :class:`KeyboardInterrupt`) once the state is consistent. A no-op off the main thread and
-    where SIGINT is not handled by a Python function (ignored, or the OS default).
+    Within ``with _DeferredInterrupt() as di:`` a SIGINT or SIGTERM only records itself (a Python
+    handler that raises nothing, so no exception can be set while Numba's dispatcher boxes a
+    kernel's result), ``with di.held():`` blocks them on this thread around one kernel call, and
+    :meth:`check` calls the handler that was installed before (Python's default for SIGINT
+    raises :class:`KeyboardInterrupt`; the command line's for SIGTERM raises
+    :class:`~meltcast.errors.Terminated`) once the state is consistent. A no-op off the main
+    thread, and for a signal not handled by a Python function (ignored, or the OS default).
     """
+
+    _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self._hit = None
-        self._old = None
-        self._active = False
+        self._old = {}  # signal -> the Python handler it had, for the signals taken over
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            old = signal.getsignal(signal.SIGINT)
-            if callable(old):
-                self._old = old
-                signal.signal(signal.SIGINT, self._record)
-                self._active = True
+            for sig in self._SIGNALS:
+                old = signal.getsignal(sig)
+                if callable(old):
+                    self._old[sig] = old
+                    signal.signal(sig, self._record)
         return self
 
+    def _restore(self) -> dict:
+        old, self._old = self._old, {}
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        return old
+
     def __exit__(self, *exc):
-        if self._active:
-            signal.signal(signal.SIGINT, self._old)
-            self._active = False
         self.check()  # an interrupt that came during the last call
+        self._restore()
         return False
 
     def _record(self, signum, frame):
-        self._hit = (signum, frame)
+        if self._hit is None:
+            self._hit = (signum, frame)
 
     @contextlib.contextmanager
     def held(self):
-        """Block SIGINT on this thread for one kernel call. Threads Numba starts inside (its
-        OpenMP pool on the first parallel launch) inherit the mask and never take it either."""
-        if not (self._active and hasattr(signal, "pthread_sigmask")):
+        """Block the signals taken over on this thread for one kernel call. Threads Numba starts
+        inside (its OpenMP pool on the first parallel launch) inherit the mask and never take them
+        either."""
+        if not (self._old and hasattr(signal, "pthread_sigmask")):
             yield
             return
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, set(self._old))
         try:
             yield
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)  # a pending SIGINT is recorded now
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)  # a pending signal is recorded now
 
     def check(self) -> None:
-        """Act on a recorded SIGINT: call the previous handler (raises KeyboardInterrupt)."""
+        """Act on a recorded signal: call its previous handler (raises KeyboardInterrupt or
+        Terminated)."""
         hit, self._hit = self._hit, None
-        if hit is not None and self._old is not None:
-            if self._active:
-                signal.signal(signal.SIGINT, self._old)
-                self._active = False
-            self._old(*hit)
+        if hit is not None and hit[0] in self._old:
+            handler = self._restore()[hit[0]]
+            handler(*hit)
 
 
 def morton_key(cells) -> np.ndarray:
