@@ -13,9 +13,8 @@ import sys
 import warnings
 from typing import Sequence
 
-from meltcast.cli.common import (CALIBRATION_FORMS, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE, _add_version,
-                                  _Parser)
-from meltcast.errors import MeltcastError, MeltcastWarning, Terminated, is_interrupt, raise_terminated
+from meltcast.cli.common import CALIBRATION_FORMS, EXIT_INTERRUPTED, EXIT_USAGE, _add_version, _Parser, stopped
+from meltcast.errors import MeltcastError, MeltcastWarning, is_interrupt, raise_terminated
 
 __all__ = ["main", "optimize_main", "build_parser", "CALIBRATION_FORMS", "EXIT_USAGE", "EXIT_INTERRUPTED"]
 
@@ -107,14 +106,9 @@ def _run(fn, args) -> int:
 
 def _interrupted(exc: BaseException) -> int:
     """Say so in one line; 143 for a SIGTERM, 130 for a Ctrl-C."""
-    seen = 0
-    while exc is not None and not isinstance(exc, Terminated) and seen < 20:
-        exc, seen = exc.__cause__ or exc.__context__, seen + 1
-    if isinstance(exc, Terminated):
-        print("meltcast: terminated (SIGTERM)", file=sys.stderr)
-        return EXIT_TERMINATED
-    print("meltcast: interrupted", file=sys.stderr)
-    return EXIT_INTERRUPTED
+    word, code = stopped(exc)
+    print(f"meltcast: {word}", file=sys.stderr)
+    return code
 
 
 #: commands that run DEM kernels: the ``meltcast`` command re-executes itself once for them with

@@ -20,6 +20,19 @@ EXIT_INTERRUPTED = 130
 EXIT_TERMINATED = 143  #: 128 + SIGTERM, as a shell reports a process that SIGTERM ended
 
 
+def stopped(exc: BaseException) -> tuple[str, int]:
+    """How a KeyboardInterrupt ended a command: ``("terminated (SIGTERM)", 143)`` for a
+    :class:`~meltcast.errors.Terminated` (or one it caused), else ``("interrupted", 130)``."""
+    from meltcast.errors import Terminated
+
+    seen = 0
+    while exc is not None and not isinstance(exc, Terminated) and seen < 20:
+        exc, seen = exc.__cause__ or exc.__context__, seen + 1
+    if isinstance(exc, Terminated):
+        return "terminated (SIGTERM)", EXIT_TERMINATED
+    return "interrupted", EXIT_INTERRUPTED
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (no usage dump) and exit code 2."""
 

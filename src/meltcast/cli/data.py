@@ -12,7 +12,7 @@ from meltcast import validation as V
 from meltcast.errors import MeltcastError
 from meltcast.resources import DEFAULT_USER_DATASET, SHIPPED
 
-from meltcast.cli.common import EXIT_INTERRUPTED, _add_materials_arg, _json_safe, _seeds
+from meltcast.cli.common import _add_materials_arg, _json_safe, _seeds, stopped
 
 
 def _num(v, spec: str, blank: str = "-") -> str:
@@ -142,9 +142,10 @@ def _run_campaign(a) -> int:
         out.update(run_campaign(ds, blends, seeds, fid, ex, quiet=quiet, threads_per_run=a.threads,
                                 classes=None if mat.is_default else mat.classes, checkpoint_dir=a.checkpoint_dir,
                                 resume_any_code=a.resume_any_code))
-    except KeyboardInterrupt:
-        print(f"meltcast: interrupted; every finished run is saved in {ds.where}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:
+        word, code = stopped(exc)
+        print(f"meltcast: {word}; every finished run is saved in {ds.where}", file=sys.stderr)
+        return code
     finally:
         ex.close()
     if a.json:
@@ -235,9 +236,10 @@ def _run_calibrate(a) -> int:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         counts = run_mono_design(log, fid, ex, quiet=quiet)
-    except KeyboardInterrupt:
-        print(f"meltcast: interrupted; every finished run is saved in {log.path}", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:
+        word, code = stopped(exc)
+        print(f"meltcast: {word}; every finished run is saved in {log.path}", file=sys.stderr)
+        return code
     finally:
         ex.close()
     rows = training_rows(log, fid.name)

@@ -11,7 +11,7 @@ from dataclasses import replace
 from meltcast import validation as V
 from meltcast.resources import DEFAULT_USER_DATASET
 
-from meltcast.cli.common import (EXIT_INTERRUPTED, _add_calibration_args, _add_materials_arg, _fmt_mu, _fraction,
+from meltcast.cli.common import (stopped, _add_calibration_args, _add_materials_arg, _fmt_mu, _fraction,
                                  _json_safe, _materials, _phi_model)
 
 
@@ -134,9 +134,9 @@ def _run_optimize(a) -> int:
     try:  # the shipped or a foreign --dataset is refused inside, before any trial
         res = run_study(settings)
     except KeyboardInterrupt as exc:
-        print(f"meltcast: {exc or 'interrupted'}; every completed trial is saved in the study",
-              file=sys.stderr)
-        return EXIT_INTERRUPTED
+        word, code = stopped(exc)
+        print(f"meltcast: {exc or word}; every completed trial is saved in the study", file=sys.stderr)
+        return code
     finally:
         if executor is not None:
             executor.close()
