@@ -32,8 +32,10 @@
     ratio to mono, where above 1) this gives a wall time on one thread.
 
 Runs on the thread count given (default 1: the per-core figure). Writes
-``benchmarks/results/dem_scaling.json`` and prints markdown tables. ``--quick`` is a smoke run
-(N = 2,000 and 10,000, few steps). The full run (N up to 200,000) takes tens of minutes: run it
+``benchmarks/results/dem_scaling.json`` (a part skipped with ``--skip-mono`` or ``--skip-poly``
+keeps its rows from the file; each part records its date, code and settings in ``mono_run`` /
+``poly_run``) and prints markdown tables. ``--quick`` is a smoke run (N = 2,000 and 8,000, few
+steps), printed and not written. The full run (N up to 200,000) takes tens of minutes: run it
 on a quiet machine.
 """
 
@@ -311,7 +313,8 @@ def main():
         print("RESULT " + json.dumps(out), flush=True)
         return
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="smoke run: N = 2,000 and 10,000, few steps")
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke run: mono N = 2,000 and 8,000, poly 10,000, few steps; printed, not written")
     ap.add_argument("--sizes", default="2000,8000,18000,50000,200000",
                     help="monodisperse N, each 2,000 k^2 (the settled bed tiled k x k; comma-separated)")
     ap.add_argument("--poly-n", default="10000,100000", help="N of the true-size-ratio scenes")
@@ -326,17 +329,30 @@ def main():
     steps = a.steps
     if a.quick:
         sizes, poly_n, steps = [2000, 8000], [10000], 200
-    res = {"machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}, "threads": a.threads,
-           "quick": a.quick, "d_min_um_poly": D_MIN_UM, "blend_poly": BLEND}
+    import datetime
+
+    from meltcast._version import code_version
+
+    # a part not rerun (--skip-mono, --skip-poly) keeps its rows from the saved file; each part
+    # records when, by which code and with which settings it ran
+    res = json.loads(OUT.read_text()) if OUT.exists() else {}
+    res.update(machine={"cpus": os.cpu_count(), "python": sys.version.split()[0]}, d_min_um_poly=D_MIN_UM,
+               blend_poly=BLEND)
+    run = {"date": datetime.date.today().isoformat(), "code_version": code_version(), "threads": a.threads,
+           "steps": steps, "seed": a.seed, "quick": a.quick}
     if not a.skip_mono:
         print("monodisperse scaling", flush=True)
         res["mono"] = run_mono(sizes, steps, a.threads, a.seed)
+        res["mono_run"] = run
     if not a.skip_poly:
         print("true size ratios", flush=True)
         res["poly"] = run_poly(poly_n, steps, a.threads, a.seed)
+        res["poly_run"] = run
+    print_tables(res)
+    if a.quick:  # a smoke run's figures are not kept
+        return
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(res, indent=2))
-    print_tables(res)
     print(f"\nwritten {OUT.relative_to(ROOT)}")
 
 
