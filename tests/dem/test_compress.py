@@ -309,3 +309,26 @@ def test_mass_scaling_gives_every_sphere_the_coarse_ones_period_and_restores_the
     grown = (sim.srad[0] / 0.5e-3) ** 3  # the radii grew; the masses follow them, unscaled again
     np.testing.assert_allclose(sim.mass, m0 * grown, rtol=1e-9)
     assert sim.dt == dt0
+
+
+def test_the_cap_counts_a_clump_member_that_grows_with_its_offset():
+    from meltcast.dem.engine import BodyShape
+    from meltcast.dem.pack import RunSettings
+
+    # a sphere R with a fine tip (r = R / 20) on a stalk, 2R out: growing the body moves the tip's
+    # surface by (s - 1)(2R + r), so two tips touching overlap (s - 1) 2 (2R + r) / r of r
+    R = 0.5e-3
+    r = R / 20
+    vol = 4 / 3 * math.pi * R**3
+    tip = BodyShape(np.array([[0.0, 0, 0], [2 * R, 0, 0]]), np.array([R, r]), vol, (0.4 * vol * R**2,) * 3)
+    c = np.array([3e-3, 3e-3, 3e-3])
+    pos = np.array([c, c + [4 * R + 2 * r * (1 + 1e-9), 0, 0]])
+    quat = np.array([[1.0, 0, 0, 0], [0.0, 0, 0, 1]])  # the second turned half round z: tips face
+    sim = Simulation.from_bodies(pos, quat, [tip, tip], Material(friction=0.0), Container("cube", (12e-3,)),
+                                 gravity=0.0)
+    proto = Protocol(sim, RunSettings(protocol="compress", max_steps=300))
+    reach = 2 * (2 * R + r) / r
+    assert proto.state["dphi"] == pytest.approx((1 + Protocol._GROWTH_OVERLAP / reach) ** 3 - 1, rel=1e-9)
+    # the spheres' rule (1 + R / r = 21 here) would allow four times the growth: a 39 % overlap, past the guard
+    while not proto.step(progress_stub()):
+        pass

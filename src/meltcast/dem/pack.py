@@ -1280,10 +1280,16 @@ class Protocol:
         step (0.66 % in radius) would push a fine 35 % of its radius into a coarse one, past the
         engine's overlap guard (25 %); at size ratios below about 14 the cap is above 2 % and
         changes nothing. The step only halves after that, so capping the first caps them all.
+
+        A clump's member grows with its offset, its surface moving by ``(s - 1)(|offset| + r)``:
+        the bound uses ``b = |offset| + r`` of the farthest-reaching member and of the smallest
+        one, ``(s - 1)(b_max + b_small) / r_small`` (for spheres the ``1 + R / r`` above).
         """
-        r = self.sim.srad
-        ratio = float(r.max() / r.min())
-        return (1.0 + self._GROWTH_OVERLAP / (1.0 + ratio)) ** 3 - 1.0
+        sim = self.sim
+        b = np.linalg.norm(sim.soff, axis=1) + sim.srad
+        k = int(np.argmin(sim.srad))
+        reach = float((b.max() + b[k]) / sim.srad[k])  # 1 + R / r for spheres
+        return (1.0 + self._GROWTH_OVERLAP / reach) ** 3 - 1.0
 
     def _compress_energy(self) -> float:
         """Elastic energy per particle in units of :func:`_energy_unit` (dimensionless)."""
