@@ -645,7 +645,8 @@ def scene_container(scene: SceneSettings, run: RunSettings, diam: np.ndarray, d_
             raise MeltcastError(
                 f"the compress cube for {n} particles ({L * 1e3:.3g} mm wide at phi_init {scene.phi_init:g}) must "
                 f"stay wider than two of the largest particles ({d_ins.max() * 1e3:.3g} mm) as they grow: use about "
-                f"{math.ceil(1.05 * n * (need / L) ** 3):d} particles or more (--n-particles), or a narrower size range")
+                f"{math.ceil(1.05 * n * (need / L) ** 3):d} particles or more (--n-particles), or a narrower size "
+                f"range (--span, --d-min)")
         return Container("cube", (L,))
     if scene.container == "cylinder":
         D = (scene.container_diameter_mm * 1e-3 if scene.container_diameter_mm is not None
