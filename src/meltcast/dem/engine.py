@@ -142,6 +142,21 @@ class _DeferredInterrupt:
             handler(*hit)
 
 
+def _check_periodic_fit(rmax: float, skin: float, lengths, periodic, grown: bool = False) -> None:
+    """The minimum-image convention: along each periodic axis the length must exceed twice a
+    pair's reach (two bodies of bounding radius ``rmax`` plus the Verlet skin), or a contact
+    would be counted through one image only. ``grown``: the bodies reached ``rmax`` by growing
+    (:meth:`Simulation.scale_radii`), which the message says."""
+    for L, per in zip(lengths, periodic):
+        if per and 2 * rmax + skin >= 0.5 * L:
+            need = f"(needs more than {2e3 * (2 * rmax + skin):.3g} mm)"
+            if grown:
+                raise MeltcastError(f"particles grown to diameter {2e3 * rmax:.3g} mm no longer fit the periodic "
+                                    f"length {L * 1e3:.3g} mm {need}")
+            raise MeltcastError(f"periodic length {L * 1e3:.3g} mm is too small for particles of diameter "
+                                f"{2e3 * rmax:.3g} mm {need}")
+
+
 def morton_key(cells) -> np.ndarray:
     """Z-curve keys of ``(n, 3) int`` non-negative cell indices (21 bits an axis), ``(n,) uint64``:
     bit ``b`` of axis ``a`` goes to bit ``3 b + a``, so nearby cells get nearby keys."""
@@ -560,11 +575,7 @@ class Simulation:
         per = container.periodic_axes
         rmax = float(reach.max())
         skin = skin_fraction * 2.0 * float(r.min())
-        for a in range(3):
-            if per[a] and 2 * rmax + skin >= 0.5 * L[a]:
-                raise MeltcastError(
-                    f"periodic length {L[a] * 1e3:.3g} mm is too small for particles of diameter "
-                    f"{2e3 * rmax:.3g} mm (needs more than {2e3 * (2 * rmax + skin):.3g} mm)")
+        _check_periodic_fit(rmax, skin, L, per)
         if v_max is None:
             # free fall from the top of the domain, with a generous margin
             v_max = 20.0 * math.sqrt(2.0 * max(gravity, 1.0) * max(H, 10 * rmax)) + 1.0
@@ -677,12 +688,8 @@ class Simulation:
         """Inflate every sphere (and body offset) by ``factor`` at fixed centres; masses and
         inertias follow; the neighbour list is rebuilt (springs of surviving pairs kept)."""
         p = self.params
-        # the constructor's check for the grown bodies: the minimum-image convention would miss contacts
-        rmax = factor * float(np.max(np.linalg.norm(self.soff, axis=1) + self.srad))
-        for L, per in ((p.lx, p.per_x), (p.ly, p.per_y), (p.lz, p.per_z)):
-            if per and 2 * rmax + p.skin >= 0.5 * L:
-                raise MeltcastError(f"particles grown to diameter {2e3 * rmax:.3g} mm no longer fit the periodic "
-                                    f"length {L * 1e3:.3g} mm (needs more than {2e3 * (2 * rmax + p.skin):.3g} mm)")
+        _check_periodic_fit(factor * float(self.member_reach().max()), p.skin, (p.lx, p.ly, p.lz),
+                            (p.per_x, p.per_y, p.per_z), grown=True)  # the constructor's check, grown
         self.srad *= factor
         self.soff *= factor
         self.mass *= factor**3
@@ -705,6 +712,11 @@ class Simulation:
     @property
     def time(self) -> float:
         return float(self.t)
+
+    def member_reach(self) -> np.ndarray:
+        """Per member sphere, m: its offset from its body's centre plus its radius (the radius,
+        for a sphere body); a body's bounding radius is the largest over its members."""
+        return np.linalg.norm(self.soff, axis=1) + self.srad
 
     @property
     def n_particles(self) -> int:

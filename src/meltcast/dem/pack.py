@@ -919,7 +919,7 @@ def _run(scene: SceneSettings, contact: ContactSettings, run: RunSettings, quiet
         ck_info["lineage"] = ckpt.lineage  # more than one entry: resumed across DEM code
     pos_out = sim.pos.copy()
     # a peek into a compress run mid-way sees the minimiser's scaled masses: measure the true ones
-    rad_out = _body_radii(sim, proto.true_masses() if peek else sim.mass)
+    rad_out = _body_radii(sim, proto.true_masses() if peek else None)
     reach = _reach(sim)
     if bodies.shapes is not None:
         # The DEM packs the sphere union, so phi counts the union's volume (the true shape's
@@ -1025,10 +1025,10 @@ def _reach(sim) -> float:
     return 1.0 if sim.sbody.size == sim.pos.shape[0] else 2.0
 
 
-def _body_radii(sim, mass) -> np.ndarray:
+def _body_radii(sim, mass=None) -> np.ndarray:
     """Volume-equivalent radius of each body's true shape (the radius, for spheres), from the
-    bodies' true masses ``mass``."""
-    return np.cbrt(3.0 * mass / (4.0 * math.pi * sim.material.density))
+    bodies' true masses ``mass`` (default ``sim.mass``; :meth:`Protocol.true_masses`)."""
+    return np.cbrt(3.0 * (sim.mass if mass is None else mass) / (4.0 * math.pi * sim.material.density))
 
 
 class Protocol:
@@ -1096,7 +1096,7 @@ class Protocol:
     def _pour_begin(self, t_min, t_max, keep) -> dict:
         sim = self.sim
         e0 = sim.kinetic_energy() + sim.potential_energy()
-        releasable = max(e0 - float(np.sum(sim.mass * sim.gravity * _body_radii(sim, sim.mass))), 1e-300)
+        releasable = max(e0 - float(np.sum(sim.mass * sim.gravity * _body_radii(sim))), 1e-300)
         return {"check": max(1, int(round(0.01 / sim.dt))), "scale_ke": sim.energy_scale(), "e0": e0,
                 "releasable": releasable, "t_begin": sim.time, "t_end": sim.time + t_max, "t_min": t_min,
                 "keep": keep}
@@ -1166,7 +1166,7 @@ class Protocol:
             self._tap_settled()
 
     def _measure(self) -> tuple[float, float]:
-        m = measure_packing(self.sim.pos, _body_radii(self.sim, self.sim.mass), self.sim.container, margin=self.run.core_margin,
+        m = measure_packing(self.sim.pos, _body_radii(self.sim), self.sim.container, margin=self.run.core_margin,
                             reach=_reach(self.sim))
         return float(m.phi_core), float(m.phi_bulk)
 
@@ -1242,7 +1242,7 @@ class Protocol:
         radius): the same at every stage of the growth, which scales all lengths alike."""
         sim = self.sim
         bound = np.zeros(sim.n_particles)
-        np.maximum.at(bound, sim.sbody, np.linalg.norm(sim.soff, axis=1) + sim.srad)
+        np.maximum.at(bound, sim.sbody, sim.member_reach())
         return (bound.max() / bound) ** 2
 
     def _compress_scale_masses(self, power: float) -> None:
@@ -1287,7 +1287,7 @@ class Protocol:
         one, ``(s - 1)(b_max + b_small) / r_small`` (for spheres the ``1 + R / r`` above).
         """
         sim = self.sim
-        b = np.linalg.norm(sim.soff, axis=1) + sim.srad
+        b = sim.member_reach()
         k = int(np.argmin(sim.srad))
         reach = float((b.max() + b[k]) / sim.srad[k])  # 1 + R / r for spheres
         return (1.0 + self._GROWTH_OVERLAP / reach) ** 3 - 1.0
