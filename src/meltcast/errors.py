@@ -61,17 +61,28 @@ def raise_terminated(signum, frame):
     raise Terminated()
 
 
+def _chain(exc: BaseException | None):
+    """``exc`` and what caused it, each in turn (``__cause__``, else ``__context__``), at most 20."""
+    seen = 0
+    while exc is not None and seen < 20:
+        yield exc
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+
+
 def is_interrupt(exc: BaseException) -> bool:
     """Whether ``exc`` is, or was caused by, a Ctrl-C. A KeyboardInterrupt raised while compiled
     (Numba) code runs reaches Python as ``SystemError: ... returned a result with an exception
     set``, chained to the KeyboardInterrupt."""
-    seen = 0
-    while exc is not None and seen < 20:
-        if isinstance(exc, KeyboardInterrupt):
+    for e in _chain(exc):
+        if isinstance(e, KeyboardInterrupt):
             return True
         # from a worker process: the chained cause is the remote traceback, as text
-        if type(exc).__name__ == "_RemoteTraceback" and "KeyboardInterrupt" in str(exc):
+        if type(e).__name__ == "_RemoteTraceback" and "KeyboardInterrupt" in str(e):
             return True
-        exc = exc.__cause__ or exc.__context__
-        seen += 1
     return False
+
+
+def was_terminated(exc: BaseException) -> bool:
+    """Whether ``exc`` is, or was caused by, a :class:`Terminated` (a SIGTERM)."""
+    return any(isinstance(e, Terminated) for e in _chain(exc))

@@ -13,7 +13,7 @@ import sys
 import warnings
 from typing import Sequence
 
-from meltcast.cli.common import CALIBRATION_FORMS, EXIT_INTERRUPTED, EXIT_USAGE, _add_version, _Parser, stopped
+from meltcast.cli.common import CALIBRATION_FORMS, EXIT_INTERRUPTED, EXIT_USAGE, _add_version, _Parser, report_stop
 from meltcast.errors import MeltcastError, MeltcastWarning, is_interrupt, raise_terminated
 
 __all__ = ["main", "optimize_main", "build_parser", "CALIBRATION_FORMS", "EXIT_USAGE", "EXIT_INTERRUPTED"]
@@ -91,24 +91,17 @@ def _run(fn, args) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt as exc:
         _ignore_further_interrupts()  # a second Ctrl-C while we say goodbye must not traceback
-        return _interrupted(exc)
+        return report_stop(exc)
     except SystemError as exc:  # Ctrl-C inside a compiled kernel (see errors.is_interrupt)
         if not is_interrupt(exc):
             raise
-        return _interrupted(exc)
+        return report_stop(exc)
     except BrokenPipeError:
         # the reader (e.g. `| head`) went away: stop quietly, as Unix tools do
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-
-
-def _interrupted(exc: BaseException) -> int:
-    """Say so in one line; 143 for a SIGTERM, 130 for a Ctrl-C."""
-    word, code = stopped(exc)
-    print(f"meltcast: {word}", file=sys.stderr)
-    return code
 
 
 #: commands that run DEM kernels: the ``meltcast`` command re-executes itself once for them with

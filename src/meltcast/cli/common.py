@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from meltcast import validation as V
 from meltcast.errors import MeltcastError
@@ -23,14 +24,19 @@ EXIT_TERMINATED = 143  #: 128 + SIGTERM, as a shell reports a process that SIGTE
 def stopped(exc: BaseException) -> tuple[str, int]:
     """How a KeyboardInterrupt ended a command: ``("terminated (SIGTERM)", 143)`` for a
     :class:`~meltcast.errors.Terminated` (or one it caused), else ``("interrupted", 130)``."""
-    from meltcast.errors import Terminated
+    from meltcast.errors import was_terminated
 
-    seen = 0
-    while exc is not None and not isinstance(exc, Terminated) and seen < 20:
-        exc, seen = exc.__cause__ or exc.__context__, seen + 1
-    if isinstance(exc, Terminated):
+    if was_terminated(exc):
         return "terminated (SIGTERM)", EXIT_TERMINATED
     return "interrupted", EXIT_INTERRUPTED
+
+
+def report_stop(exc: BaseException, kept: str | None = None) -> int:
+    """Say in one line on stderr that the command was interrupted or terminated, and what was
+    ``kept``; the exit code (130 or 143)."""
+    word, code = stopped(exc)
+    print(f"meltcast: {word}" + (f"; {kept}" if kept else ""), file=sys.stderr)
+    return code
 
 
 class _Parser(argparse.ArgumentParser):

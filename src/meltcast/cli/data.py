@@ -12,7 +12,7 @@ from meltcast import validation as V
 from meltcast.errors import MeltcastError
 from meltcast.resources import DEFAULT_USER_DATASET, SHIPPED
 
-from meltcast.cli.common import _add_materials_arg, _json_safe, _seeds, stopped
+from meltcast.cli.common import _add_materials_arg, _json_safe, _seeds, report_stop
 
 
 def _num(v, spec: str, blank: str = "-") -> str:
@@ -143,9 +143,7 @@ def _run_campaign(a) -> int:
                                 classes=None if mat.is_default else mat.classes, checkpoint_dir=a.checkpoint_dir,
                                 resume_any_code=a.resume_any_code))
     except KeyboardInterrupt as exc:
-        word, code = stopped(exc)
-        print(f"meltcast: {word}; every finished run is saved in {ds.where}", file=sys.stderr)
-        return code
+        return report_stop(exc, f"every finished run is saved in {ds.where}")
     finally:
         ex.close()
     if a.json:
@@ -237,9 +235,7 @@ def _run_calibrate(a) -> int:
     try:
         counts = run_mono_design(log, fid, ex, quiet=quiet)
     except KeyboardInterrupt as exc:
-        word, code = stopped(exc)
-        print(f"meltcast: {word}; every finished run is saved in {log.path}", file=sys.stderr)
-        return code
+        return report_stop(exc, f"every finished run is saved in {log.path}")
     finally:
         ex.close()
     rows = training_rows(log, fid.name)
