@@ -129,29 +129,34 @@ def test_ctrl_c_inside_a_kernel_run_saves_and_resumes(tmp_path, monkeypatch, pla
     assert _result(r) == ref
 
 
-def test_kill_with_sigkill_and_rerun_the_same_command(tmp_path, monkeypatch, capsys, plain):
-    """The CLI end to end: a real SIGKILL once the first checkpoint exists, then the same command."""
-    ref = _plain(plain, "tap", TAP)
-    args = ["pack", "--mono", "1", "--n-particles", "200", "--lateral", "5", "--seed", "2", "--protocol", "tap",
-            "--max-taps", "3", "--checkpoint", "ck.npz", "--checkpoint-every", "0", "--json", "--quiet"]
-    monkeypatch.chdir(tmp_path)
-    # --core-margin is not a CLI option: patch its default the same way in both processes
-    code = ("import sys, dataclasses; import meltcast.dem.pack as P; "
-            "from meltcast.cli import main; "
-            "orig = P.pack; P.pack = lambda **kw: orig(core_margin=1.0, **kw); "
-            "sys.exit(main(sys.argv[1:]))")
-    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    try:
-        deadline = time.monotonic() + 120
-        while not (tmp_path / "ck.npz").exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait()
-    assert proc.returncode == -signal.SIGKILL  # killed, not finished
-    header, _ = C.read_checkpoint(tmp_path / "ck.npz")
-    assert not header["done"]
+def _tap_cli_args(every: str) -> list:
+    """The TAP run as a ``meltcast pack`` command with a checkpoint every ``every`` seconds."""
+    return ["pack", "--mono", "1", "--n-particles", "200", "--lateral", "5", "--seed", "2", "--protocol", "tap",
+            "--max-taps", "3", "--checkpoint", "ck.npz", "--checkpoint-every", every, "--json", "--quiet"]
+
+
+# --core-margin is not a CLI option: patch its default the same way in both processes
+_CHILD = ("import sys, pathlib; import meltcast.dem.pack as P; import meltcast.dem.engine as E; "
+          "from meltcast.cli import main; "
+          "orig = P.pack; P.pack = lambda **kw: orig(core_margin=1.0, **kw); "
+          "run = E.Simulation.run; "
+          "E.Simulation.run = lambda self, n, **k: (pathlib.Path('stepping').touch(), run(self, n, **k))[1]; "
+          "sys.exit(main(sys.argv[1:]))")  # 'stepping' appears once the engine runs
+
+
+def _child(tmp_path, args, until: str, stderr=subprocess.DEVNULL):
+    """``meltcast pack args`` in a child process (the working directory ``tmp_path``), once
+    ``tmp_path / until`` exists (or two minutes passed, or it ended)."""
+    proc = subprocess.Popen([sys.executable, "-c", _CHILD, *args], stdout=subprocess.DEVNULL, stderr=stderr,
+                            text=True)
+    deadline = time.monotonic() + 120
+    while not (tmp_path / until).exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return proc
+
+
+def _rerun_gives(ref, args, monkeypatch, capsys) -> None:
+    """The same command, in this process, ends with the uninterrupted result ``ref``."""
     import meltcast.dem.pack as P
 
     orig = P.pack
@@ -163,25 +168,30 @@ def test_kill_with_sigkill_and_rerun_the_same_command(tmp_path, monkeypatch, cap
     assert {k: v for k, v in out.items() if k not in ("wall_s", "psteps_per_s")} == want
 
 
+def test_kill_with_sigkill_and_rerun_the_same_command(tmp_path, monkeypatch, capsys, plain):
+    """The CLI end to end: a real SIGKILL once the first checkpoint exists, then the same command."""
+    ref = _plain(plain, "tap", TAP)
+    args = _tap_cli_args("0")
+    monkeypatch.chdir(tmp_path)
+    proc = _child(tmp_path, args, until="ck.npz")
+    try:
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL  # killed, not finished
+    header, _ = C.read_checkpoint(tmp_path / "ck.npz")
+    assert not header["done"]
+    _rerun_gives(ref, args, monkeypatch, capsys)
+
+
 def test_sigterm_saves_the_run_like_a_ctrl_c_and_exits_143(tmp_path, monkeypatch, capsys, plain):
     """A batch scheduler's stop (SIGTERM) keeps the state a Ctrl-C keeps: with no timed
     checkpoint due, the file that the same command resumes is the one the signal wrote."""
     ref = _plain(plain, "tap", TAP)
-    args = ["pack", "--mono", "1", "--n-particles", "200", "--lateral", "5", "--seed", "2", "--protocol", "tap",
-            "--max-taps", "3", "--checkpoint", "ck.npz", "--checkpoint-every", "1e9", "--json", "--quiet"]
+    args = _tap_cli_args("1e9")
     monkeypatch.chdir(tmp_path)
-    code = ("import sys, pathlib; import meltcast.dem.pack as P; import meltcast.dem.engine as E; "
-            "from meltcast.cli import main; "
-            "orig = P.pack; P.pack = lambda **kw: orig(core_margin=1.0, **kw); "
-            "run = E.Simulation.run; "
-            "E.Simulation.run = lambda self, n, **k: (pathlib.Path('stepping').touch(), run(self, n, **k))[1]; "
-            "sys.exit(main(sys.argv[1:]))")
-    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+    proc = _child(tmp_path, args, until="stepping", stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 120
-        while not (tmp_path / "stepping").exists() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
         time.sleep(0.5)  # well into the pour
         assert proc.poll() is None and not (tmp_path / "ck.npz").exists()  # running, nothing written yet
         os.kill(proc.pid, signal.SIGTERM)
@@ -194,15 +204,7 @@ def test_sigterm_saves_the_run_like_a_ctrl_c_and_exits_143(tmp_path, monkeypatch
     assert "terminated (SIGTERM)" in err and "Traceback" not in err
     header, _ = C.read_checkpoint(tmp_path / "ck.npz")
     assert not header["done"] and header["steps"] > 0
-    import meltcast.dem.pack as P
-
-    orig = P.pack
-    monkeypatch.setattr(P, "pack", lambda **kw: orig(core_margin=1.0, **kw))
-    capsys.readouterr()
-    assert main(args) == 0
-    out = json.loads(capsys.readouterr().out)
-    want = {k: v for k, v in ref.items() if k not in ("positions", "radii", "class_index")}
-    assert {k: v for k, v in out.items() if k not in ("wall_s", "psteps_per_s")} == want
+    _rerun_gives(ref, args, monkeypatch, capsys)
 
 
 def test_a_finished_run_gives_its_result_again_without_stepping(in_tmp, monkeypatch, capsys):
