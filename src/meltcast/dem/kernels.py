@@ -29,7 +29,9 @@ Contact laws (``Params.law``):
 1. Linear spring-dashpot: ``k_n`` given, ``k_t = kt_ratio k_n``, ``g = -2 b sqrt(m* k)`` (the
    exact restitution ``e`` of a linear oscillator).
 
-Normal force ``F_n = max(0, k_n d - g_n v_n)`` (no attraction); tangential spring ``xi`` (history,
+Normal force ``F_n = k_n d - g_n v_n``, not clamped at zero: the dashpot may pull while a pair
+separates, as in LIGGGHTS' default, which keeps the linear law's restitution exactly ``e``
+(:func:`contact_law`); tangential spring ``xi`` (history,
 kept in the tangent plane), ``F_t = -k_t xi - g_t v_t`` limited by Coulomb ``|F_t| <= mu F_n``;
 optional constant-torque rolling resistance ``M_r = -mu_r R* F_n w_rel/|w_rel|`` (the "CDT"
 model of Ai et al., Powder Technol. 206 (2011) 269).
