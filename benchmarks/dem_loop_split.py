@@ -44,11 +44,10 @@ TMP = Path(tempfile.gettempdir()) / "meltcast_loop_split"
 
 #: (name, [(old, new), ...]) source substitutions of each variant
 VARIANTS = [
-    ("reactions only", [("        for q in range(start[i], start[i + 1]):\n            j = nbr[q]\n            rj = srad[j]",
-                         "        for q in range(start[i], start[i]):\n            j = nbr[q]\n            rj = srad[j]")]),
-    ("distances only", [("            if touch[q] == 0:\n                touch[q] = 1\n            dist = math.sqrt(r2)",
-                         "            if touch[q] == 0:\n                touch[q] = 1\n            fxi += r2\n            continue\n"
-                         "            dist = math.sqrt(r2)")]),
+    ("reactions only", [("        worst = 0.0\n        for q in range(start[i], start[i + 1]):\n",
+                         "        worst = 0.0\n        for q in range(start[i], start[i]):\n")]),
+    ("distances only", [("            dist = math.sqrt(r2)\n            if dist <= 0.0:",
+                         "            fxi += r2\n            continue\n            dist = math.sqrt(r2)\n            if dist <= 0.0:")]),
     ("no spring rescale", [("        sc = math.sqrt(old2 / new2)", "        sc = 1.0")]),
     ("branchy image", [("            dx = _min_image(xi - spos[j, 0], w0, iw0)\n"
                         "            dy = _min_image(yi - spos[j, 1], w1, iw1)\n"

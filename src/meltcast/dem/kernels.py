@@ -506,8 +506,7 @@ def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nb
                     hist[q, 2] = 0.0
                     _put_reaction(pbuf, rpos[q], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
                 continue
-            if touch[q] == 0:
-                touch[q] = 1
+            touch[q] = 1  # a store, not a load and a branch: 3 % of the loop on one thread
             dist = math.sqrt(r2)
             if dist <= 0.0:  # coincident centres: no normal; flagged below
                 worst = math.inf
