@@ -38,11 +38,6 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "results" / "dem_two_stage.jsonl"
 
 
-class _Quiet:
-    def advance(self, n):
-        pass
-
-
 def fill_voids(centres, radii, L, r_new, rng, tries=20_000):
     """Positions for spheres of radii ``r_new`` at random in the periodic cube of side ``L``,
     overlapping neither the spheres ``(centres, radii)`` nor each other (largest first). Raises
@@ -88,7 +83,7 @@ def fill_voids(centres, radii, L, r_new, rng, tries=20_000):
 def run(c: float, n: int, mu: float, seed: int, lam: float, d_min_um: float | None, threads: int) -> dict:
     import numba
 
-    from meltcast import __version__
+    from meltcast import __version__, progress
     from meltcast.campaign.runs import reduced_classes
     from meltcast.dem import pack as P
     from meltcast.dem.engine import Container
@@ -127,11 +122,12 @@ def run(c: float, n: int, mu: float, seed: int, lam: float, d_min_um: float | No
     # 3: the whole
     proto = P.Protocol(sim2, settings)
     seen = 0
-    while not proto.step(_Quiet()):
-        for h in proto.history[seen:]:
-            print(f"    step {h['step']}: phi {h['phi']:.4f}, {'jammed' if h['jammed'] else 'unjammed'}, "
-                  f"{h['min_steps']} steps, {time.perf_counter() - t0:.0f} s", flush=True)
-        seen = len(proto.history)
+    with progress.bar(None, "compress", quiet=True) as pb:  # silent: the minimisations are printed instead
+        while not proto.step(pb):
+            for h in proto.history[seen:]:
+                print(f"    step {h['step']}: phi {h['phi']:.4f}, {'jammed' if h['jammed'] else 'unjammed'}, "
+                      f"{h['min_steps']} steps, {time.perf_counter() - t0:.0f} s", flush=True)
+            seen = len(proto.history)
     h = proto.history
     row.update(stage3_steps=sim2.steps, steps=sim.steps + sim2.steps, phi=P._phi_cube(sim2), minimisations=len(h),
                longest_minimisation=max(x["min_steps"] for x in h), threads=threads,
