@@ -40,8 +40,8 @@ OUT = ROOT / "benchmarks" / "results" / "dem_two_stage.jsonl"
 
 def fill_voids(centres, radii, L, r_new, rng, tries=20_000):
     """Positions for spheres of radii ``r_new`` at random in the periodic cube of side ``L``,
-    overlapping neither the spheres ``(centres, radii)`` nor each other (largest first). Raises
-    SystemExit when a sphere finds no room in ``tries`` draws."""
+    overlapping neither the spheres ``(centres, radii)`` nor each other (largest first). Exits
+    with code 2 (one line on stderr) when a sphere finds no room in ``tries`` draws."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(centres, boxsize=L)
@@ -75,8 +75,9 @@ def fill_voids(centres, radii, L, r_new, rng, tries=20_000):
             k_placed += 1
             break
         else:
-            raise SystemExit(f"dem_two_stage.py: no room for a fine sphere of radius {r * 1e6:.3g} um after "
-                             f"{tries} draws ({k_placed} placed); try a smaller --lam")
+            print(f"dem_two_stage.py: no room for a fine sphere of radius {r * 1e6:.3g} um after {tries} draws "
+                  f"({k_placed} placed); try a smaller --lam", file=sys.stderr)
+            raise SystemExit(2)
     return placed, out_r
 
 
@@ -148,6 +149,8 @@ def main() -> int:
     ap.add_argument("--d-min", type=float, default=None, help="cut the PSDs below this diameter, um")
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
+    if not 0.0 < a.lam < 1.0:
+        ap.error(f"--lam {a.lam:g} must be in (0, 1): the skeleton shrinks to make room")
     row = run(a.c, a.n, a.mu, a.seed, a.lam, a.d_min, a.threads)
     print(json.dumps(row))
     OUT.parent.mkdir(parents=True, exist_ok=True)
