@@ -20,8 +20,8 @@ levels is found once, by its smaller sphere, and a coarse sphere never scans the
 pair found from the fine side is then filed under the coarse sphere (its owner), so the list is
 the same as a plain search would give. The candidates of a cell are read from copies of the
 positions, radii and bodies in cell order (contiguous in memory). The search sweep runs over
-chunks of consecutive spheres in parallel (the rest of the build is serial), and every row of the
-list is then sorted: the list does not depend on the number of threads.
+chunks of consecutive spheres in parallel, and every row of the list is then sorted, also in
+parallel over chunks of rows: the list does not depend on the number of threads.
 """
 
 from __future__ import annotations
@@ -35,6 +35,11 @@ from numba import njit, prange
 #: because inside a run the engine hands parallel loops to threads in blocks of 32 or more
 #: iterations (:data:`meltcast.dem.kernels.PAR_CHUNK_MIN`).
 SEARCH_CHUNKS = 2048
+
+#: Rows of up to this many pairs (the usual case) are put in gap order by one insertion sort and
+#: find their old springs by a linear scan of the old row; longer ones (a coarse sphere among
+#: fines) are sorted by partner and merged with the old row, then sorted by gap.
+SHORT_ROW = 16
 
 #: Radius ratio between the levels of the grid (2: Ogarko & Luding's choice, as in
 #: :func:`meltcast.dem.insert.insert_random`).
@@ -213,8 +218,6 @@ def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, co
     number of pairs found, which may exceed ``cap`` (then only the first ``cap`` are written, and
     the caller searches again with room for all)."""
     n_lev = rlev.size
-    lo_c = np.empty(3, np.int64)
-    hi_c = np.empty(3, np.int64)
     w0, iw0 = image_scale(L[0], per[0])
     w1, iw1 = image_scale(L[1], per[1])
     w2, iw2 = image_scale(L[2], per[2])
@@ -228,41 +231,55 @@ def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, co
             # half-width of the search box: the largest partner on level m; the factor keeps a
             # pair exactly at the cut-off inside despite rounding of the cell coordinates
             reach = (ri + rlev[m] + skin) * (1.0 + 1e-9)
-            for a in range(3):
-                lo_c[a], hi_c[a] = _cell_range(xw[i, a], reach, lo[a], hcell[m, a], ncell[m, a], per[a])
+            x0, x1 = _cell_range(xw[i, 0], reach, lo[0], hcell[m, 0], ncell[m, 0], per[0])
+            y0, y1 = _cell_range(xw[i, 1], reach, lo[1], hcell[m, 1], ncell[m, 1], per[1])
+            z0, z1 = _cell_range(xw[i, 2], reach, lo[2], hcell[m, 2], ncell[m, 2], per[2])
             n1 = ncell[m, 1]
             n2 = ncell[m, 2]
             base = coff[m]
             same = m == li
             n0 = ncell[m, 0]
-            for cx in range(lo_c[0], hi_c[0] + 1):
+            # the cells of one (cx, cy) column are consecutive in memory: its 2-3 cells along z
+            # are one or two runs of candidates, not one loop per cell
+            if z0 < 0:
+                za, zb, zc, zd = z0 + n2, n2 - 1, 0, z1
+            elif z1 >= n2:
+                za, zb, zc, zd = z0, n2 - 1, 0, z1 - n2
+            else:
+                za, zb, zc, zd = z0, z1, 0, -1
+            for cx in range(x0, x1 + 1):
                 ccx = _wrap(cx, n0)
-                for cy in range(lo_c[1], hi_c[1] + 1):
+                for cy in range(y0, y1 + 1):
                     row = base + (ccx * n1 + _wrap(cy, n1)) * n2
-                    for cz in range(lo_c[2], hi_c[2] + 1):
-                        c = row + _wrap(cz, n2)
-                        for q in range(cstart[c], cstart[c + 1]):
+                    for run in range(2):
+                        if run == 0:
+                            q0, q1 = cstart[row + za], cstart[row + zb + 1]
+                        elif zc <= zd:
+                            q0, q1 = cstart[row + zc], cstart[row + zd + 1]
+                        else:
+                            break
+                        for q in range(q0, q1):
                             j = order[q]
                             rj = crad[q]
-                            # on its own level a sphere files the pairs it owns (partner smaller,
-                            # or equal and of higher index); every coarser partner owns the pair
-                            if same and (rj > ri or (rj == ri and j <= i)):
-                                continue
-                            if cbody[q] == bi:
-                                continue
                             dx = _min_image(xi0 - cpos[q, 0], w0, iw0)
                             dy = _min_image(xi1 - cpos[q, 1], w1, iw1)
                             dz = _min_image(xi2 - cpos[q, 2], w2, iw2)
                             cut = ri + rj + skin
-                            if dx * dx + dy * dy + dz * dz < cut * cut:
-                                if n < cap:
-                                    if same:
-                                        own[off + n] = i
-                                        prt[off + n] = j
-                                    else:
-                                        own[off + n] = j
-                                        prt[off + n] = i
-                                n += 1
+                            # on its own level a sphere files the pairs it owns (partner smaller,
+                            # or equal and of higher index); every coarser partner owns the pair.
+                            # The tests combined without branches; the slot is written either way
+                            # and kept only if the pair is one
+                            ok = (dx * dx + dy * dy + dz * dz < cut * cut) & (cbody[q] != bi)
+                            if same:
+                                ok = ok & ((rj < ri) | ((rj == ri) & (j > i)))
+                            if n < cap:
+                                if same:
+                                    own[off + n] = i
+                                    prt[off + n] = j
+                                else:
+                                    own[off + n] = j
+                                    prt[off + n] = i
+                            n += ok
     return n
 
 
@@ -291,7 +308,7 @@ def _search_chunks(spos, srad, sbody, skin, L, per, g, expect, k):
         bounds[c] = (ns * c) // k
     caps = np.empty(k, np.int64)
     for c in range(k):
-        caps[c] = 3 * (expect * (bounds[c + 1] - bounds[c])) // ns + 64
+        caps[c] = 2 * (expect * (bounds[c + 1] - bounds[c])) // ns + 16
     counts = np.zeros(k, np.int64)
     while True:
         offs = np.zeros(k, np.int64)
@@ -348,8 +365,13 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
 
     Method: the multi-level grid of the module docstring; the search sweep collects the pairs
     as (owner, partner), over chunks of spheres in parallel (buffers sized from the old list), a
-    counting sort by owner makes the CSR, then each row is sorted by partner, merged with the old
-    row (the springs carried), and put in gap order.
+    counting sort by owner makes the CSR, then each row is put in gap order and given the springs
+    its pairs had in the old row (:func:`_finish_rows`, in parallel over chunks of rows).
+
+    Cost (settled mono bed of 10,000 spheres, 45,900 pairs, one thread, 2026-12-25): 5.8-5.9 ms
+    a build against 15.3-15.8 ms before the search read each column's cells as runs and tested
+    its candidates without branches, and the rows were finished by one insertion sort each, in
+    parallel (docs/validation.md, "The list build"). A pour rebuilds every 50-60 steps.
     """
     ns = srad.size
     if ns == 0:
@@ -370,65 +392,8 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     for k in range(n):
         nbr[k] = prt[perm[k]]
     hist = np.zeros((nbr.size, 3))
-    carry = old_start.size == ns + 1
-    wmax = 1
-    for i in range(ns):
-        wmax = max(wmax, start[i + 1] - start[i])
-    if carry:
-        for i in range(ns):
-            wmax = max(wmax, old_start[i + 1] - old_start[i])
-    okey = np.empty(wmax, np.int64)  # the old row's partners, sorted, and where each sits
-    oidx = np.empty(wmax, np.int64)
-    gkey = np.empty(wmax)
-    gidx = np.empty(wmax, np.int64)
-    rnbr = np.empty(wmax, np.int64)
-    rhist = np.empty((wmax, 3))
-    for i in range(ns):
-        s0 = start[i]
-        m = start[i + 1] - s0
-        seg = nbr[s0:s0 + m]
-        seg.sort()
-        if carry:
-            # carry springs: the old row (in gap order) sorted by partner, then one merge
-            a0 = old_start[i]
-            mo = old_start[i + 1] - a0
-            for k in range(mo):
-                okey[k] = old_nbr[a0 + k]
-                oidx[k] = a0 + k
-            _sort_by(okey, oidx, mo)
-            a = 0
-            for q in range(s0, s0 + m):
-                j = nbr[q]
-                while a < mo and okey[a] < j:
-                    a += 1
-                if a < mo and okey[a] == j:
-                    o = oidx[a]
-                    hist[q, 0] = old_hist[o, 0]
-                    hist[q, 1] = old_hist[o, 1]
-                    hist[q, 2] = old_hist[o, 2]
-        if m < 2:
-            continue
-        # the row in gap order (ties: partner index), touching pairs first: the contact loop's
-        # contact test then runs in predictable stretches (benchmarks/dem_loop_split.py)
-        xi, yi, zi, ri = spos[i, 0], spos[i, 1], spos[i, 2], srad[i]
-        for k in range(m):
-            j = nbr[s0 + k]
-            dx = _min_image(xi - spos[j, 0], w0, iw0)
-            dy = _min_image(yi - spos[j, 1], w1, iw1)
-            dz = _min_image(zi - spos[j, 2], w2, iw2)
-            gkey[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - ri - srad[j]
-            gidx[k] = k
-        _sort_by(gkey, gidx, m)
-        for k in range(m):
-            rnbr[k] = nbr[s0 + gidx[k]]
-            rhist[k, 0] = hist[s0 + gidx[k], 0]
-            rhist[k, 1] = hist[s0 + gidx[k], 1]
-            rhist[k, 2] = hist[s0 + gidx[k], 2]
-        for k in range(m):
-            nbr[s0 + k] = rnbr[k]
-            hist[s0 + k, 0] = rhist[k, 0]
-            hist[s0 + k, 1] = rhist[k, 1]
-            hist[s0 + k, 2] = rhist[k, 2]
+    _finish_rows(old_start.size == ns + 1, spos, srad, start, nbr, hist, old_start, old_nbr, old_hist,
+                 w0, iw0, w1, iw1, w2, iw2)
     return start, nbr, hist
 
 
@@ -454,3 +419,98 @@ def _sort_by(key, idx, m):
             b -= 1
         key[b + 1] = kv
         idx[b + 1] = iv
+
+
+@njit(cache=True, parallel=True)
+def _finish_rows(carry, spos, srad, start, nbr, hist, old_start, old_nbr, old_hist, w0, iw0, w1, iw1, w2, iw2):
+    """Every row of a new list (``hist`` zeros) put in gap order (ties: partner index), each
+    pair with the spring it had in the old list (``carry``), if it was there; in parallel over
+    rows, each row its own (the list does not depend on the thread count).
+
+    A short row (up to :data:`SHORT_ROW` pairs, the usual case) is sorted in place by one
+    insertion sort, its gaps kept meanwhile in the first column of its own ``hist`` rows, and its
+    pairs find their old springs by a scan of the old row; so it needs no scratch memory."""
+    for i in prange(start.size - 1):
+        s0 = start[i]
+        m = start[i + 1] - s0
+        a0 = old_start[i] if carry else 0
+        mo = old_start[i + 1] - a0 if carry else 0
+        if m > SHORT_ROW or mo > SHORT_ROW:
+            _finish_long_row(i, s0, m, a0, mo, carry, spos, srad, nbr, hist, old_nbr, old_hist,
+                             w0, iw0, w1, iw1, w2, iw2)
+            continue
+        xi, yi, zi, ri = spos[i, 0], spos[i, 1], spos[i, 2], srad[i]
+        for k in range(s0, s0 + m):
+            j = nbr[k]
+            dx = _min_image(xi - spos[j, 0], w0, iw0)
+            dy = _min_image(yi - spos[j, 1], w1, iw1)
+            dz = _min_image(zi - spos[j, 2], w2, iw2)
+            g = math.sqrt(dx * dx + dy * dy + dz * dz) - ri - srad[j]
+            b = k - 1
+            while b >= s0 and (hist[b, 0] > g or (hist[b, 0] == g and nbr[b] > j)):
+                hist[b + 1, 0] = hist[b, 0]
+                nbr[b + 1] = nbr[b]
+                b -= 1
+            hist[b + 1, 0] = g
+            nbr[b + 1] = j
+        for q in range(s0, s0 + m):
+            j = nbr[q]
+            hx = hy = hz = 0.0
+            for a in range(a0, a0 + mo):
+                if old_nbr[a] == j:
+                    hx, hy, hz = old_hist[a, 0], old_hist[a, 1], old_hist[a, 2]
+                    break
+            hist[q, 0] = hx
+            hist[q, 1] = hy
+            hist[q, 2] = hz
+
+
+@njit(cache=True)
+def _finish_long_row(i, s0, m, a0, mo, carry, spos, srad, nbr, hist, old_nbr, old_hist, w0, iw0, w1, iw1, w2,
+                     iw2):
+    """One long row of :func:`_finish_rows`: sorted by partner, merged with the old row sorted
+    the same way (springs carried), then put in gap order (ties: partner index)."""
+    okey = np.empty(mo, np.int64)  # the old row's partners, sorted, and where each sits
+    oidx = np.empty(mo, np.int64)
+    gkey = np.empty(m)
+    gidx = np.empty(m, np.int64)
+    rnbr = np.empty(m, np.int64)
+    rhist = np.empty((m, 3))
+    seg = nbr[s0:s0 + m]
+    seg.sort()
+    if carry:
+        for k in range(mo):
+            okey[k] = old_nbr[a0 + k]
+            oidx[k] = a0 + k
+        _sort_by(okey, oidx, mo)
+        a = 0
+        for q in range(s0, s0 + m):
+            j = nbr[q]
+            while a < mo and okey[a] < j:
+                a += 1
+            if a < mo and okey[a] == j:
+                o = oidx[a]
+                hist[q, 0] = old_hist[o, 0]
+                hist[q, 1] = old_hist[o, 1]
+                hist[q, 2] = old_hist[o, 2]
+    if m < 2:
+        return
+    xi, yi, zi, ri = spos[i, 0], spos[i, 1], spos[i, 2], srad[i]
+    for k in range(m):
+        j = nbr[s0 + k]
+        dx = _min_image(xi - spos[j, 0], w0, iw0)
+        dy = _min_image(yi - spos[j, 1], w1, iw1)
+        dz = _min_image(zi - spos[j, 2], w2, iw2)
+        gkey[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - ri - srad[j]
+        gidx[k] = k
+    _sort_by(gkey, gidx, m)
+    for k in range(m):
+        rnbr[k] = nbr[s0 + gidx[k]]
+        rhist[k, 0] = hist[s0 + gidx[k], 0]
+        rhist[k, 1] = hist[s0 + gidx[k], 1]
+        rhist[k, 2] = hist[s0 + gidx[k], 2]
+    for k in range(m):
+        nbr[s0 + k] = rnbr[k]
+        hist[s0 + k, 0] = rhist[k, 0]
+        hist[s0 + k, 1] = rhist[k, 1]
+        hist[s0 + k, 2] = rhist[k, 2]
