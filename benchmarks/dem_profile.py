@@ -4,7 +4,9 @@
 
 Settles the scene, then times each kernel on the settled bed: the contact loop
 (``compute_forces``), the member-to-body reduction (``body_loads``), a neighbour-list build, and
-a whole ``run_steps`` step; the integrator and bookkeeping are the remainder. Bodies are sorted by
+a whole ``run_steps`` step; the integrator and bookkeeping are the remainder. A settled bed
+rebuilds its list rarely; the pour that made it rebuilt every 50-60 steps, so the build's share
+of a pour is also printed. Bodies are sorted by
 position as ``pack`` and ``dem_throughput.py`` sort them (``--no-sort``: the generator's order).
 """
 
@@ -50,6 +52,7 @@ def main():
     sim = Simulation.from_spheres(pos, rad, Material(density=1910.0), Container("periodic", (L, L)),
                                  spatial_sort=sort)
     sim.run(int(0.3 / sim.dt))  # settled
+    pour_steps, pour_rebuilds = sim.steps, sim.rebuilds  # the pour that made the bed
     start, nbr, hist, ref = sim._nl
     F = np.zeros((N, 3))
     T = np.zeros((N, 3))
@@ -72,6 +75,9 @@ def main():
     print(f"body reduction    {1e6 * t_loads:8.1f} us  {100 * t_loads / t_step:5.1f} %")
     print(f"list build        {1e6 * t_build:8.1f} us  every {per_build:.0f} steps -> "
           f"{100 * t_build / per_build / t_step:5.1f} %")
+    pour_every = pour_steps / max(pour_rebuilds, 1)
+    print(f"  (in the pour that made this bed: {pour_rebuilds} rebuilds in {pour_steps} steps, one every "
+          f"{pour_every:.0f}: at this build's cost {100 * t_build / pour_every / t_step:.1f} % of a settled step)")
     rest = t_step - t_forces - t_loads - t_build / per_build
     print(f"integrator, rest  {1e6 * rest:8.1f} us  {100 * rest / t_step:5.1f} %")
 
