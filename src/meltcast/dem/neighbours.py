@@ -20,8 +20,8 @@ levels is found once, by its smaller sphere, and a coarse sphere never scans the
 pair found from the fine side is then filed under the coarse sphere (its owner), so the list is
 the same as a plain search would give. The candidates of a cell are read from copies of the
 positions, radii and bodies in cell order (contiguous in memory). The search sweep runs over
-chunks of consecutive spheres in parallel, and every row of the list is then sorted, also in
-parallel over chunks of rows: the list does not depend on the number of threads.
+chunks of consecutive spheres in parallel, and every row of the list is then sorted, in
+parallel over the rows: the list does not depend on the number of threads.
 """
 
 from __future__ import annotations
