@@ -241,12 +241,13 @@ def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, co
             n0 = ncell[m, 0]
             # the cells of one (cx, cy) column are consecutive in memory: its 2-3 cells along z
             # are one or two runs of candidates, not one loop per cell
+            # (the second run, cells 0..zd, is where the range wraps past the last cell)
             if z0 < 0:
-                za, zb, zc, zd = z0 + n2, n2 - 1, 0, z1
+                za, zb, zd = z0 + n2, n2 - 1, z1
             elif z1 >= n2:
-                za, zb, zc, zd = z0, n2 - 1, 0, z1 - n2
+                za, zb, zd = z0, n2 - 1, z1 - n2
             else:
-                za, zb, zc, zd = z0, z1, 0, -1
+                za, zb, zd = z0, z1, -1
             for cx in range(x0, x1 + 1):
                 ccx = _wrap(cx, n0)
                 for cy in range(y0, y1 + 1):
@@ -254,8 +255,8 @@ def _search(spos, srad, sbody, skin, L, per, lev, xw, lo, rlev, ncell, hcell, co
                     for run in range(2):
                         if run == 0:
                             q0, q1 = cstart[row + za], cstart[row + zb + 1]
-                        elif zc <= zd:
-                            q0, q1 = cstart[row + zc], cstart[row + zd + 1]
+                        elif zd >= 0:
+                            q0, q1 = cstart[row], cstart[row + zd + 1]
                         else:
                             break
                         for q in range(q0, q1):
@@ -366,7 +367,7 @@ def build_neighbours(spos, srad, sbody, p, old_start, old_nbr, old_hist):
     Method: the multi-level grid of the module docstring; the search sweep collects the pairs
     as (owner, partner), over chunks of spheres in parallel (buffers sized from the old list), a
     counting sort by owner makes the CSR, then each row is put in gap order and given the springs
-    its pairs had in the old row (:func:`_finish_rows`, in parallel over chunks of rows).
+    its pairs had in the old row (:func:`_finish_rows`, in parallel over rows).
 
     Cost (settled mono bed of 10,000 spheres, 45,900 pairs, one thread, 2026-12-25): 5.8-5.9 ms
     a build against 15.3-15.8 ms before the search read each column's cells as runs and tested
@@ -436,8 +437,7 @@ def _finish_rows(carry, spos, srad, start, nbr, hist, old_start, old_nbr, old_hi
         a0 = old_start[i] if carry else 0
         mo = old_start[i + 1] - a0 if carry else 0
         if m > SHORT_ROW or mo > SHORT_ROW:
-            _finish_long_row(i, s0, m, a0, mo, carry, spos, srad, nbr, hist, old_nbr, old_hist,
-                             w0, iw0, w1, iw1, w2, iw2)
+            _finish_long_row(i, s0, m, a0, mo, spos, srad, nbr, hist, old_nbr, old_hist, w0, iw0, w1, iw1, w2, iw2)
             continue
         xi, yi, zi, ri = spos[i, 0], spos[i, 1], spos[i, 2], srad[i]
         for k in range(s0, s0 + m):
@@ -466,10 +466,10 @@ def _finish_rows(carry, spos, srad, start, nbr, hist, old_start, old_nbr, old_hi
 
 
 @njit(cache=True)
-def _finish_long_row(i, s0, m, a0, mo, carry, spos, srad, nbr, hist, old_nbr, old_hist, w0, iw0, w1, iw1, w2,
-                     iw2):
-    """One long row of :func:`_finish_rows`: sorted by partner, merged with the old row sorted
-    the same way (springs carried), then put in gap order (ties: partner index)."""
+def _finish_long_row(i, s0, m, a0, mo, spos, srad, nbr, hist, old_nbr, old_hist, w0, iw0, w1, iw1, w2, iw2):
+    """One long row of :func:`_finish_rows`: sorted by partner, merged with the old row
+    ``old_nbr[a0:a0 + mo]`` sorted the same way (springs carried; ``mo = 0``: none), then put in
+    gap order (ties: partner index)."""
     okey = np.empty(mo, np.int64)  # the old row's partners, sorted, and where each sits
     oidx = np.empty(mo, np.int64)
     gkey = np.empty(m)
@@ -478,21 +478,20 @@ def _finish_long_row(i, s0, m, a0, mo, carry, spos, srad, nbr, hist, old_nbr, ol
     rhist = np.empty((m, 3))
     seg = nbr[s0:s0 + m]
     seg.sort()
-    if carry:
-        for k in range(mo):
-            okey[k] = old_nbr[a0 + k]
-            oidx[k] = a0 + k
-        _sort_by(okey, oidx, mo)
-        a = 0
-        for q in range(s0, s0 + m):
-            j = nbr[q]
-            while a < mo and okey[a] < j:
-                a += 1
-            if a < mo and okey[a] == j:
-                o = oidx[a]
-                hist[q, 0] = old_hist[o, 0]
-                hist[q, 1] = old_hist[o, 1]
-                hist[q, 2] = old_hist[o, 2]
+    for k in range(mo):
+        okey[k] = old_nbr[a0 + k]
+        oidx[k] = a0 + k
+    _sort_by(okey, oidx, mo)
+    a = 0
+    for q in range(s0, s0 + m):
+        j = nbr[q]
+        while a < mo and okey[a] < j:
+            a += 1
+        if a < mo and okey[a] == j:
+            o = oidx[a]
+            hist[q, 0] = old_hist[o, 0]
+            hist[q, 1] = old_hist[o, 1]
+            hist[q, 2] = old_hist[o, 2]
     if m < 2:
         return
     xi, yi, zi, ri = spos[i, 0], spos[i, 1], spos[i, 2], srad[i]
