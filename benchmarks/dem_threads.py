@@ -20,8 +20,9 @@ Configurations (environment of the worker; meltcast's own default is ``default``
 - ``tbb``: Intel TBB, where ``import tbb``'s libraries are found (``pip install tbb``; or
   ``--tbb-lib DIR`` holding ``libtbb.so.12``); reported unavailable otherwise.
 
-Prints a table (particle-steps/s, median over repeats; speed-up of 2 threads over 1) and
-writes ``benchmarks/results/dem_threads.json``. Timings on a shared machine are noisy: run it on
+Prints a table (particle-steps/s, median over repeats; speed-up of 2 threads over 1; "on 2": the
+share of the 2-thread timing's steps that the engine's governor ran on two threads, the rest on
+one, median over repeats) and writes ``benchmarks/results/dem_threads.json``. Timings on a shared machine are noisy: run it on
 a quiet one for figures.
 """
 
@@ -103,6 +104,7 @@ def measure(path, seconds, repeats):
 
     N = z["rad"].size
     rates = {n: [] for n in n_threads}
+    shares = []
     ends = {}
     steps = None
     for rep in range(repeats):
@@ -116,13 +118,18 @@ def measure(path, seconds, repeats):
                 steps = max(200, int(seconds * 200 / (time.perf_counter() - t0)))
                 sim = fresh()
                 sim.run(300)
+            before = dict(sim._governor.steps_on)
             t0 = time.perf_counter()
             sim.run(steps)
             rates[n].append(N * steps / (time.perf_counter() - t0))
+            if n > 1:  # the share of the timed steps the governor ran on n threads
+                on = {k: v - before.get(k, 0) for k, v in sim._governor.steps_on.items()}
+                shares.append(on.get(n, 0) / max(1, sum(on.values())))
             ends.setdefault(n, sim.pos.copy())
     identical = all(np.array_equal(ends[n_threads[0]], ends[n]) for n in n_threads)
     print(json.dumps({"layer": numba.threading_layer(), "steps": steps, "identical": bool(identical),
-                      "rates": {str(n): rates[n] for n in n_threads}}))
+                      "rates": {str(n): rates[n] for n in n_threads},
+                      "share_on_2": shares}))
 
 
 def _worker_env(layer, tbb_lib):
@@ -210,14 +217,15 @@ def _print_row(r):
     global _HEADER
     if not _HEADER:
         print(f"| {'N':>6} | {'config':<12} | {'load':<5} | {'layer':<9} | {'1 thread':>9} | {'2 threads':>9} | "
-              f"{'2/1':>5} | same |")
-        print(f"|{'-' * 8}|{'-' * 14}|{'-' * 7}|{'-' * 11}|{'-' * 11}|{'-' * 11}|{'-' * 7}|------|")
+              f"{'2/1':>5} | same | on 2 |")
+        print(f"|{'-' * 8}|{'-' * 14}|{'-' * 7}|{'-' * 11}|{'-' * 11}|{'-' * 11}|{'-' * 7}|------|------|")
         _HEADER = True
     if "error" in r:
         print(f"| {r['N']:>6} | {r['config']:<12} | {r['load']:<5} | unavailable: {r['error'][:60]}")
         return
     print(f"| {r['N']:>6} | {r['config']:<12} | {r['load']:<5} | {r['layer']:<9} | {r['one_thread']:9.3g} | "
-          f"{r['two_threads']:9.3g} | {r['speedup']:5.2f} | {'yes' if r['identical'] else 'NO'}  |", flush=True)
+          f"{r['two_threads']:9.3g} | {r['speedup']:5.2f} | {'yes' if r['identical'] else 'NO'}  | "
+          f"{100 * _median(r.get('share_on_2') or [math.nan]):3.0f}% |", flush=True)
 
 
 if __name__ == "__main__":

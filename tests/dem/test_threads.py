@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+import pytest
 
 from meltcast.dem import kernels as K
 from meltcast.dem.engine import Container, Material, Simulation
@@ -235,3 +236,87 @@ def test_the_speed_guard_names_the_last_offending_body_on_any_thread_count():
         assert e.particle == 200 and "particle 200 reached" in str(e) and "\n" not in str(e)
         assert e.value > 2.0 * s.params.v_max  # the later body's speed (it started 1.5x the other's)
         assert np.all(np.isfinite(s.pos))
+
+
+def _stat(path, rows):
+    """A /proc/stat of the given per-CPU (user, nice, system, idle, iowait, irq, softirq) ticks."""
+    tot = [sum(c) for c in zip(*rows)]
+    lines = ["cpu  " + " ".join(map(str, tot)) + " 0 0 0"]
+    lines += [f"cpu{i} " + " ".join(map(str, r)) + " 7 0 0" for i, r in enumerate(rows)]
+    path.write_text("\n".join(lines + ["intr 12345 0", "ctxt 99"]) + "\n")
+
+
+def test_the_foreign_load_is_the_busy_time_of_our_cpus_less_our_own(tmp_path):
+    from meltcast.dem.engine import ForeignLoad
+
+    f = tmp_path / "stat"
+    clock = {"wall": 10.0, "own": 3.0}
+    _stat(f, [(100, 0, 10, 500, 5, 0, 0), (200, 1, 20, 400, 5, 1, 1), (50, 0, 0, 900, 0, 0, 0)])
+    load = ForeignLoad({0, 1}, path=f, wall=lambda: clock["wall"], own=lambda: clock["own"])
+    tick = load.tick
+    clock["wall"] += 0.01  # shorter than a reading: nothing read, the interval goes on
+    assert load.sample() is None
+    # one second on: cpu0 100 more ticks of user, cpu1 50 of system and 10 of irq, cpu2 (not
+    # ours) fully busy; idle and iowait move too but are not busy time; we used 0.5 s of CPU
+    clock["wall"], clock["own"] = 11.0, 3.5
+    _stat(f, [(200, 0, 10, 520, 9, 0, 0), (200, 1, 70, 440, 5, 11, 1), (150, 0, 0, 900, 0, 0, 0)])
+    assert load.sample() == pytest.approx(160 * tick - 0.5)
+    clock["wall"], clock["own"] = 12.0, 9.0  # our own time above the machine's busy time: 0, not < 0
+    assert load.sample() == 0.0
+
+
+def test_the_foreign_load_sees_a_busy_process():
+    import time
+
+    from meltcast.dem.engine import ForeignLoad
+
+    load = ForeignLoad.open()
+    assert load is not None  # Linux: /proc/stat is readable
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)  # the hog has started
+        load.sample()
+        time.sleep(0.6)
+        others = load.sample()
+    finally:
+        hog.kill()
+        hog.wait()
+    assert others >= 0.5  # the hog had a core (or most of one) while we slept
+
+
+class _FakeLoad:
+    def __init__(self, cpus, others):
+        self.cpus, self.others, self.calls = frozenset(range(cpus)), others, 0
+
+    def sample(self):
+        self.calls += 1
+        return self.others(self.calls)
+
+
+def test_the_governor_leaves_cores_that_others_keep_busy():
+    from meltcast.dem.engine import ThreadGovernor
+
+    def drive(others, cost=lambda n: 1.0 if n == 1 else 0.7, calls=40, threads=2, cpus=2):
+        g, seq, short = ThreadGovernor(threads, _FakeLoad(cpus, others)), [], []
+        for _ in range(calls):
+            n = g.next_threads()
+            seq.append(n)
+            short.append(g.probing)
+            g.record(n, cost(n))
+        return seq, short
+
+    quiet, _ = drive(lambda call: 0.05)  # a quiet machine: as without a load reading
+    assert [i for i, n in enumerate(quiet) if n == 1] == [1, 9, 17, 25, 33]
+    # a busy core from the start: one thread after the first call, and no probes of two,
+    # though two threads read cheaper (a reading the load says not to trust)
+    busy, short = drive(lambda call: 1.0)
+    assert busy[0] == 2 and set(busy[1:]) == {1}
+    assert [i for i, s in enumerate(short) if s] == [0, 1]  # the first call and the confirming one
+    # the hog stops at call 20: two threads again within the window's median (2 readings)
+    freed, short = drive(lambda call: 1.0 if call < 20 else 0.0)
+    assert set(freed[1:20]) == {1} and set(freed[21:25]) == {2}
+    assert short[21]  # the first call on the freed core is a short one
+    # a quarter of a core taken does not count; 16 cores with one taken: 15 threads or one
+    assert 1 not in drive(lambda call: 0.25)[0][2:9]
+    many, _ = drive(lambda call: 1.0, threads=16, cpus=16)
+    assert many[0] == 16 and set(many[2:9]) == {15} and set(many) == {1, 15, 16}

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import signal
 import threading
 import time
@@ -169,17 +170,80 @@ def morton_key(cells) -> np.ndarray:
     return key
 
 
+class ForeignLoad:
+    """Cores that other processes keep busy, read from Linux's ``/proc/stat`` between two calls.
+
+    ``/proc/stat`` counts, per CPU, the time spent busy (user, nice, system, irq and softirq
+    columns; see ``proc(5)``) in clock ticks of ``os.sysconf("SC_CLK_TCK")`` s. Over the CPUs
+    this process may run on (``os.sched_getaffinity``), that busy time less this process's own
+    CPU time (``time.process_time``, all threads, spinning OpenMP waiters included) over the same
+    wall interval is what other processes took, in cores. Ticks are sampled, so a reading over
+    0.2 s is good to about 0.1 core; :meth:`sample` reads nothing over intervals shorter than
+    :attr:`min_interval_s`. :meth:`open` gives ``None`` where the file cannot be read (not Linux).
+    """
+
+    #: shortest interval read, s (a few ticks on every CPU)
+    min_interval_s = 0.05
+
+    def __init__(self, cpus, path="/proc/stat", wall=time.perf_counter, own=time.process_time):
+        self.cpus = frozenset(int(c) for c in cpus)
+        self.path = path
+        self.tick = 1.0 / os.sysconf("SC_CLK_TCK")
+        self._wall, self._own = wall, own  # clocks: wall time and this process's CPU time, s
+        self._last = self._read()
+
+    @classmethod
+    def open(cls) -> "ForeignLoad | None":
+        try:
+            return cls(os.sched_getaffinity(0))
+        except (AttributeError, OSError, ValueError):
+            return None
+
+    def _read(self):
+        busy = 0
+        with open(self.path, "rb") as f:
+            for line in f:
+                if not line.startswith(b"cpu"):
+                    break
+                name, *cols = line.split()
+                if name != b"cpu" and int(name[3:]) in self.cpus:
+                    c = [int(x) for x in cols[:7]]  # user nice system idle iowait irq softirq
+                    busy += c[0] + c[1] + c[2] + c[5] + c[6]
+        return self._wall(), busy * self.tick, self._own()
+
+    def restart(self) -> None:
+        """Read from now on (the time since the last reading, e.g. between two runs, is dropped)."""
+        self._last = self._read()
+
+    def sample(self) -> "float | None":
+        """Cores other processes kept busy since the last reading (``None``: too short to read)."""
+        now = self._read()
+        wall = now[0] - self._last[0]
+        if wall < self.min_interval_s:
+            return None
+        others = ((now[1] - self._last[1]) - (now[2] - self._last[2])) / wall
+        self._last = now
+        return max(0.0, others)
+
+
 class ThreadGovernor:
-    """Chooses, kernel call by kernel call, between the requested thread count and one thread.
+    """Chooses, kernel call by kernel call, between the requested thread count (fewer where
+    other processes keep cores busy) and one thread.
 
     Measured on this project's 2-core machine kind (``benchmarks/dem_threads.py``), two threads
     run 1.4x one thread on a quiet machine but fall to 0.4-0.5x beside one busy process (a
     descheduled thread holds up every parallel launch of a step). Since results are identical
-    for any thread count, the run may switch at any call: the second call and every
-    :attr:`probe_every`-th after it run with the other count, and the count with the lower
-    per-step cost (the median of its latest :attr:`window` readings) is kept. Probes are short calls
-    (:attr:`probe_fraction` of one), and so are the first call and the first after a change,
-    so that a probe misread by noise costs little (``benchmarks/dem_threads.py``).
+    for any thread count, the run may switch at any call.
+
+    Two readings decide. Where the machine's load can be read (``load``, a
+    :class:`ForeignLoad`), the cores that other processes keep busy (the median of the latest
+    :attr:`window` readings; a core counts from :attr:`busy_core` of one) are not used: the
+    count is capped at the free cores, and with one free core there is nothing to probe. Under
+    that cap, the second call and every :attr:`probe_every`-th after it run with the other count,
+    and the count with the lower per-step cost (the median of its latest :attr:`window` readings)
+    is kept, which catches what the load does not show (a bed too small to share, a slow core).
+    Probes are short calls (:attr:`probe_fraction` of one), and so are the first call and the
+    first after a change, so that a probe misread by noise costs little.
     """
 
     probe_every = 8
@@ -192,12 +256,20 @@ class ThreadGovernor:
     #: noise, e.g. a probe that ran while a competing process happened to sleep, decides nothing)
     window = 3
 
-    def __init__(self, threads: int):
+    #: a core counts as taken by others from this fraction of it on (spinning waiters stall a
+    #: parallel launch whenever the core they share is given to the other process)
+    busy_core = 0.3
+
+    def __init__(self, threads: int, load: "ForeignLoad | None" = None):
         self.threads = int(threads)
+        self.top = self.threads  # the larger count in play: the requested one, or fewer where cores are taken
         self.current = self.threads
         self.calls = 0
         self.probing = False
         self.readings: dict[int, list[float]] = {}
+        self.load = load if self.threads > 1 else None
+        self.others: list[float] = []
+        self.steps_on: dict[int, int] = {}
         self._confirm = False
 
     @property
@@ -218,19 +290,34 @@ class ThreadGovernor:
             self._confirm = False
             self.probing = True
             return self.current
-        if self.calls % self.probe_every == 2:  # probe the count not in use (first on call 2)
+        if self.top > 1 and self.calls % self.probe_every == 2:  # probe the count not in use (first on call 2)
             self.probing = True
-            return 1 if self.current == self.threads else self.threads
+            return 1 if self.current == self.top else self.top
         return self.current
 
-    def record(self, threads: int, seconds_per_step: float) -> None:
-        """Cost of the call just made; keep the count whose median cost is lower."""
+    def record(self, threads: int, seconds_per_step: float, steps: int = 0) -> None:
+        """Cost of the call just made (and the load beside it); keep the cheaper count allowed.
+        ``steps``: how many it ran, added to :attr:`steps_on` (steps run on each count so far)."""
+        self.steps_on[threads] = self.steps_on.get(threads, 0) + int(steps)
         r = self.readings.setdefault(threads, [])
         r.append(seconds_per_step)
         del r[:-self.window]
-        if len(self.readings) == 2:
+        if self.load is not None:
+            o = self.load.sample()
+            if o is not None:
+                self.others.append(o)
+                del self.others[:-self.window]
+                free = len(self.load.cpus) - float(np.median(self.others))
+                top = max(1, min(self.threads, int(free + 1.0 - self.busy_core)))
+                if top != self.top:  # the load changed: go to the new top at once (freed cores are tried)
+                    for n in [n for n in self.readings if n > 1]:
+                        del self.readings[n]  # read under another load: stale
+                    self._confirm = top != self.current
+                    self.top = self.current = top
+                    return
+        if self.top > 1 and 1 in self.readings and self.top in self.readings:
             cost = self.cost
-            best = min(cost, key=cost.get)
+            best = 1 if cost[1] < cost[self.top] else self.top
             if best != self.current:
                 self._confirm = True
             self.current = best
@@ -822,8 +909,10 @@ class Simulation:
         t0 = time.perf_counter()
         requested = numba.get_num_threads()
         if self._governor is None or self._governor.threads != requested:
-            self._governor = ThreadGovernor(requested)
+            self._governor = ThreadGovernor(requested, ForeignLoad.open())
         gov = self._governor
+        if gov.load is not None:
+            gov.load.restart()
         with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size), _threads_restored(requested):
             while done < n_steps:
                 k = min(chunk, n_steps - done, self._steps_per_call)
@@ -856,7 +945,7 @@ class Simulation:
                     raise self._instability(status, info)
                 # the next call's length: about INTERRUPT_LATENCY_S of work
                 per_step = (time.perf_counter() - tc) / max(did, 1)
-                gov.record(nth, per_step)
+                gov.record(nth, per_step, did)
                 self._steps_per_call = max(1, min(chunk, int(INTERRUPT_LATENCY_S / max(per_step, 1e-9))))
                 interrupt.check()
         self.wall_s += time.perf_counter() - t0
