@@ -1,14 +1,17 @@
 """DEM cost against N (monodisperse) and at the true HMX size ratios (issue 12, item 3).
 
     python benchmarks/dem_scaling.py [--quick] [--sizes 2000,8000,18000,50000,200000] [--poly-n 10000,100000]
-                                     [--steps 2000] [--threads 1] [--skip-mono] [--skip-poly]
+                                     [--steps 2000] [--min-psteps 1e8] [--repeats 2] [--threads 1]
+                                     [--skip-mono] [--skip-poly]
 
 (a) **Monodisperse scaling.** The peers' frictional pour scene (``../shared/peers``: d = 1 mm,
     E = 5 MPa, nu = 0.3, e = 0.5, mu = 0.5, rho = 1910 kg/m^3, dt = 0.2 Rayleigh times, a
     periodic cell sized for a settled bed 1.5 times as tall as wide) is poured once at
     N = 2,000 and settled to rest by the peers' rule; each N = 2,000 k^2 is that bed tiled k x k
     across a k times wider periodic cell, so every N has the same depth, contacts and list pairs
-    per particle, and ``--steps`` timed steps of it measure the cost of N alone. Each N runs in
+    per particle, and ``--steps`` timed steps of it (or more: at least ``--min-psteps``
+    particle-steps, so that a small bed is timed for as long as a large one) measure the cost of
+    N alone, ``--repeats`` times, up and down the sizes in turn, the fastest kept. Each N runs in
     its own process under ``/usr/bin/time -v``, whose "Maximum resident set size" gives the peak
     memory; the table shows it per particle, and the marginal memory per particle above the
     smallest N (what a particle costs, without the interpreter and the compiled kernels).
@@ -224,19 +227,29 @@ def _spawn(args: list[str]) -> dict:
     return out
 
 
-def run_mono(sizes, steps, threads, seed):
+def run_mono(sizes, steps, threads, seed, min_psteps=0.0, repeats=1):
+    """One process per N and repeat; each N runs ``steps`` steps or enough for ``min_psteps``
+    particle-steps, whichever is more. The repeats go up and down the sizes in turn (a drift of
+    the machine then reaches small and large N alike), and each N keeps its fastest repeat."""
     import tempfile
 
-    rows = []
+    runs = {n: [] for n in sizes}
     with tempfile.TemporaryDirectory() as tmp:
         base = str(Path(tmp) / "bed.npz")
         b = _spawn(["base", base, str(seed)])  # also compiles / caches the kernels outside the runs
         print(f"  settled base bed: {b['N']} spheres, {b['steps']} steps, t = {b['t']:.3f} s", flush=True)
-        for n in sizes:
-            rows.append(_spawn(["mono", str(n), str(steps), str(threads), base]))
-            r = rows[-1]
-            print(f"  mono N={n}: {r['psteps_per_s_per_thread']:.3g} particle-steps/s/thread, "
-                  f"peak RSS {r['peak_rss_kb']} kB", flush=True)
+        for rep in range(repeats):
+            for n in (sizes if rep % 2 == 0 else sizes[::-1]):
+                k = max(steps, math.ceil(min_psteps / n))
+                r = _spawn(["mono", str(n), str(k), str(threads), base])
+                runs[n].append(r)
+                print(f"  mono N={n}: {r['psteps_per_s_per_thread']:.3g} particle-steps/s/thread "
+                      f"({k} steps), peak RSS {r['peak_rss_kb']} kB", flush=True)
+    rows = []
+    for n in sizes:
+        r = dict(max(runs[n], key=lambda x: x["psteps_per_s_per_thread"]))
+        r["psteps_per_s_per_thread_repeats"] = [x["psteps_per_s_per_thread"] for x in runs[n]]
+        rows.append(r)
     ref = rows[0]
     for r in rows:
         r["throughput_vs_smallest"] = r["psteps_per_s_per_thread"] / ref["psteps_per_s_per_thread"]
@@ -318,7 +331,10 @@ def main():
     ap.add_argument("--sizes", default="2000,8000,18000,50000,200000",
                     help="monodisperse N, each 2,000 k^2 (the settled bed tiled k x k; comma-separated)")
     ap.add_argument("--poly-n", default="10000,100000", help="N of the true-size-ratio scenes")
-    ap.add_argument("--steps", type=int, default=2000, help="timed steps per run")
+    ap.add_argument("--steps", type=int, default=2000, help="timed steps per run (at least)")
+    ap.add_argument("--min-psteps", type=float, default=1e8,
+                    help="mono: timed particle-steps per run at least (small N run more steps)")
+    ap.add_argument("--repeats", type=int, default=2, help="mono: runs per N, up and down the sizes; the fastest kept")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--skip-mono", action="store_true")
@@ -339,10 +355,11 @@ def main():
     res.update(machine={"cpus": os.cpu_count(), "python": sys.version.split()[0]}, d_min_um_poly=D_MIN_UM,
                blend_poly=BLEND)
     run = {"date": datetime.date.today().isoformat(), "code_version": code_version(), "threads": a.threads,
-           "steps": steps, "seed": a.seed, "quick": a.quick}
+           "steps": steps, "seed": a.seed, "quick": a.quick, "min_psteps": a.min_psteps, "repeats": a.repeats}
     if not a.skip_mono:
         print("monodisperse scaling", flush=True)
-        res["mono"] = run_mono(sizes, steps, a.threads, a.seed)
+        res["mono"] = run_mono(sizes, steps, a.threads, a.seed, 0.0 if a.quick else a.min_psteps,
+                               1 if a.quick else a.repeats)
         res["mono_run"] = run
     if not a.skip_poly:
         print("true size ratios", flush=True)
