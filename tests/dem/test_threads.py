@@ -320,3 +320,40 @@ def test_the_governor_leaves_cores_that_others_keep_busy():
     assert 1 not in drive(lambda call: 0.25)[0][2:9]
     many, _ = drive(lambda call: 1.0, threads=16, cpus=16)
     assert many[0] == 16 and set(many[2:9]) == {15} and set(many) == {1, 15, 16}
+
+
+def test_the_sphere_beds_short_integrator_path_gives_the_general_paths_bits():
+    """run_steps takes _kick_drift_spheres / _load_kick_spheres where every body is one sphere at
+    its centre; on such a bed, both halves of the step give the general path's bits."""
+    sim = frictional_bed(steps=3000)
+    nb, ns = sim.pos.shape[0], sim.srad.size
+    start, nbr, hist, ref = sim._nl
+    p = sim.params
+    mstart, mlist = K.counting_sort(sim.sbody, ns, nb)
+    cb = np.array([(c * nb) // 8 for c in range(9)], np.int64)
+    per = np.array([p.per_x, p.per_y, p.per_z])
+    L = np.array([p.lx, p.ly, p.lz])
+    img = [*K.image_scale(p.lx, p.per_x), *K.image_scale(p.ly, p.per_y), *K.image_scale(p.lz, p.per_z)]
+    rng = np.random.default_rng(5)
+    sforce, storque = rng.normal(size=(ns, 3)) * 1e-3, rng.normal(size=(ns, 3)) * 1e-7
+    dt = sim.dt
+    out = []
+    for spheres in (True, False):
+        a = {k: getattr(sim, k).copy() for k in ("pos", "vel", "omega", "quat", "angmom", "force", "torque",
+                                                   "spos", "sarm")}
+        a["pos"][0, 0] = -1e-20  # a wrap through the periodic edge
+        cmax, cst, clast, cval = np.zeros(8), np.zeros(8, np.int64), np.full(8, -1, np.int64), np.zeros(8)
+        K._kick_drift_chunks(cb, cmax, 0.5 * dt, dt, 1 / sim.mass, 1 / sim.inertia[:, 0], sim.rigid, a["pos"],
+                             a["vel"], a["omega"], a["quat"], a["angmom"], sim.inertia, a["force"], a["torque"], per,
+                             L, mstart, mlist, sim.soff, a["spos"], a["sarm"], ref, *img, spheres)
+        K._load_kick_chunks(cb, 0.5 * dt, 3.0, 1e-4, p.gx, p.gy, p.gz, 1 / sim.mass, 1 / sim.inertia[:, 0], sim.rigid,
+                            sim.mass, sim.inertia, a["vel"], a["omega"], a["quat"], a["angmom"], a["force"],
+                            a["torque"], mstart, mlist, sforce, storque, a["sarm"], cst, clast, cval, spheres)
+        out.append((a, cmax, cst, clast, cval))
+    (a1, *r1), (a2, *r2) = out
+    assert 0.0 <= a1["pos"][0, 0] < L[0]
+    assert (r1[2] >= 0).any()  # the tight speed guard tripped somewhere: its flags compared too
+    for k in a1:
+        np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
+    for x, y in zip(r1, r2):
+        np.testing.assert_array_equal(x, y)

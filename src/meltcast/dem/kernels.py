@@ -980,24 +980,103 @@ def _load_kick(c, lo, hi, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, b
     cval[c] = val
 
 
+@njit(cache=True, inline="always")
+def _kick_drift_spheres(lo, hi, half, dt, inv_m, inv_i, bpos, bvel, bomega, bforce, btorque, per, L, spos, ref,
+                        w0, iw0, w1, iw1, w2, iw2):
+    """:func:`_kick_drift` where every body is one sphere at its centre (body ``b`` is sphere ``b``,
+    not rigid, no offset, ``sarm`` zero): the same arithmetic, without the member lists, the
+    rotation and the offset tests (they held a third of a 2,000-sphere step's integrator time)."""
+    m2 = 0.0
+    for b in range(lo, hi):
+        im = inv_m[b]
+        ii = inv_i[b]
+        for a in range(3):
+            bvel[b, a] += half * bforce[b, a] * im
+            bomega[b, a] += half * btorque[b, a] * ii
+            x = bpos[b, a] + dt * bvel[b, a]
+            if per[a] != 0.0:
+                if x >= L[a]:
+                    x -= L[a]
+                elif x < 0.0:
+                    x += L[a]
+                if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
+                    x -= L[a] * math.floor(x / L[a])
+            bpos[b, a] = x
+            spos[b, a] = x + 0.0  # as _member_position with a zero arm (-0.0 becomes 0.0 alike)
+        dx = _min_image(spos[b, 0] - ref[b, 0], w0, iw0)
+        dy = _min_image(spos[b, 1] - ref[b, 1], w1, iw1)
+        dz = _min_image(spos[b, 2] - ref[b, 2], w2, iw2)
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 > m2:
+            m2 = d2
+    return m2
+
+
+@njit(cache=True, inline="always")
+def _load_kick_spheres(c, lo, hi, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, bmass, binertia, bvel, bomega,
+                       bforce, btorque, sforce, storque, cst, clast, cval):
+    """:func:`_load_kick` where every body is one sphere at its centre (as
+    :func:`_kick_drift_spheres`): the load is the weight plus the sphere's force, summed in the
+    same order; the torque is the sphere's own (its arm is zero)."""
+    fl = ST_OK
+    last = -1
+    val = 0.0
+    for b in range(lo, hi):
+        m = bmass[b]
+        im = inv_m[b]
+        ii = inv_i[b]
+        i0 = binertia[b, 0]
+        v2 = 0.0
+        for a in range(3):
+            g = gx if a == 0 else (gy if a == 1 else gz)
+            f = m * g + sforce[b, a]
+            tq = 0.0 + storque[b, a]
+            if damp > 0.0:
+                f -= damp * m * bvel[b, a]
+                tq -= damp * i0 * bomega[b, a]
+            bforce[b, a] = f
+            btorque[b, a] = tq
+            v = bvel[b, a] + half * f * im
+            bvel[b, a] = v
+            bomega[b, a] += half * tq * ii
+            v2 += v * v
+        if not (v2 < vmax2):  # also catches nan
+            fl |= ST_SPEED if math.isfinite(v2) else ST_NONFINITE
+            last = b
+            val = math.sqrt(v2) if math.isfinite(v2) else v2
+    cst[c] = fl
+    clast[c] = last
+    cval[c] = val
+
+
 @njit(cache=True, parallel=True)
 def _kick_drift_chunks(cb, cmax, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom, binertia, bforce,
-                       btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2):
+                       btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2, spheres):
     """:func:`_kick_drift` over the chunks of bodies ``cb[c]..cb[c+1]-1`` in parallel, each chunk's
-    largest squared displacement to ``cmax[c]``."""
+    largest squared displacement to ``cmax[c]`` (``spheres``: :func:`_kick_drift_spheres`)."""
     for c in prange(cb.size - 1):
-        cmax[c] = _kick_drift(cb[c], cb[c + 1], half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom,
-                              binertia, bforce, btorque, per, L, mstart, mlist, soff, spos, sarm, ref,
-                              w0, iw0, w1, iw1, w2, iw2)
+        if spheres:
+            cmax[c] = _kick_drift_spheres(cb[c], cb[c + 1], half, dt, inv_m, inv_i, bpos, bvel, bomega, bforce,
+                                          btorque, per, L, spos, ref, w0, iw0, w1, iw1, w2, iw2)
+        else:
+            cmax[c] = _kick_drift(cb[c], cb[c + 1], half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat,
+                                  bangmom, binertia, bforce, btorque, per, L, mstart, mlist, soff, spos, sarm, ref,
+                                  w0, iw0, w1, iw1, w2, iw2)
 
 
 @njit(cache=True, parallel=True)
 def _load_kick_chunks(cb, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel, bomega, bquat,
-                      bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval):
-    """:func:`_load_kick` over the chunks of bodies in parallel (chunk ``c``'s flags to slot ``c``)."""
+                      bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval, spheres):
+    """:func:`_load_kick` over the chunks of bodies in parallel (chunk ``c``'s flags to slot ``c``;
+    ``spheres``: :func:`_load_kick_spheres`)."""
     for c in prange(cb.size - 1):
-        _load_kick(c, cb[c], cb[c + 1], half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel,
-                   bomega, bquat, bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval)
+        if spheres:
+            _load_kick_spheres(c, cb[c], cb[c + 1], half, damp, vmax2, gx, gy, gz, inv_m, inv_i, bmass, binertia,
+                               bvel, bomega, bforce, btorque, sforce, storque, cst, clast, cval)
+        else:
+            _load_kick(c, cb[c], cb[c + 1], half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia,
+                       bvel, bomega, bquat, bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast,
+                       cval)
 
 
 #: fixed chunks of bodies the integrator's parallel loops run over (each chunk reduces its own
@@ -1060,6 +1139,13 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
     # the members of each body, in sphere order (so a body's load sums them in the order
     # body_loads does), and the bodies' chunks
     mstart, mlist = counting_sort(sbody, ns, nb)
+    # every body one sphere at its centre (sphere beds): the integrator's short path
+    spheres = ns == nb
+    for b in range(nb if spheres else 0):
+        if (brigid[b] != 0 or sbody[b] != b or soff[b, 0] != 0.0 or soff[b, 1] != 0.0 or soff[b, 2] != 0.0
+                or sarm[b, 0] != 0.0 or sarm[b, 1] != 0.0 or sarm[b, 2] != 0.0):
+            spheres = False
+            break
     nch = min(STEP_CHUNKS, max(nb, 1))
     cb = np.empty(nch + 1, np.int64)
     for c in range(nch + 1):
@@ -1072,7 +1158,8 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
     for step in range(n_steps):
         # kick (half) and drift, members placed, largest displacement since the list build
         _kick_drift_chunks(cb, cmax, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom, binertia,
-                           bforce, btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2)
+                           bforce, btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2,
+                           spheres)
         dmax2 = 0.0
         for c in range(nch):
             if cmax[c] > dmax2:
@@ -1092,7 +1179,7 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
         # body loads, kick (half), damping, checks; each chunk keeps its flags and its last
         # offending body, read in chunk order below (the last offender wins, as in one loop)
         _load_kick_chunks(cb, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel, bomega,
-                          bquat, bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval)
+                          bquat, bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval, spheres)
         for c in range(nch):
             if clast[c] >= 0:
                 st |= cst[c]
