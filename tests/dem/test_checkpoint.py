@@ -184,6 +184,33 @@ def test_kill_with_sigkill_and_rerun_the_same_command(tmp_path, monkeypatch, cap
     _rerun_gives(ref, args, monkeypatch, capsys)
 
 
+@pytest.mark.parametrize("part", ["_pour_plan", "_pour_finish"])
+def test_a_ctrl_c_in_the_bookkeeping_waits_for_its_end_and_the_run_is_saved(tmp_path, monkeypatch, part):
+    """A Ctrl-C (or SIGTERM) that lands while the protocol's bookkeeping is half done (no
+    checkpoint may be written then) is raised once it is whole, so the run still saves its
+    state; before, it ended the run with nothing saved (seen as a rare failure of the SIGTERM
+    test below)."""
+    import meltcast.dem.pack as P
+
+    orig = getattr(P.Protocol, part)
+    seen = []
+
+    def interrupted(self):
+        if not seen and self.sim.steps > 0:
+            seen.append(self.consistent)
+            os.kill(os.getpid(), signal.SIGINT)  # Python raises KeyboardInterrupt at once if not held
+            seen.append("past the signal")
+        return orig(self)
+
+    monkeypatch.setattr(P.Protocol, part, interrupted)
+    ck = tmp_path / "ck.npz"
+    with pytest.raises(KeyboardInterrupt):
+        pack(checkpoint=ck, checkpoint_every=1e9, **POUR)
+    assert seen == [False, "past the signal"]  # it landed mid-bookkeeping, which went on to its end
+    header, _ = C.read_checkpoint(ck)
+    assert not header["done"] and header["steps"] > 0
+
+
 def test_sigterm_saves_the_run_like_a_ctrl_c_and_exits_143(tmp_path, monkeypatch, capsys, plain):
     """A batch scheduler's stop (SIGTERM) keeps the state a Ctrl-C keeps: with no timed
     checkpoint due, the file that the same command resumes is the one the signal wrote."""

@@ -95,6 +95,7 @@ from meltcast.materials import HMX_CLASSES, Blend
 from meltcast.paths import writable_file
 from meltcast.dem.checkpoint import DEFAULT_EVERY_S
 from meltcast.dem.engine import G_EARTH, Container, Material, Simulation, UnstableSimulationError
+from meltcast.dem.engine import _DeferredInterrupt
 from meltcast.dem.measure import PackingMeasurement, measure_packing
 
 __all__ = ["pack", "run_pack", "PackResult", "SceneSettings", "ContactSettings", "RunSettings",
@@ -1045,7 +1046,8 @@ class Protocol:
     simulation, such as the walls' vibration or an inflation, made at once) and judged after
     it ends; a run cut short by a Ctrl-C finishes its remaining steps when resumed, and how a
     run's steps are split does not change the result. :attr:`consistent` is False only while
-    the bookkeeping is half done (then no checkpoint may be written).
+    the bookkeeping is half done (then no checkpoint may be written); a Ctrl-C or SIGTERM that
+    lands there is held back until it is whole, so an interrupted run can always save its state.
 
     Stages: ``pour`` (``state["pour"]``: the rest criterion's reference energies and clock),
     ``tap`` (tap number, phase ``shake`` or ``settle``, phi_core after each tap, the settle's
@@ -1077,19 +1079,21 @@ class Protocol:
         if self.done:
             return True
         if s["target"] is None:
-            self.consistent = False
-            planned = getattr(self, f"_{s['stage']}_plan")()
-            self.consistent = True
+            with _DeferredInterrupt():  # a Ctrl-C or SIGTERM here is raised once the bookkeeping is whole
+                self.consistent = False
+                planned = getattr(self, f"_{s['stage']}_plan")()
+                self.consistent = True
             if not planned:
                 return self.done
         n = s["target"] - sim.steps
         if n > 0:
             sim.run(n)
             pb.advance(n)
-        self.consistent = False
-        s["target"] = None
-        getattr(self, f"_{s['stage']}_finish")()
-        self.consistent = True
+        with _DeferredInterrupt():
+            self.consistent = False
+            s["target"] = None
+            getattr(self, f"_{s['stage']}_finish")()
+            self.consistent = True
         return self.done
 
     # -- pour: settle under gravity until at rest ------------------------------------------
