@@ -4,7 +4,8 @@
 
 Settles the scene, then times each kernel on the settled bed: the contact loop
 (``compute_forces``), the member-to-body reduction (``body_loads``), a neighbour-list build, and
-a whole ``run_steps`` step; the integrator and bookkeeping are the remainder. A settled bed
+a whole ``run_steps`` step, and the integrator's two kernels (on copies, a zero step); what the
+step costs beyond the parts timed alone is printed as the rest. A settled bed
 rebuilds its list rarely; the pour that made it rebuilt every 50-60 steps, so the build's share
 of a pour is also printed. Bodies are sorted by
 position as ``pack`` and ``dem_throughput.py`` sort them (``--no-sort``: the generator's order).
@@ -78,8 +79,50 @@ def main():
     pour_every = pour_steps / max(pour_rebuilds, 1)
     print(f"  (in the pour that made this bed: {pour_rebuilds} rebuilds in {pour_steps} steps, one every "
           f"{pour_every:.0f}: at this build's cost {100 * t_build / pour_every / t_step:.1f} % of a settled step)")
-    rest = t_step - t_forces - t_loads - t_build / per_build
-    print(f"integrator, rest  {1e6 * rest:8.1f} us  {100 * rest / t_step:5.1f} %")
+    t_kd, t_lk = _integrator_times(sim, F, T)
+    print(f"integrator: kick, drift, members {1e6 * t_kd:8.1f} us  {100 * t_kd / t_step:5.1f} %")
+    print(f"integrator: loads, kick, checks  {1e6 * t_lk:8.1f} us  {100 * t_lk / t_step:5.1f} %  "
+          f"(the member-to-body reduction above is part of it)")
+    rest = t_step - t_forces - t_kd - t_lk - t_build / per_build
+    print(f"rest              {1e6 * rest:8.1f} us  {100 * rest / t_step:5.1f} %  (the step less the parts timed "
+          f"alone: mostly those parts running slower inside a step, where the others have used the caches)")
+
+
+def _integrator_times(sim, F, T):
+    """Best-of times of the integrator's two parallel kernels, on copies of the bed's arrays and
+    with a zero step (the same work, nothing moves), taking the path ``run_steps`` takes."""
+    from meltcast.dem import kernels as K
+
+    start, nbr, hist, ref = sim._nl
+    p = sim.params
+    nb, ns = sim.pos.shape[0], sim.srad.size
+    spheres = bool(ns == nb and not sim.rigid.any() and np.array_equal(sim.sbody, np.arange(ns))
+                   and not sim.soff.any() and not sim.sarm.any())
+    mstart, mlist = K.counting_sort(sim.sbody, ns, nb)
+    nch = min(K.STEP_CHUNKS, nb)
+    cb = np.array([(c * nb) // nch for c in range(nch + 1)], np.int64)
+    cmax, cst, clast, cval = np.zeros(nch), np.zeros(nch, np.int64), np.full(nch, -1, np.int64), np.zeros(nch)
+    per = np.array([p.per_x, p.per_y, p.per_z])
+    L = np.array([p.lx, p.ly, p.lz])
+    img = [*K.image_scale(p.lx, p.per_x), *K.image_scale(p.ly, p.per_y), *K.image_scale(p.lz, p.per_z)]
+    a = {k: getattr(sim, k).copy() for k in ("pos", "vel", "omega", "quat", "angmom", "force", "torque", "spos",
+                                             "sarm")}
+    inv_m, inv_i = 1.0 / sim.mass, 1.0 / sim.inertia[:, 0]
+
+    def kd():
+        K._kick_drift_chunks(cb, cmax, 0.0, 0.0, inv_m, inv_i, sim.rigid, a["pos"], a["vel"], a["omega"], a["quat"],
+                             a["angmom"], sim.inertia, a["force"], a["torque"], per, L, mstart, mlist, sim.soff,
+                             a["spos"], a["sarm"], ref, *img, spheres)
+
+    def lk():
+        K._load_kick_chunks(cb, 0.0, p.damp, p.v_max ** 2, p.gx, p.gy, p.gz, inv_m, inv_i, sim.rigid, sim.mass,
+                            sim.inertia, a["vel"], a["omega"], a["quat"], a["angmom"], a["force"], a["torque"],
+                            mstart, mlist, F, T, a["sarm"], cst, clast, cval, spheres)
+
+    from meltcast.dem.engine import _parallel_chunks
+
+    with _parallel_chunks(ns):
+        return _best(kd, 200), _best(lk, 200)
 
 
 if __name__ == "__main__":
