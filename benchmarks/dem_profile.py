@@ -96,8 +96,7 @@ def _integrator_times(sim, F, T):
     start, nbr, hist, ref = sim._nl
     p = sim.params
     nb, ns = sim.pos.shape[0], sim.srad.size
-    spheres = bool(ns == nb and not sim.rigid.any() and np.array_equal(sim.sbody, np.arange(ns))
-                   and not sim.soff.any() and not sim.sarm.any())
+    spheres = K.sphere_bodies(sim.rigid, sim.sbody, sim.soff, sim.sarm)
     mstart, mlist = K.counting_sort(sim.sbody, ns, nb)
     nch = min(K.STEP_CHUNKS, nb)
     cb = np.array([(c * nb) // nch for c in range(nch + 1)], np.int64)

@@ -326,6 +326,7 @@ def test_the_sphere_beds_short_integrator_path_gives_the_general_paths_bits():
     """run_steps takes _kick_drift_spheres / _load_kick_spheres where every body is one sphere at
     its centre; on such a bed, both halves of the step give the general path's bits."""
     sim = frictional_bed(steps=3000)
+    assert K.sphere_bodies(sim.rigid, sim.sbody, sim.soff, sim.sarm)  # the bed run_steps takes it for
     nb, ns = sim.pos.shape[0], sim.srad.size
     start, nbr, hist, ref = sim._nl
     p = sim.params

@@ -190,7 +190,7 @@ class ForeignLoad:
         self.path = path
         self.tick = 1.0 / os.sysconf("SC_CLK_TCK")
         self._wall, self._own = wall, own  # clocks: wall time and this process's CPU time, s
-        self._last = self._read()
+        self.restart()
 
     @classmethod
     def open(cls) -> "ForeignLoad | None":

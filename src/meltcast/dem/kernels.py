@@ -907,6 +907,52 @@ def fire_mix(bvel, bomega, bquat, bangmom, brigid, binertia, bforce, btorque, fs
 
 
 @njit(cache=True, inline="always")
+def _periodic(x, per, L):
+    """Coordinate ``x`` put back in [0, L) on a periodic axis (``per != 0``); as it is otherwise."""
+    if per != 0.0:
+        if x >= L:
+            x -= L
+        elif x < 0.0:
+            x += L
+        if x >= L or x < 0.0:  # moved more than a period in a step: wrap fully
+            x -= L * math.floor(x / L)
+    return x
+
+
+@njit(cache=True, inline="always")
+def _moved2(spos, ref, s, w0, iw0, w1, iw1, w2, iw2):
+    """Squared displacement of sphere ``s`` since the list build (``ref``), minimum image."""
+    dx = _min_image(spos[s, 0] - ref[s, 0], w0, iw0)
+    dy = _min_image(spos[s, 1] - ref[s, 1], w1, iw1)
+    dz = _min_image(spos[s, 2] - ref[s, 2], w2, iw2)
+    return dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, inline="always")
+def _speed_guard(v2, vmax2, b, fl, last, val):
+    """The energy-growth guard on body ``b`` of squared speed ``v2``: the status bits, the last
+    body over ``vmax2`` and its speed, updated (a nan trips it as non-finite)."""
+    if not (v2 < vmax2):
+        fl |= ST_SPEED if math.isfinite(v2) else ST_NONFINITE
+        last = b
+        val = math.sqrt(v2) if math.isfinite(v2) else v2
+    return fl, last, val
+
+
+@njit(cache=True, inline="always")
+def sphere_bodies(brigid, sbody, soff, sarm):
+    """Whether every body is one sphere at its centre (body ``b`` is sphere ``b``, not rigid, with
+    zero offset and arm): then :func:`run_steps` takes the integrator's short path."""
+    if sbody.size != brigid.size:
+        return False
+    for b in range(brigid.size):
+        if (brigid[b] != 0 or sbody[b] != b or soff[b, 0] != 0.0 or soff[b, 1] != 0.0 or soff[b, 2] != 0.0
+                or sarm[b, 0] != 0.0 or sarm[b, 1] != 0.0 or sarm[b, 2] != 0.0):
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
 def _kick_drift(lo, hi, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom, binertia, bforce,
                 btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2):
     """First half kick and drift of bodies ``lo..hi-1``, their members placed; returns the largest
@@ -923,22 +969,12 @@ def _kick_drift(lo, hi, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bqua
             bvel[b, a] += half * bforce[b, a] * im
             if not rigid:
                 bomega[b, a] += half * btorque[b, a] * ii
-            x = bpos[b, a] + dt * bvel[b, a]
-            if per[a] != 0.0:
-                if x >= L[a]:
-                    x -= L[a]
-                elif x < 0.0:
-                    x += L[a]
-                if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
-                    x -= L[a] * math.floor(x / L[a])
+            x = _periodic(bpos[b, a] + dt * bvel[b, a], per[a], L[a])
             bpos[b, a] = x
         for k in range(mstart[b], mstart[b + 1]):
             s = mlist[k]
             _member_position(s, b, bpos, bquat, soff, spos, sarm)
-            dx = _min_image(spos[s, 0] - ref[s, 0], w0, iw0)
-            dy = _min_image(spos[s, 1] - ref[s, 1], w1, iw1)
-            dz = _min_image(spos[s, 2] - ref[s, 2], w2, iw2)
-            d2 = dx * dx + dy * dy + dz * dz
+            d2 = _moved2(spos, ref, s, w0, iw0, w1, iw1, w2, iw2)
             if d2 > m2:
                 m2 = d2
     return m2
@@ -971,10 +1007,7 @@ def _load_kick(c, lo, hi, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, b
             v2 += bvel[b, a] * bvel[b, a]
         if rigid:
             _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, half)
-        if not (v2 < vmax2):  # also catches nan
-            fl |= ST_SPEED if math.isfinite(v2) else ST_NONFINITE
-            last = b
-            val = math.sqrt(v2) if math.isfinite(v2) else v2
+        fl, last, val = _speed_guard(v2, vmax2, b, fl, last, val)
     cst[c] = fl
     clast[c] = last
     cval[c] = val
@@ -993,20 +1026,10 @@ def _kick_drift_spheres(lo, hi, half, dt, inv_m, inv_i, bpos, bvel, bomega, bfor
         for a in range(3):
             bvel[b, a] += half * bforce[b, a] * im
             bomega[b, a] += half * btorque[b, a] * ii
-            x = bpos[b, a] + dt * bvel[b, a]
-            if per[a] != 0.0:
-                if x >= L[a]:
-                    x -= L[a]
-                elif x < 0.0:
-                    x += L[a]
-                if x >= L[a] or x < 0.0:  # moved more than a period in a step: wrap fully
-                    x -= L[a] * math.floor(x / L[a])
+            x = _periodic(bpos[b, a] + dt * bvel[b, a], per[a], L[a])
             bpos[b, a] = x
             spos[b, a] = x + 0.0  # as _member_position with a zero arm (-0.0 becomes 0.0 alike)
-        dx = _min_image(spos[b, 0] - ref[b, 0], w0, iw0)
-        dy = _min_image(spos[b, 1] - ref[b, 1], w1, iw1)
-        dz = _min_image(spos[b, 2] - ref[b, 2], w2, iw2)
-        d2 = dx * dx + dy * dy + dz * dz
+        d2 = _moved2(spos, ref, b, w0, iw0, w1, iw1, w2, iw2)
         if d2 > m2:
             m2 = d2
     return m2
@@ -1040,10 +1063,7 @@ def _load_kick_spheres(c, lo, hi, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, b
             bvel[b, a] = v
             bomega[b, a] += half * tq * ii
             v2 += v * v
-        if not (v2 < vmax2):  # also catches nan
-            fl |= ST_SPEED if math.isfinite(v2) else ST_NONFINITE
-            last = b
-            val = math.sqrt(v2) if math.isfinite(v2) else v2
+        fl, last, val = _speed_guard(v2, vmax2, b, fl, last, val)
     cst[c] = fl
     clast[c] = last
     cval[c] = val
@@ -1139,13 +1159,7 @@ def run_steps(n_steps, bpos, bvel, bomega, bquat, bangmom, brigid, bmass, binert
     # the members of each body, in sphere order (so a body's load sums them in the order
     # body_loads does), and the bodies' chunks
     mstart, mlist = counting_sort(sbody, ns, nb)
-    # every body one sphere at its centre (sphere beds): the integrator's short path
-    spheres = ns == nb
-    for b in range(nb if spheres else 0):
-        if (brigid[b] != 0 or sbody[b] != b or soff[b, 0] != 0.0 or soff[b, 1] != 0.0 or soff[b, 2] != 0.0
-                or sarm[b, 0] != 0.0 or sarm[b, 1] != 0.0 or sarm[b, 2] != 0.0):
-            spheres = False
-            break
+    spheres = sphere_bodies(brigid, sbody, soff, sarm)  # sphere beds: the integrator's short path
     nch = min(STEP_CHUNKS, max(nb, 1))
     cb = np.empty(nch + 1, np.int64)
     for c in range(nch + 1):

@@ -94,8 +94,8 @@ from meltcast.errors import MeltcastError
 from meltcast.materials import HMX_CLASSES, Blend
 from meltcast.paths import writable_file
 from meltcast.dem.checkpoint import DEFAULT_EVERY_S
-from meltcast.dem.engine import G_EARTH, Container, Material, Simulation, UnstableSimulationError
-from meltcast.dem.engine import _DeferredInterrupt
+from meltcast.dem.engine import (G_EARTH, Container, Material, Simulation, UnstableSimulationError,
+                                  _DeferredInterrupt)
 from meltcast.dem.measure import PackingMeasurement, measure_packing
 
 __all__ = ["pack", "run_pack", "PackResult", "SceneSettings", "ContactSettings", "RunSettings",
