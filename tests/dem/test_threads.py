@@ -176,6 +176,35 @@ def test_a_run_gives_the_caller_its_thread_count_back():
         numba.set_num_threads(before)
 
 
+
+def test_one_thread_runs_each_parallel_loop_in_one_piece_and_two_in_chunks(monkeypatch):
+    """On one thread a claimed chunk is pure cost (~0.3 us each): the kernel calls see chunk size
+    0 there, the dynamic chunks on more threads, and the caller's chunk size comes back."""
+    seen = []
+    real = K.run_steps
+
+    def spy(*args):
+        seen.append((numba.get_num_threads(), numba.get_parallel_chunksize()))
+        return real(*args)
+
+    monkeypatch.setattr(K, "run_steps", spy)
+    before = numba.get_num_threads()
+    prev = numba.set_parallel_chunksize(7)
+    try:
+        sim = frictional_bed(steps=0)
+        for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(threads)
+            sim._governor = None
+            sim.run(40, chunk=10)
+        assert numba.get_parallel_chunksize() == 7
+    finally:
+        numba.set_num_threads(before)
+        numba.set_parallel_chunksize(prev)
+    dynamic = max(K.PAR_CHUNK_MIN, sim.srad.size // K.PAR_CHUNKS)
+    assert (1, 0) in seen
+    # (whether two threads ran at all is the governor's call: beside a busy core it keeps one)
+    assert all(size == (0 if threads == 1 else dynamic) for threads, size in seen)
+
 def clump_bed(steps=12000):
     """80 rods of three spheres and 80 single spheres dropped with random spins into a periodic
     box: rigid-body kicks, free rotation and members on every chunk of the parallel integrator."""

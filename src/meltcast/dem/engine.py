@@ -341,9 +341,10 @@ def _parallel_chunks(ns: int):
     (:data:`~meltcast.dem.kernels.PAR_CHUNKS`); the caller's chunk size comes back after."""
     import numba
 
-    prev = numba.set_parallel_chunksize(max(K.PAR_CHUNK_MIN, ns // K.PAR_CHUNKS))
+    dynamic = max(K.PAR_CHUNK_MIN, ns // K.PAR_CHUNKS)
+    prev = numba.set_parallel_chunksize(dynamic)
     try:
-        yield
+        yield dynamic
     finally:
         numba.set_parallel_chunksize(prev)
 
@@ -913,7 +914,7 @@ class Simulation:
         gov = self._governor
         if gov.load is not None:
             gov.load.restart()
-        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size), _threads_restored(requested):
+        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size) as dynamic, _threads_restored(requested):
             while done < n_steps:
                 k = min(chunk, n_steps - done, self._steps_per_call)
                 nth = gov.next_threads()
@@ -921,6 +922,8 @@ class Simulation:
                     k = max(1, int(k * gov.probe_fraction))
                 if nth != numba.get_num_threads():
                     numba.set_num_threads(nth)
+                # on one thread each parallel loop runs in one piece: a chunk claimed costs ~0.3 us
+                numba.set_parallel_chunksize(dynamic if nth > 1 else 0)
                 tc = time.perf_counter()
                 try:
                     with interrupt.held():

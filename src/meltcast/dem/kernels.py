@@ -230,7 +230,8 @@ FAST_MATH = {"contract", "arcp", "nsz"}
 #: cached): spheres go to threads in chunks of ``max(PAR_CHUNK_MIN, ns // PAR_CHUNKS)``, claimed
 #: as threads come free, so a thread the OS has put aside (another process on its core) holds
 #: up one chunk, not half the loop. Which thread takes which chunk never changes a result
-#: (every row is written by one thread).
+#: (every row is written by one thread). On one thread the loops run in one piece (chunk size
+#: 0): each chunk claimed costs about 0.3 us, 20 us a step at 2,000 spheres.
 PAR_CHUNKS = 64
 PAR_CHUNK_MIN = 32
 
@@ -416,7 +417,9 @@ def force_work(start, nbr):
             npairs > PREFETCH_MIN_PAIRS)
 
 
-@njit(cache=True, parallel=True, fastmath=FAST_MATH)
+# error_model="numpy": no zero test before each division (every divisor here is guarded or
+# positive); 2-3 % of the loop, the same bits (docs/validation.md, "DEM speed")
+@njit(cache=True, parallel=True, fastmath=FAST_MATH, error_model="numpy")
 def compute_forces(spos, sarm, srad, sbody, sadh, bvel, bomega, bmass, start, nbr, hist, work, walls, whist,
                    p, t, sforce, storque, info):
     """Contact forces on member spheres: pairs and walls, in parallel over spheres.
