@@ -1,6 +1,7 @@
 """DEM throughput of meltcast beside LIGGGHTS and YADE on the peers' own settling scenes.
 
     python benchmarks/dem_throughput.py [--scenes mono2000,mono10000,bi10000,clump2000] [--no-peers] [--yade-full]
+                                        [--repeats K]
 
 For each scene the initial cloud comes from the peers' shared generator
 (``../shared/peers/common.py``: same seed, same positions as the LIGGGHTS and YADE runs), the
@@ -12,6 +13,10 @@ executables are installed (``apt-get install yade liggghts``), one job at a time
 invocation, so the ratios compare like with like on this machine. YADE at N = 10,000 takes
 about 11 minutes for a full settle; it runs only with ``--yade-full`` (otherwise it is reported
 from its N = 2,000 run alone).
+
+``--repeats K`` runs each scene K rounds, meltcast and LIGGGHTS in turn, and prints the per-core
+ratio of each round and their median: on this shared host the speed drifts by 10-40 % between
+runs minutes apart, more than a code change, so one round's ratio is one sample.
 
 Writes ``benchmarks/results/dem_throughput.json`` and prints a markdown table.
 """
@@ -150,7 +155,12 @@ def main():
     ap.add_argument("--scenes", default="mono2000,mono10000,bi10000,clump2000")
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--yade-full", action="store_true")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="rounds per scene (meltcast's runs and LIGGGHTS's in turn); the per-core ratio is "
+                         "taken within each round and its median reported (YADE runs in the first only)")
     a = ap.parse_args()
+    if a.repeats < 1:
+        raise SystemExit(f"dem_throughput.py: --repeats {a.repeats}: must be 1 or more")
     import numba
 
     out = ROOT / "benchmarks" / "results" / "dem_throughput.json"
@@ -159,20 +169,22 @@ def main():
     for name in names:
         sc = SCENES[name]
         N, kw = sc["N"], {k: sc[k] for k in ("clump", "bi", "L") if k in sc}
-        for th in sorted({1, numba.config.NUMBA_NUM_THREADS}):
-            rows.append(dict(meltcast_run(N, th, **kw), name=name))
-            print(rows[-1], flush=True)
-        if not a.no_peers:
-            if shutil.which("liggghts"):
-                rows.append(dict(peer_run("liggghts", N, **kw), name=name))
+        for rnd in range(a.repeats):
+            for th in sorted({1, numba.config.NUMBA_NUM_THREADS}):
+                rows.append(dict(meltcast_run(N, th, **kw), name=name, round=rnd))
                 print(rows[-1], flush=True)
-            if shutil.which("yade") and (N <= 2000 or a.yade_full):
-                rows.append(dict(peer_run("yade", N, **kw), name=name))
-                print(rows[-1], flush=True)
+            if not a.no_peers:
+                if shutil.which("liggghts"):
+                    rows.append(dict(peer_run("liggghts", N, **kw), name=name, round=rnd))
+                    print(rows[-1], flush=True)
+                if shutil.which("yade") and (N <= 2000 or a.yade_full) and rnd == 0:
+                    rows.append(dict(peer_run("yade", N, **kw), name=name, round=rnd))
+                    print(rows[-1], flush=True)
     # keep the rows of scenes not rerun this time
     old = json.loads(out.read_text()) if out.exists() else []
     for r in old:
         r.setdefault("name", f"mono{r['N']}")
+        r.setdefault("round", 0)
     rows = [r for r in old if r["name"] not in names] + rows
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=2))
@@ -183,16 +195,48 @@ def main():
         if "error" in r:
             print(f"| {r['name']} | {r['peer']} | - | - | - | - | failed | - | - | - |")
             continue
-        ref = next(x for x in rows if x["peer"] == "meltcast" and x["name"] == r["name"] and x["threads"] == 1)
+        ref = _match(rows, r, "meltcast", threads=1)
         ss = r.get("ssteps_per_s", r["psteps_per_s"])
         ss_ref = ref.get("ssteps_per_s", ref["psteps_per_s"])
-        lig = next((x for x in rows if x["peer"] == "liggghts" and x["name"] == r["name"] and "error" not in x), None)
+        lig = _match(rows, r, "liggghts")
         vs = dphi = "-"
         if lig is not None:
             per_core = ss / r["threads"] / lig.get("ssteps_per_s", lig["psteps_per_s"])
             vs, dphi = f"{per_core:.2f}", f"{r['phi'] - lig['phi']:+.4f}"
         print(f"| {r['name']} | {r['peer']} | {r['threads']} | {r.get('n_spheres', r['N'])} | {r['steps']} | "
               f"{r['wall_s']:.1f} | {r['psteps_per_s']:.3g} | {ss:.3g} | {r['phi']:.4f} | {ss / ss_ref:.2f} | {vs} | {dphi} |")
+    _summary(rows)
+
+
+def _match(rows, r, peer, threads=None):
+    """The row of ``peer`` in ``r``'s scene and round (the same round first, else any), or None."""
+    ok = [x for x in rows if x["peer"] == peer and x["name"] == r["name"] and "error" not in x
+          and (threads is None or x["threads"] == threads)]
+    same = [x for x in ok if x.get("round", 0) == r.get("round", 0)]
+    return (same or ok or [None])[0]
+
+
+def _summary(rows):
+    """Per scene: meltcast's one thread over LIGGGHTS's rank, round by round, and the median (the
+    host's speed drifts by more than a code change between runs minutes apart; a ratio within one
+    round, the two runs back to back, is what compares)."""
+    names = list(dict.fromkeys(r["name"] for r in rows))
+    print("\n| scene | per core vs LIGGGHTS, round by round | median | 2 threads over 1, round by round |")
+    print("|---|---|---|---|")
+    for name in names:
+        mine = [r for r in rows if r["name"] == name and r["peer"] == "meltcast" and r["threads"] == 1
+                and "error" not in r]
+        per, two = [], []
+        for r in mine:
+            lig = _match(rows, r, "liggghts")
+            if lig is not None and lig.get("round", 0) == r.get("round", 0):
+                per.append(r["ssteps_per_s"] / lig["ssteps_per_s"])
+            t2 = [x for x in rows if x["name"] == name and x["peer"] == "meltcast" and x["threads"] > 1
+                  and x.get("round", 0) == r.get("round", 0) and "error" not in x]
+            if t2:
+                two.append(t2[0]["ssteps_per_s"] / r["ssteps_per_s"])
+        med = f"{float(np.median(per)):.2f}" if per else "-"
+        print(f"| {name} | {', '.join(f'{x:.2f}' for x in per) or '-'} | {med} | {', '.join(f'{x:.2f}' for x in two) or '-'} |")
 
 
 if __name__ == "__main__":
