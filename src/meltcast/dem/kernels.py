@@ -231,9 +231,11 @@ FAST_MATH = {"contract", "arcp", "nsz"}
 #: as threads come free, so a thread the OS has put aside (another process on its core) holds
 #: up one chunk, not half the loop. Which thread takes which chunk never changes a result
 #: (every row is written by one thread). On one thread the loops run in one piece (chunk size
-#: 0): each chunk claimed costs about 0.3 us, 20 us a step at 2,000 spheres.
+#: 0): each chunk claimed costs about 0.3 us, 20 us a step at 2,000 spheres. On two threads a
+#: chunk holds at least 128 spheres (16 chunks at 2,000; the mono 2,000 pour there: median of
+#: five 12.2e6 sphere-steps/s against 10.0e6 in chunks of 32; docs/validation.md, "DEM speed").
 PAR_CHUNKS = 64
-PAR_CHUNK_MIN = 32
+PAR_CHUNK_MIN = 128
 
 
 @njit(cache=True, inline="always")

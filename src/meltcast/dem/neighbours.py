@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit, prange
 
 #: The search sweep runs in (at most) this many chunks of consecutive spheres, in parallel; many,
-#: because inside a run the engine hands parallel loops to threads in blocks of 32 or more
+#: because inside a run the engine hands parallel loops to threads in blocks of 128 or more
 #: iterations (:data:`meltcast.dem.kernels.PAR_CHUNK_MIN`).
 SEARCH_CHUNKS = 2048
 
