@@ -74,3 +74,26 @@ def test_clump_rests_on_a_floor_with_balanced_torque():
     axis = _quat_matrix(sim.quat[0]) @ np.array([1.0, 0, 0])
     assert abs(axis[2]) < 1e-3
     assert np.abs(sim.torque[0]).max() < 1e-9 * sim.mass[0] * 9.81 * R
+
+
+def test_a_free_rotation_keeps_the_length_of_l_and_turns_by_the_exact_angle():
+    """The five sub-rotations of NO_SQUISH take cos and sin of each angle from the half angle's
+    (two library calls, not four): each must stay an exact rotation, even at large angles."""
+    from meltcast.dem import kernels as K
+
+    inertia = np.array([[1.0, 2.0, 3.0]])
+    rng = np.random.default_rng(5)
+    for h in (1e-6, 1e-2, 0.7, 2.9):  # angles from 1e-6 to ~9 rad a call
+        quat = np.array([[1.0, 0.0, 0.0, 0.0]])
+        angmom = rng.normal(size=(1, 3)) * 3.0
+        n0 = np.linalg.norm(angmom)
+        for _ in range(50):
+            K._free_rotation(0, quat, angmom, inertia, h)
+        assert np.linalg.norm(angmom) == pytest.approx(n0, rel=1e-13)
+        assert np.linalg.norm(quat) == pytest.approx(1.0, abs=1e-14)
+    # about one principal axis alone: a rotation by phi = h L / I, exactly
+    quat = np.array([[1.0, 0.0, 0.0, 0.0]])
+    angmom = np.array([[0.0, 0.0, 6.0]])
+    K._free_rotation(0, quat, angmom, inertia, 0.4)  # phi = 0.8 rad about z
+    np.testing.assert_allclose(quat[0], [np.cos(0.4), 0.0, 0.0, np.sin(0.4)], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(angmom[0], [0.0, 0.0, 6.0], rtol=0, atol=1e-15)

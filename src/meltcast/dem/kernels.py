@@ -765,7 +765,33 @@ def _qrot(w, x, y, z, vx, vy, vz, inverse):
             vz + 2.0 * (w * cz + x * cy - y * cx))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _axis_turn(b, k, i1, i2, h, bquat, bangmom, binertia):
+    """One exact sub-rotation of :func:`_free_rotation`: body ``b`` turned for a time ``h`` about
+    its principal axis ``k`` (``i1``, ``i2`` the other two, in cyclic order)."""
+    phi = h * bangmom[b, k] / binertia[b, k]
+    c = math.cos(0.5 * phi)
+    sn = math.sin(0.5 * phi)
+    # body-frame angular momentum turns by -phi about axis k (cos and sin of phi from the half
+    # angle's: two calls of the maths library instead of four)
+    cp = (c - sn) * (c + sn)
+    sp = 2.0 * sn * c
+    a1 = bangmom[b, i1]
+    a2 = bangmom[b, i2]
+    bangmom[b, i1] = cp * a1 + sp * a2
+    bangmom[b, i2] = -sp * a1 + cp * a2
+    # q <- q (x) (cos(phi/2), sin(phi/2) e_k)
+    w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
+    ex = sn if k == 0 else 0.0
+    ey = sn if k == 1 else 0.0
+    ez = sn if k == 2 else 0.0
+    bquat[b, 0] = w * c - x * ex - y * ey - z * ez
+    bquat[b, 1] = w * ex + x * c + y * ez - z * ey
+    bquat[b, 2] = w * ey - x * ez + y * c + z * ex
+    bquat[b, 3] = w * ez + x * ey - y * ex + z * c
+
+
+@njit(cache=True, error_model="numpy")
 def _free_rotation(b, bquat, bangmom, binertia, h):
     """Rotate rigid body ``b`` freely for a time ``h`` (body-frame angular momentum ``bangmom``).
 
@@ -775,35 +801,18 @@ def _free_rotation(b, bquat, bangmom, binertia, h):
     rotation, so |L| is conserved exactly and the energy error stays bounded (symplectic, no
     drift), and the intermediate-axis instability is reproduced.
     """
-    for k, frac in ((0, 0.5), (1, 0.5), (2, 1.0), (1, 0.5), (0, 0.5)):
-        phi = frac * h * bangmom[b, k] / binertia[b, k]
-        c = math.cos(0.5 * phi)
-        sn = math.sin(0.5 * phi)
-        # body-frame angular momentum turns by -phi about axis k
-        cp = math.cos(phi)
-        sp = math.sin(phi)
-        i1 = (k + 1) % 3
-        i2 = (k + 2) % 3
-        a1 = bangmom[b, i1]
-        a2 = bangmom[b, i2]
-        bangmom[b, i1] = cp * a1 + sp * a2
-        bangmom[b, i2] = -sp * a1 + cp * a2
-        # q <- q (x) (cos(phi/2), sin(phi/2) e_k)
-        w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
-        ex = sn if k == 0 else 0.0
-        ey = sn if k == 1 else 0.0
-        ez = sn if k == 2 else 0.0
-        bquat[b, 0] = w * c - x * ex - y * ey - z * ez
-        bquat[b, 1] = w * ex + x * c + y * ez - z * ey
-        bquat[b, 2] = w * ey - x * ez + y * c + z * ex
-        bquat[b, 3] = w * ez + x * ey - y * ex + z * c
+    _axis_turn(b, 0, 1, 2, 0.5 * h, bquat, bangmom, binertia)
+    _axis_turn(b, 1, 2, 0, 0.5 * h, bquat, bangmom, binertia)
+    _axis_turn(b, 2, 0, 1, h, bquat, bangmom, binertia)
+    _axis_turn(b, 1, 2, 0, 0.5 * h, bquat, bangmom, binertia)
+    _axis_turn(b, 0, 1, 2, 0.5 * h, bquat, bangmom, binertia)
     # renormalise (round-off only)
-    nq = math.sqrt(bquat[b, 0] ** 2 + bquat[b, 1] ** 2 + bquat[b, 2] ** 2 + bquat[b, 3] ** 2)
+    inq = 1.0 / math.sqrt(bquat[b, 0] ** 2 + bquat[b, 1] ** 2 + bquat[b, 2] ** 2 + bquat[b, 3] ** 2)
     for a in range(4):
-        bquat[b, a] /= nq
+        bquat[b, a] *= inq
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rigid_kick(b, bquat, bangmom, binertia, bomega, btorque, h):
     """pi += h R^T T (body frame), then the world angular velocity omega = R (pi / I)."""
     w, x, y, z = bquat[b, 0], bquat[b, 1], bquat[b, 2], bquat[b, 3]
@@ -1074,7 +1083,7 @@ def _load_kick_spheres(c, lo, hi, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, b
     cval[c] = val
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _kick_drift_chunks(cb, cmax, half, dt, inv_m, inv_i, brigid, bpos, bvel, bomega, bquat, bangmom, binertia, bforce,
                        btorque, per, L, mstart, mlist, soff, spos, sarm, ref, w0, iw0, w1, iw1, w2, iw2, spheres):
     """:func:`_kick_drift` over the chunks of bodies ``cb[c]..cb[c+1]-1`` in parallel, each chunk's
@@ -1089,7 +1098,7 @@ def _kick_drift_chunks(cb, cmax, half, dt, inv_m, inv_i, brigid, bpos, bvel, bom
                                   w0, iw0, w1, iw1, w2, iw2)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _load_kick_chunks(cb, half, damp, vmax2, gx, gy, gz, inv_m, inv_i, brigid, bmass, binertia, bvel, bomega, bquat,
                       bangmom, bforce, btorque, mstart, mlist, sforce, storque, sarm, cst, clast, cval, spheres):
     """:func:`_load_kick` over the chunks of bodies in parallel (chunk ``c``'s flags to slot ``c``;
