@@ -176,7 +176,6 @@ def test_a_run_gives_the_caller_its_thread_count_back():
         numba.set_num_threads(before)
 
 
-
 def test_one_thread_runs_each_parallel_loop_in_one_piece_and_two_in_chunks(monkeypatch):
     """On one thread a claimed chunk is pure cost (~0.3 us each): the kernel calls see chunk size
     0 there, the dynamic chunks on more threads, and the caller's chunk size comes back."""
@@ -204,6 +203,7 @@ def test_one_thread_runs_each_parallel_loop_in_one_piece_and_two_in_chunks(monke
     assert (1, 0) in seen
     # (whether two threads ran at all is the governor's call: beside a busy core it keeps one)
     assert all(size == (0 if threads == 1 else dynamic) for threads, size in seen)
+
 
 def clump_bed(steps=12000):
     """80 rods of three spheres and 80 single spheres dropped with random spins into a periodic

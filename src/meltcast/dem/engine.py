@@ -335,16 +335,22 @@ def _threads_restored(n: int):
             numba.set_num_threads(n)
 
 
+def _chunk_size(ns: int, threads: int) -> int:
+    """The chunk size of the kernels' parallel loops over ``ns`` spheres on ``threads`` threads:
+    dynamic chunks (:data:`~meltcast.dem.kernels.PAR_CHUNKS`) on more than one, one piece (0)
+    on one, where a claimed chunk is pure cost (~0.3 us each)."""
+    return max(K.PAR_CHUNK_MIN, ns // K.PAR_CHUNKS) if threads > 1 else 0
+
+
 @contextlib.contextmanager
 def _parallel_chunks(ns: int):
-    """Dynamic scheduling of the kernels' parallel loops over ``ns`` spheres while inside
-    (:data:`~meltcast.dem.kernels.PAR_CHUNKS`); the caller's chunk size comes back after."""
+    """The chunk size of :func:`_chunk_size` for the current thread count while inside (a
+    caller that changes the count inside sets it again); the caller's chunk size comes back after."""
     import numba
 
-    dynamic = max(K.PAR_CHUNK_MIN, ns // K.PAR_CHUNKS)
-    prev = numba.set_parallel_chunksize(dynamic)
+    prev = numba.set_parallel_chunksize(_chunk_size(ns, numba.get_num_threads()))
     try:
-        yield dynamic
+        yield
     finally:
         numba.set_parallel_chunksize(prev)
 
@@ -914,7 +920,7 @@ class Simulation:
         gov = self._governor
         if gov.load is not None:
             gov.load.restart()
-        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size) as dynamic, _threads_restored(requested):
+        with _DeferredInterrupt() as interrupt, _parallel_chunks(self.srad.size), _threads_restored(requested):
             while done < n_steps:
                 k = min(chunk, n_steps - done, self._steps_per_call)
                 nth = gov.next_threads()
@@ -922,8 +928,7 @@ class Simulation:
                     k = max(1, int(k * gov.probe_fraction))
                 if nth != numba.get_num_threads():
                     numba.set_num_threads(nth)
-                # on one thread each parallel loop runs in one piece: a chunk claimed costs ~0.3 us
-                numba.set_parallel_chunksize(dynamic if nth > 1 else 0)
+                numba.set_parallel_chunksize(_chunk_size(self.srad.size, nth))
                 tc = time.perf_counter()
                 try:
                     with interrupt.held():
